@@ -1,0 +1,113 @@
+"""`scc-net`: the command line.
+
+    scc-net sim       in-process batched simulation, prints metrics (JSON with --json)
+    scc-net scenario  list presets, or print one as TOML that --scenario accepts back
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+import torch
+
+from . import __version__
+from .codecs import SCHEMES
+from .policies import POLICIES
+from .rng import draw_tapes
+from .scenario import PRESETS, ScenarioError, dumps, load
+from .schemes import build
+from .sim import Rollout, metrics, rollout
+
+
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    """Arguments shared by `sim` and (later) `run`."""
+    p.add_argument("--scenario", default="paper-single", metavar="NAME|FILE",
+                   help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
+    p.add_argument("--scheme", default="dpcm", choices=SCHEMES, help="codec scheme (default: %(default)s)")
+    p.add_argument("--policy", choices=POLICIES, default=None,
+                   help="rate policy (default: fixed with --rate, equal with --budget)")
+    p.add_argument("--rate", type=int, default=None, metavar="r",
+                   help="bits per latent element for every sensor, 0..6 (policy fixed; default 2)")
+    p.add_argument("--budget", type=float, default=None, metavar="R",
+                   help="long-term budget in bits per slot over all sensors (policy equal)")
+    p.add_argument("--slots", type=int, default=None, metavar="N", help="slots per episode (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0, help="run seed; every random stream derives from it (default: 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="scc-net", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--version", action="version", version=f"scc-net {__version__}")
+    sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    sim = sub.add_parser("sim", help="batched in-process simulation", description=(
+        "Simulate E episodes of the closed loop in one batched torch rollout and print "
+        "lqr_cost (true tracking cost of the controlled vehicle per slot), est_mse, rec_mse, bits and "
+        "the SHA-256 of every codeword. Same seed, same codewords, same trajectory."))
+    _add_run_args(sim)
+    sim.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes (default: %(default)s)")
+    sim.add_argument("--batch", type=int, default=256, metavar="B", help="episodes stepped together (default: %(default)s)")
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+    scn = sub.add_parser("scenario", help="list presets or print one as TOML")
+    scn_sub = scn.add_subparsers(dest="scn_cmd", metavar="ACTION")
+    scn_sub.add_parser("list", help="list the presets")
+    show = scn_sub.add_parser("show", help="print a preset or file as TOML that --scenario accepts back")
+    show.add_argument("name", metavar="NAME|FILE")
+    return ap
+
+
+def run_sim(args: argparse.Namespace) -> dict:
+    scn = load(args.scenario)
+    slots = args.slots or scn.slots
+    if slots < 1 or args.episodes < 1 or args.batch < 1:
+        raise ValueError("--slots, --episodes and --batch: expected positive integers")
+    system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget)
+    parts: list[Rollout] = []
+    for first in range(0, args.episodes, args.batch):
+        n = min(args.batch, args.episodes - first)
+        tapes = draw_tapes(scn, args.seed, n, slots, first_episode=first)
+        parts.append(rollout(system, policy, tapes, slots, progress=not args.no_progress))
+    ro = Rollout(
+        cost=torch.cat([p.cost for p in parts]), est=torch.cat([p.est for p in parts]),
+        rec=torch.cat([p.rec for p in parts]), bits=torch.cat([p.bits for p in parts]),
+        codewords=[w for p in parts for w in p.codewords], traj=None,
+    )
+    out = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **metrics(ro, args.seed, slots)}
+    out["budget_met"] = bool(out["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
+    return out
+
+
+def _print_table(m: dict) -> None:
+    w = max(len(k) for k in m)
+    for k, v in m.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        elif isinstance(v, list):
+            v = "[" + ", ".join(f"{a:.4g}" for a in v) + "]"
+        print(f"{k:<{w}}  {v}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "sim":
+            m = run_sim(args)
+            print(json.dumps(m)) if args.json else _print_table(m)
+        elif args.cmd == "scenario":
+            if args.scn_cmd == "show":
+                sys.stdout.write(dumps(load(args.name)))
+            else:
+                print("\n".join(PRESETS))
+        else:
+            ap.print_help()
+        return 0
+    except (ScenarioError, ValueError) as e:
+        print(f"scc-net: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("scc-net: interrupted", file=sys.stderr)
+        return 130

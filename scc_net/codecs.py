@@ -1,0 +1,239 @@
+"""The codec interface and the classical codecs: uc, none, pca, dpcm.
+
+A codec for sensor s has an encoder
+    (y, diag W, r, enc_state) -> (q, enc_state')
+and a decoder
+    (q, diag W, r, dec_state) -> (Decoded(ŷ, diag Ŵ[, Λ]), dec_state').
+q holds N_z integer indices of r bits each (R = N_z r bits per slot, r in
+0..6; r = 0 sends nothing and the Kalman filter skips the sensor). Indices
+travel as float tensors of exact integers so that learned codecs can pass a
+straight-through gradient; `pack`/`unpack` turn them into the bytes on the wire.
+Both sides know W_t (the noise state is side information, as in the paper).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from .kalman import Decoded, kf_predict, kf_update
+from .plant import Plant, lqr_control
+from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, pack_rows, unpack
+from .scenario import MAX_BITS, Scenario
+
+State = Any
+
+
+class Codec:
+    """Base class: an r-bit-per-element codec with N_z latent elements."""
+
+    always_sends = False  # True: sends every slot whatever r is (uc)
+    prefix_decodable = False  # True: a truncated codeword still decodes (its leading elements)
+
+    def __init__(self, n_y: int, n_z: int):
+        self.n_y, self.n_z = n_y, n_z
+
+    def init_state(self, x0: torch.Tensor) -> tuple[State, State]:
+        """(encoder state, decoder state) at the start of an episode with initial states x0 (B, 8)."""
+        return None, None
+
+    def encode(self, y: torch.Tensor, w: torch.Tensor, r: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
+        raise NotImplementedError
+
+    def decode(self, q: torch.Tensor, w: torch.Tensor, r: torch.Tensor, state: State) -> tuple[Decoded, State]:
+        raise NotImplementedError
+
+    def bits(self, r: torch.Tensor) -> torch.Tensor:
+        """Payload bits per slot R = N_z r, (B,)."""
+        return self.n_z * r
+
+    def sent(self, r: torch.Tensor) -> torch.Tensor:
+        return r > 0
+
+    def pack(self, q: np.ndarray, r: np.ndarray) -> list[bytes]:
+        return pack_rows(np.rint(q).astype(np.int64), r)
+
+    def unpack(self, data: bytes, r: int) -> np.ndarray:
+        return unpack(data, self.n_z, r).astype(np.float64)
+
+
+class Uncompressed(Codec):
+    """`uc`: y as float64, unconstrained (64 N_y bits per slot, every slot)."""
+
+    always_sends = True
+
+    def __init__(self, n_y: int):
+        super().__init__(n_y, n_y)
+
+    def encode(self, y, w, r, state):
+        return y, state
+
+    def decode(self, q, w, r, state):
+        return Decoded(q, w), state
+
+    def bits(self, r):
+        return torch.full_like(r, 64 * self.n_y)
+
+    def sent(self, r):
+        return torch.ones_like(r, dtype=torch.bool)
+
+    def pack(self, q, r):
+        return [row.astype(">f8").tobytes() for row in q]
+
+    def unpack(self, data, r):
+        if len(data) != 8 * self.n_y:
+            raise ValueError(f"uc codeword of {len(data)} bytes, expected {8 * self.n_y}")
+        return np.frombuffer(data, dtype=">f8").astype(np.float64)
+
+
+class Silent(Codec):
+    """`none`: nothing is ever sent; the filter runs on prediction alone."""
+
+    def __init__(self, n_y: int):
+        super().__init__(n_y, 0)
+
+    def encode(self, y, w, r, state):
+        return y.new_zeros(y.shape[0], 0), state
+
+    def decode(self, q, w, r, state):
+        return Decoded(torch.zeros_like(w), w), state
+
+    def bits(self, r):
+        return torch.zeros_like(r)
+
+    def sent(self, r):
+        return torch.zeros_like(r, dtype=torch.bool)
+
+    def pack(self, q, r):
+        return [b""] * q.shape[0]
+
+    def unpack(self, data, r):
+        return np.zeros(0)
+
+
+class PCA(Codec):
+    """`pca`: the N_z principal components of y (fitted on uncompressed trajectories),
+    each scaled to unit variance and quantized with the Gaussian-optimal uniform quantizer.
+
+    Ŵ is the reconstruction-error covariance on the fitting data (discarded
+    components plus quantization error), handed to the filter as a full precision.
+    """
+
+    def __init__(self, Y: np.ndarray, n_z: int):
+        super().__init__(Y.shape[1], n_z)
+        mu = Y.mean(0)
+        cov = np.cov(Y, rowvar=False)
+        lam, V = np.linalg.eigh(cov)
+        lam, V = lam[::-1], V[:, ::-1]
+        keep = V[:, :n_z]
+        resid = cov - keep @ np.diag(lam[:n_z]) @ keep.T
+        self.mu = torch.as_tensor(mu)
+        self.V = torch.as_tensor(keep.copy())
+        self.sd = torch.as_tensor(np.sqrt(lam[:n_z]).copy())
+        self.steps, mse = gauss_tables(MAX_BITS)
+        err = [resid + keep @ np.diag(lam[:n_z] * float(m)) @ keep.T for m in mse.numpy()]
+        self.err_cov = torch.as_tensor(np.stack(err))  # (MAX_BITS + 1, n_y, n_y)
+        self.err_prec = torch.linalg.inv(self.err_cov)
+
+    def encode(self, y, w, r, state):
+        c = ((y - self.mu) @ self.V) / self.sd
+        return gauss_quantize(c, r, self.steps), state
+
+    def decode(self, q, w, r, state):
+        c = gauss_dequantize(q, r, self.steps)
+        y_hat = self.mu + (c * self.sd) @ self.V.T
+        cov = self.err_cov[r]
+        return Decoded(y_hat, torch.diagonal(cov, dim1=-2, dim2=-1), self.err_prec[r]), state
+
+
+class DPCM(Codec):
+    """`dpcm`: predictive coding of the Kalman innovation.
+
+    Encoder and decoder run the same local Kalman filter on this sensor's
+    *decoded* data only, so they stay in lockstep without feedback. The local
+    model lets both vehicles follow their LQR law toward the (known) desired
+    trajectory; the sensor does not see u_ctl. Each slot:
+      ν = y − C x̃_t|t-1,  S = C Σ̃ Cᵀ + W = L Lᵀ  (whitening),
+      D = top-N_z eigenvectors of L⁻¹ C Σ̃ Cᵀ L⁻ᵀ (the most informative directions),
+      c = Dᵀ L⁻¹ ν  (unit variance), quantized with the Gaussian-optimal step.
+    The decoder hands the filter ŷ = C x̃ + L D ĉ with the exact precision of that
+    projected measurement, Λ = L⁻ᵀ D diag(1 − μ + δ_r)⁻¹ Dᵀ L⁻¹ (rank N_z).
+    """
+
+    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1):
+        super().__init__(C.shape[0], n_z)
+        self.C = torch.as_tensor(C)
+        self.m = plant.t
+        self.sigma0 = sigma0
+        self.steps, self.mse = gauss_tables(MAX_BITS)
+        # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
+        # vehicle plus a small MSE term so the other directions still get refined.
+        theta = np.zeros((8, 8))
+        theta[:4, :4] = plant.theta / np.trace(plant.theta)
+        self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8)
+
+    def init_state(self, x0):
+        P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(x0.shape[0], 8, 8)
+        s = (x0, P0, x0)  # local prior x̃_t|t-1, Σ̃_t|t-1, desired state x_des,t
+        return s, s
+
+    def _basis(self, w: torch.Tensor, state: State) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, P, _ = state
+        PC = P @ self.C.T  # (B, 8, n_y)
+        CPC = self.C @ PC
+        L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
+        Li = torch.linalg.solve_triangular(L, torch.eye(self.n_y, dtype=w.dtype).expand_as(L), upper=False)
+        G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
+        _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
+        D = U[:, :, -self.n_z:]
+        M = D.transpose(-1, -2) @ (Li @ CPC @ Li.transpose(-1, -2)) @ D  # signal part of c's covariance
+        return L, Li, M, D
+
+    def _advance(self, q, w, r, state, basis) -> tuple[Decoded, State]:
+        x, P, x_des = state
+        L, Li, M, D = basis
+        c = gauss_dequantize(q, r, self.steps)
+        y_hat = x @ self.C.T + (L @ (D @ c.unsqueeze(-1))).squeeze(-1)
+        delta = torch.diag_embed(self.mse[r].unsqueeze(-1).expand(-1, self.n_z))
+        eye_z = torch.eye(self.n_z, dtype=w.dtype)
+        R_m = eye_z - M + delta  # noise of c given the state: projected W plus quantization
+        LiT_D = Li.transpose(-1, -2) @ D
+        prec = LiT_D @ torch.linalg.solve(R_m, LiT_D.transpose(-1, -2))
+        # diag Ŵ: covariance of y − ŷ, L[(I − DDᵀ) + D diag(δ_r) Dᵀ]Lᵀ, reported for the record.
+        inner = torch.eye(self.n_y, dtype=w.dtype) - D @ D.transpose(-1, -2) + D @ delta @ D.transpose(-1, -2)
+        w_hat = torch.diagonal(L @ inner @ L.transpose(-1, -2), dim1=-2, dim2=-1)
+        out = Decoded(y_hat, w_hat, prec)
+        x_post, P_post = kf_update(x, P, [self.C], [out], [r > 0])
+        u = lqr_control(x_post, x_des, self.m["K"])
+        x_next, P_next = kf_predict(x_post, P_post, u, x_des, self.m)
+        return out, (x_next, P_next, x_des @ self.m["A"].T)
+
+    def encode(self, y, w, r, state):
+        basis = self._basis(w, state)
+        L, Li, _, D = basis
+        nu = y - state[0] @ self.C.T
+        c = ((Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ D).squeeze(-2)
+        q = gauss_quantize(c, r, self.steps)
+        _, state = self._advance(q, w, r, state, basis)
+        return q, state
+
+    def decode(self, q, w, r, state):
+        return self._advance(q, w, r, state, self._basis(w, state))
+
+
+def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
+    """The codec of sensor s for a classical scheme (learned ones plug in here later)."""
+    sen = scn.sensors[s]
+    if scheme in ("uc", "no-control"):
+        return Uncompressed(sen.n_y)
+    if scheme == "none":
+        return Silent(sen.n_y)
+    if scheme == "dpcm":
+        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
+    if scheme == "pca":
+        return PCA(kw["fit_data"][s], sen.n_z)
+    raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
+
+
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm")

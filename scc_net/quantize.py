@@ -1,0 +1,135 @@
+"""Scalar quantizers and bit-exact codeword packing.
+
+Two quantizers, both with 2^r levels per latent element and integer indices:
+- `ste_quantize`/`dequantize` on [-1, 1] for learned codecs, with a
+  straight-through gradient (the index tensor carries d index / d z̃ = 1);
+- `gauss_quantize`/`gauss_dequantize`, the uniform quantizer with the step that
+  minimizes the MSE of a unit Gaussian (Max 1960), for classical codecs.
+
+Codewords pack the indices MSB first, element after element, zero padded to
+whole bytes; `unpack` is the exact inverse.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import torch
+from scipy import optimize, stats
+
+# ---------------------------------------------------------------- learned: [-1, 1]
+
+
+def ste_quantize(z: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Index in 0..2^r-1 of z ∈ [-1, 1] (float tensor of exact integers), straight-through.
+
+    r: (B,) bits per element; rows with r = 0 give index 0 (nothing is sent).
+    """
+    levels = (torch.pow(2.0, r.to(z.dtype)) - 1.0).unsqueeze(-1)  # (B, 1)
+    cont = (z.clamp(-1.0, 1.0) + 1.0) * 0.5 * levels
+    return cont + (torch.round(cont) - cont).detach()
+
+
+def dequantize(q: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Inverse of `ste_quantize` on the grid: index -> value in [-1, 1] (0 where r = 0)."""
+    levels = (torch.pow(2.0, r.to(q.dtype)) - 1.0).unsqueeze(-1)
+    return torch.where(levels > 0, 2.0 * q / levels.clamp(min=1.0) - 1.0, torch.zeros_like(q))
+
+
+# ---------------------------------------------------------------- classical: unit Gaussian
+
+
+def _uniform_mse(step: float, levels: int) -> float:
+    """MSE of a midrise uniform quantizer with `levels` cells on N(0, 1)."""
+    edges = (np.arange(1, levels) - levels / 2) * step
+    cells = np.concatenate([[-np.inf], edges, [np.inf]])
+    recon = (np.arange(levels) - levels / 2 + 0.5) * step
+    a, b = cells[:-1], cells[1:]
+    # E[(X - c)^2; a < X < b] for the standard normal, in closed form.
+    Pa, Pb = stats.norm.cdf(a), stats.norm.cdf(b)
+    pa, pb = stats.norm.pdf(a), stats.norm.pdf(b)
+    ta = np.where(np.isfinite(a), a, 0.0) * pa  # x φ(x) -> 0 at ±inf
+    tb = np.where(np.isfinite(b), b, 0.0) * pb
+    m2 = (Pb - Pa) + ta - tb  # ∫ x² φ
+    m1 = pa - pb  # ∫ x φ
+    return float(np.sum(m2 - 2 * recon * m1 + recon**2 * (Pb - Pa)))
+
+
+@lru_cache(maxsize=None)
+def gauss_step(r: int) -> tuple[float, float]:
+    """(step, MSE) of the MSE-optimal uniform quantizer with 2^r levels for N(0, 1)."""
+    if r < 1:
+        return float("inf"), 1.0
+    levels = 2**r
+    res = optimize.minimize_scalar(lambda s: _uniform_mse(s, levels), bounds=(1e-3, 4.0), method="bounded",
+                                   options={"xatol": 1e-10})
+    return float(res.x), float(res.fun)
+
+
+def gauss_tables(max_bits: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Steps and MSEs indexed by r = 0..max_bits (r = 0: nothing sent, MSE 1)."""
+    rows = [gauss_step(r) for r in range(max_bits + 1)]
+    steps = torch.tensor([s if np.isfinite(s) else 0.0 for s, _ in rows], dtype=torch.float64)
+    return steps, torch.tensor([m for _, m in rows], dtype=torch.float64)
+
+
+def gauss_quantize(c: torch.Tensor, r: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """Index in 0..2^r-1 of the midrise uniform quantizer with step steps[r] (0 where r = 0)."""
+    half = torch.pow(2.0, r.to(c.dtype) - 1.0).unsqueeze(-1)
+    step = steps[r].unsqueeze(-1)
+    q = torch.floor(c / step.clamp(min=1e-300)) + half
+    q = torch.minimum(torch.maximum(q, torch.zeros_like(q)), 2.0 * half - 1.0)
+    return torch.where(r.unsqueeze(-1) > 0, q, torch.zeros_like(q)).detach()
+
+
+def gauss_dequantize(q: torch.Tensor, r: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    half = torch.pow(2.0, r.to(q.dtype) - 1.0).unsqueeze(-1)
+    return torch.where(r.unsqueeze(-1) > 0, (q - half + 0.5) * steps[r].unsqueeze(-1), torch.zeros_like(q))
+
+
+# ---------------------------------------------------------------- packing
+
+
+def n_bytes(n_bits: int) -> int:
+    return (n_bits + 7) // 8
+
+
+def pack(q: np.ndarray, r: int) -> bytes:
+    """n_z indices of r bits each -> ceil(n_z r / 8) bytes, MSB first, zero padding."""
+    q = np.asarray(q, dtype=np.int64).reshape(-1)
+    if r == 0:
+        return b""
+    if q.min(initial=0) < 0 or q.max(initial=0) >= 1 << r:
+        raise ValueError(f"codeword index out of range for r = {r}: {q.tolist()}")
+    bits = ((q[:, None] >> np.arange(r - 1, -1, -1)) & 1).astype(np.uint8).reshape(-1)
+    return np.packbits(bits).tobytes()
+
+
+def pack_rows(q: np.ndarray, r: np.ndarray) -> list[bytes]:
+    """`pack` for each row of q (B, n_z) with its own r (B,), vectorized per distinct r."""
+    out: list[bytes] = [b""] * q.shape[0]
+    q = q.astype(np.int64)
+    for rv in np.unique(r):
+        rv = int(rv)
+        if rv == 0:
+            continue
+        idx = np.nonzero(r == rv)[0]
+        bits = ((q[idx, :, None] >> np.arange(rv - 1, -1, -1)) & 1).astype(np.uint8).reshape(len(idx), -1)
+        packed = np.packbits(bits, axis=1)
+        for i, row in zip(idx, packed):
+            out[i] = row.tobytes()
+    return out
+
+
+def unpack(data: bytes, n_z: int, r: int) -> np.ndarray:
+    """Inverse of `pack`; rejects a wrong length or non-zero padding."""
+    n_bits = n_z * r
+    if len(data) != n_bytes(n_bits):
+        raise ValueError(f"codeword of {len(data)} bytes, expected {n_bytes(n_bits)} for {n_z} x {r} bits")
+    if r == 0:
+        return np.zeros(n_z, dtype=np.int64)
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+    if bits[n_bits:].any():
+        raise ValueError("codeword padding bits are not zero")
+    b = bits[:n_bits].reshape(n_z, r).astype(np.int64)
+    return (b << np.arange(r - 1, -1, -1)).sum(axis=1)
