@@ -1,5 +1,6 @@
 """`scc-net`: the command line.
 
+    scc-net run       multi-process emulation over Zenoh (lockstep or realtime), same metrics + shim counters
     scc-net sim       in-process batched simulation, prints metrics (JSON with --json)
     scc-net scenario  list presets, or print one as TOML that --scenario accepts back
 """
@@ -8,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Sequence
 
 import torch
@@ -23,7 +25,7 @@ from .sim import Rollout, metrics, rollout
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
     """Arguments shared by `sim` and (later) `run`."""
-    p.add_argument("--scenario", default="paper-single", metavar="NAME|FILE",
+    p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--scheme", default="dpcm", choices=SCHEMES, help="codec scheme (default: %(default)s)")
     p.add_argument("--policy", choices=POLICIES, default=None,
@@ -50,6 +52,29 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes (default: %(default)s)")
     sim.add_argument("--batch", type=int, default=256, metavar="B", help="episodes stepped together (default: %(default)s)")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+    run = sub.add_parser("run", help="multi-process emulation over Zenoh", description=(
+        "Spawn the plant, one sensor per sensor, the link shim, fusion, controller and rate agent as separate "
+        "processes talking over Zenoh (peer mode, loopback, no multicast), run one episode and print the same "
+        "metrics as `scc-net sim --episodes 1` plus the link shim's per-sensor counters under `shim`."))
+    _add_run_args(run)
+    run.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                     help="lockstep: each slot completes before the next (deterministic, fast); "
+                          "realtime: a slot every dt x time-scale seconds (default: %(default)s)")
+    run.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                     help="realtime slot period = dt x X seconds (default: %(default)s)")
+    run.add_argument("--deadline", type=float, default=0.5, metavar="F",
+                     help="realtime: a codeword must reach the link within F x period of its slot start (default: %(default)s)")
+    run.add_argument("--out", type=Path, default=Path("recordings"), help="run folder root (default: %(default)s)")
+    run.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                     help="launcher's Zenoh endpoint (default tcp/127.0.0.1:<free port>)")
+    run.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                     help="endpoint the services connect to (default: the launcher's)")
+    run.add_argument("--fault", action="append", default=[], metavar="S=KIND",
+                     help="inject a sensor fault: garbage, over-budget or slow:SECONDS (repeatable)")
+    run.add_argument("--over-budget", choices=("drop", "truncate"), default="drop",
+                     help="link shim's action on over-budget codewords (truncate: prefix-decodable codecs only)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     scn = sub.add_parser("scenario", help="list presets or print one as TOML")
     scn_sub = scn.add_subparsers(dest="scn_cmd", metavar="ACTION")
@@ -80,13 +105,46 @@ def run_sim(args: argparse.Namespace) -> dict:
     return out
 
 
+def run_emulation(args: argparse.Namespace) -> dict:
+    import tomllib
+
+    from .emulator import new_run_id, run
+    from .service import RunSpec
+
+    scn = load(args.scenario)
+    slots = args.slots or scn.slots
+    if slots < 1:
+        raise ValueError("--slots: expected a positive integer")
+    system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget)  # validates the combination
+    faults = {}
+    for f in args.fault:
+        s, _, kind = f.partition("=")
+        if not s.isdigit() or int(s) >= scn.S or not (kind in ("garbage", "over-budget") or kind.startswith("slow:")):
+            raise ValueError(f"--fault {f!r}: expected S=garbage|over-budget|slow:SECONDS with S in 0..{scn.S - 1}")
+        faults[s] = kind
+    if args.time_scale <= 0 or not 0 < args.deadline <= 1:
+        raise ValueError("--time-scale: expected > 0; --deadline: expected a fraction in (0, 1]")
+    spec = RunSpec(
+        run_id=new_run_id(args.scheme, args.seed), scenario=tomllib.loads(dumps(scn)), scheme=args.scheme,
+        policy=args.policy, rate=args.rate, budget=args.budget, slots=slots, seed=args.seed, mode=args.mode,
+        time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
+        over_budget=args.over_budget,
+    )
+    out = run(spec, args.out, listen=args.listen, progress=not args.no_progress)
+    m = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **out}
+    m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
+    return m
+
+
 def _print_table(m: dict) -> None:
     w = max(len(k) for k in m)
     for k, v in m.items():
         if isinstance(v, float):
             v = f"{v:.6g}"
-        elif isinstance(v, list):
+        elif isinstance(v, list) and all(isinstance(a, (int, float)) for a in v):
             v = "[" + ", ".join(f"{a:.4g}" for a in v) + "]"
+        elif isinstance(v, (list, dict)):
+            v = json.dumps(v)
         print(f"{k:<{w}}  {v}")
 
 
@@ -94,8 +152,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
     try:
-        if args.cmd == "sim":
-            m = run_sim(args)
+        if args.cmd in ("sim", "run"):
+            m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
             print(json.dumps(m)) if args.json else _print_table(m)
         elif args.cmd == "scenario":
             if args.scn_cmd == "show":
@@ -105,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             ap.print_help()
         return 0
-    except (ScenarioError, ValueError) as e:
+    except (ScenarioError, ValueError, RuntimeError, TimeoutError) as e:
         print(f"scc-net: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

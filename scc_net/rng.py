@@ -6,7 +6,7 @@ the numbers the in-process simulator uses, and episode e of a batch equals
 episode e run alone.
 
 Stream names: "plant/initial", "plant/process", "sensor/<s>/noise",
-"sensor/<s>/state", "link/<s>/loss".
+"sensor/<s>/state", "link/<s>/loss", "fault/<s>" (fault injection).
 """
 from __future__ import annotations
 
@@ -52,6 +52,25 @@ def noise_states(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarr
     return out
 
 
+def link_losses(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarray:
+    """(slots, S) bool, True where link s loses slot t's codeword (Bernoulli or Gilbert-Elliott)."""
+    out = np.zeros((slots, scn.S), dtype=bool)
+    for s, sen in enumerate(scn.sensors):
+        ln = sen.link
+        if ln.loss == "none":
+            continue
+        u = stream(seed, f"link/{s}/loss", episode).random((slots, 2))
+        if ln.loss == "bernoulli":
+            out[:, s] = u[:, 0] < ln.p
+            continue
+        bad = False  # Gilbert-Elliott: start in the good state
+        for t in range(slots):
+            if t > 0:
+                bad = u[t, 1] >= ln.p_bg if bad else u[t, 1] < ln.p_gb
+            out[t, s] = u[t, 0] < (ln.loss_bad if bad else ln.loss_good)
+    return out
+
+
 @dataclass
 class Tapes:
     """All exogenous randomness of E episodes of T slots (numpy float64)."""
@@ -60,6 +79,7 @@ class Tapes:
     v: np.ndarray  # (E, T, 8) process noise, already scaled by sqrt(q)
     n: list[np.ndarray]  # per sensor (E, T, n_y) standard normal
     bad: np.ndarray  # (E, T, S) bool
+    lost: np.ndarray  # (E, T, S) bool, link impairments
 
     @property
     def episodes(self) -> int:
@@ -77,4 +97,5 @@ def draw_tapes(scn: Scenario, seed: int, episodes: int, slots: int, first_episod
             for s, sen in enumerate(scn.sensors)
         ],
         bad=np.stack([noise_states(scn, seed, e, slots) for e in eps]),
+        lost=np.stack([link_losses(scn, seed, e, slots) for e in eps]),
     )

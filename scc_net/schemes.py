@@ -69,3 +69,8 @@ def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | Non
           budget: float | None = None) -> tuple[System, RatePolicy]:
     pol, R = resolve_policy(scn, policy, rate, budget)
     return System(scn, codecs_for(scheme, scn), budget=R, control=scheme != "no-control"), pol
+
+
+def codec_for(scheme: str, scn: Scenario, s: int) -> Codec:
+    """The codec of one sensor (what a sensor service, or the fusion for one link, runs)."""
+    return codecs_for(scheme, scn)[s]

@@ -70,6 +70,7 @@ class SlotNoise(NamedTuple):
     v: torch.Tensor  # (B, 8) process noise
     n: list[torch.Tensor]  # per sensor (B, n_y) standard normal
     bad: torch.Tensor  # (B, S) bool
+    lost: torch.Tensor  # (B, S) bool: the link loses this slot's codeword
 
 
 class SlotOut(NamedTuple):
@@ -124,16 +125,24 @@ def control_law(sys_: System, x_hat: torch.Tensor, x_des: torch.Tensor) -> torch
     return u if sys_.control else torch.zeros_like(u)
 
 
+def slot_errors(x, x_hat, ys, y_hats) -> tuple[torch.Tensor, torch.Tensor]:
+    """(‖x − x̂‖²/8 (B,), ‖y − ŷ‖²/n_y (B, S)); ŷ must already be 0 where nothing was sent."""
+    rec = torch.stack([((y - yh) ** 2).mean(-1) for y, yh in zip(ys, y_hats)], -1)
+    return ((x - x_hat) ** 2).mean(-1), rec
+
+
 def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple[SimState, SlotOut]:
     """Advance every episode one slot under rate allocation r (B, S)."""
     ys, ws = observe(sys_, st.x, noise)
     enc, dec, meas, sent, qs, bits = [], [], [], [], [], []
     for s, codec in enumerate(sys_.codecs):
-        q, e = codec.encode(ys[s], ws[s], r[:, s], st.enc[s])
-        d, dd = codec.decode(q, ws[s], r[:, s], st.dec[s])
+        r_s = r[:, s]
+        q, e = codec.encode(ys[s], ws[s], r_s, st.enc[s])
+        r_rx = torch.where(noise.lost[:, s], torch.zeros_like(r_s), r_s)  # what the decoder gets
+        d, dd = codec.decode(q, ws[s], r_rx, st.dec[s])
         enc.append(e), dec.append(dd), meas.append(d), qs.append(q)
-        sent.append(codec.sent(r[:, s]))
-        bits.append(codec.bits(r[:, s]))
+        sent.append(codec.sent(r_s) & ~noise.lost[:, s])
+        bits.append(codec.bits(r_s))
     x_hat, P = fuse(sys_, st.x_prior, st.P_prior, meas, sent)
     u = control_law(sys_, x_hat, st.x_des)
     cost = stage_cost(st.x, st.x_des, u, sys_.plant.q_goal, sys_.plant.r_goal)
@@ -141,9 +150,9 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
     x_prior, P_prior = kf_predict(x_hat, P, u, st.x_des, sys_.m)
     bits_t = torch.stack(bits, -1)
     y_hat = [torch.where(m.unsqueeze(-1), d.y_hat, torch.zeros_like(d.y_hat)) for d, m in zip(meas, sent)]
-    rec = torch.stack([((y - yh) ** 2).mean(-1) for y, yh in zip(ys, y_hat)], -1)
+    est, rec = slot_errors(st.x, x_hat, ys, y_hat)
     out = SlotOut(
-        cost=cost, est_err=((st.x - x_hat) ** 2).mean(-1), rec_err=rec, bits=bits_t, sent=torch.stack(sent, -1),
+        cost=cost, est_err=est, rec_err=rec, bits=bits_t, sent=torch.stack(sent, -1),
         q=qs, x=st.x, x_hat=x_hat, x_des=st.x_des, u=u, y=ys, y_hat=y_hat,
     )
     nxt = SimState(st.t + 1, x_next, x_des_next, x_prior, P_prior, x_hat, P, queue_step(st.V, bits_t, sys_.budget),
@@ -156,6 +165,7 @@ def slot_noise(tapes: Tapes, t: int) -> SlotNoise:
         v=torch.as_tensor(tapes.v[:, t]),
         n=[torch.as_tensor(n[:, t]) for n in tapes.n],
         bad=torch.as_tensor(tapes.bad[:, t]),
+        lost=torch.as_tensor(tapes.lost[:, t]),
     )
 
 

@@ -1,0 +1,212 @@
+"""What every emulator service shares: the run spec, slot-ordered inboxes, the process harness.
+
+A service is `setup(ctx) -> run`: `setup` builds its models and declares every
+inbox it will read (before the node announces itself, so no early message is
+missed), `run` is the async slot loop. `serve(name, setup)` parses the command
+line (--spec FILE [--sensor s] [--listen EP] [--connect EP]), opens the Zenoh
+node, calls setup, announces, waits for the launcher's start, runs, and exits on
+the launcher's stop, SIGTERM or SIGINT, undeclaring everything.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Awaitable, Callable
+
+import torch
+
+from . import wire
+from .rng import initial_state
+from .scenario import Scenario, parse
+from .transport import Node
+
+LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
+
+
+@dataclass
+class RunSpec:
+    """Everything a service needs to know about a run (written as JSON by the launcher)."""
+
+    run_id: str
+    scenario: dict  # the parsed TOML document
+    scheme: str
+    policy: str | None
+    rate: int | None
+    budget: float | None
+    slots: int
+    seed: int
+    mode: str = "lockstep"  # lockstep | realtime
+    time_scale: float = 1.0  # realtime: slot period = dt * time_scale seconds
+    deadline: float = 0.5  # realtime: fraction of the period a codeword has to cross the link
+    connect: list[str] = field(default_factory=list)
+    faults: dict[str, str] = field(default_factory=dict)  # sensor index -> garbage | over-budget | slow:SECONDS
+    over_budget: str = "drop"  # drop | truncate (prefix-decodable codecs only)
+
+    def scn(self) -> Scenario:
+        return parse(self.scenario)
+
+    @property
+    def period(self) -> float:
+        return float(self.scenario.get("dt", 0.1)) * self.time_scale
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(asdict(self), indent=1))
+
+    @classmethod
+    def load(cls, path: Path) -> "RunSpec":
+        return cls(**json.loads(Path(path).read_text()))
+
+
+def service_names(n_sensors: int) -> list[str]:
+    return ["plant", *[f"sensor-{s}" for s in range(n_sensors)], "link", "fusion", "controller", "rate_agent"]
+
+
+class Inbox:
+    """Messages of one topic, handed out by slot: early ones wait, stale ones are counted and dropped."""
+
+    def __init__(self, node: Node, suffix: str, mode: str):
+        self.q = node.inbox(suffix)
+        self.suffix, self.mode = suffix, mode
+        self.early: dict[int, list[tuple[bytes, float]]] = {}
+        self.stale = 0
+
+    async def get(self, slot: int, deadline: float | None = None) -> tuple[bytes, float] | None:
+        """The next message for `slot`; None if `deadline` (wall clock) passes first."""
+        if self.early.get(slot):
+            return self.early[slot].pop(0)
+        while True:
+            if deadline is None:
+                timeout = LOCKSTEP_TIMEOUT
+            else:
+                timeout = deadline - time.time()
+                if timeout <= 0:
+                    return None
+            try:
+                _, data, t_rx = await asyncio.wait_for(self.q.get(), timeout)
+            except asyncio.TimeoutError:
+                if deadline is not None:
+                    return None
+                raise TimeoutError(f"no message on {self.suffix} for slot {slot} within {LOCKSTEP_TIMEOUT:.0f} s") from None
+            try:
+                _, s, _ = wire.parse_header(data)
+            except wire.WireError:
+                s = slot  # unparseable: the caller decides (the link counts it as malformed)
+            if s == slot:
+                return data, t_rx
+            if s > slot:
+                self.early.setdefault(s, []).append((data, t_rx))
+            else:
+                self.stale += 1
+
+
+@dataclass
+class Context:
+    spec: RunSpec
+    scn: Scenario
+    node: Node
+    log: logging.Logger
+    sensor: int | None
+    t0: float = 0.0  # realtime: wall-clock start of slot 0
+
+    def inbox(self, suffix: str) -> Inbox:
+        return Inbox(self.node, suffix, self.spec.mode)
+
+    @property
+    def realtime(self) -> bool:
+        return self.spec.mode == "realtime"
+
+    def tick(self, t: int) -> float:
+        """Wall-clock start of slot t (realtime)."""
+        return self.t0 + t * self.spec.period
+
+    def x0(self) -> torch.Tensor:
+        """The known initial state (x̂_0|0 = x_0, paper), as a (1, 8) tensor."""
+        return torch.as_tensor(initial_state(self.scn, self.spec.seed, 0)).unsqueeze(0)
+
+
+Setup = Callable[["Context"], Callable[[], Awaitable[None]]]
+
+
+def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
+    ap = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"scc-net {name} service")
+    ap.add_argument("--spec", required=True, type=Path, help="run spec JSON written by `scc-net run`")
+    if per_sensor:
+        ap.add_argument("--sensor", required=True, type=int, help="sensor index s")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
+    ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help="Zenoh endpoint to connect to (default: the launcher's, from the spec)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # batch-1 work; leave the other core to Zenoh and the other services
+    spec = RunSpec.load(args.spec)
+    sensor = args.sensor if per_sensor else None
+    node_name = f"{name}-{sensor}" if per_sensor else name
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {spec.run_id} {node_name} %(levelname)s %(message)s")
+    log = logging.getLogger(node_name)
+    try:
+        asyncio.run(_main(node_name, setup, spec, sensor, args.listen or ["tcp/127.0.0.1:0"],
+                          args.connect or spec.connect, log))
+    except KeyboardInterrupt:
+        pass
+    except Exception:
+        log.exception("failed")
+        sys.exit(1)
+
+
+async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, listen, connect, log) -> None:
+    scn = spec.scn()
+    node = Node(spec.run_id, name, listen=listen, connect=connect)
+    ctx = Context(spec, scn, node, log, sensor)
+    ctl = node.inbox("ctl")
+    body = setup(ctx)
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        peers = set(service_names(scn.S)) | {"launcher"}
+        await node.announce(peers - {name})
+        log.info("ready")
+        while True:  # wait for start
+            _, data, _ = await ctl.get()
+            _, msg = wire.decode_json(data)
+            if msg.get("cmd") == "start":
+                ctx.t0 = float(msg.get("t0", time.time()))
+                break
+        task = asyncio.create_task(body())
+
+        async def watch_ctl() -> None:
+            while True:
+                _, data, _ = await ctl.get()
+                if wire.decode_json(data)[1].get("cmd") == "stop":
+                    return
+
+        waiters = [task, asyncio.create_task(watch_ctl()), asyncio.create_task(stop.wait())]
+        done, pending = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for p in pending:
+            p.cancel()
+        if task in done:
+            task.result()  # re-raise a failure
+            log.info("done")
+            # Stay until the launcher says stop, so late readers still get our messages.
+            if not stop.is_set():
+                ctl_wait = asyncio.create_task(watch_ctl())
+                await asyncio.wait([ctl_wait, asyncio.create_task(stop.wait())], return_when=asyncio.FIRST_COMPLETED,
+                                   timeout=LOCKSTEP_TIMEOUT)
+        else:
+            log.info("stopped")
+    finally:
+        node.close()
+
+
+def as_batch(a: Any) -> torch.Tensor:
+    """A numpy vector as a (1, n) float64 tensor."""
+    return torch.as_tensor(a, dtype=torch.float64).reshape(1, -1)

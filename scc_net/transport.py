@@ -1,0 +1,133 @@
+"""Zenoh transport for the emulator: one `Node` per process.
+
+Peer mode on explicit endpoints, multicast scouting off by default, so runs on
+one machine never leak onto a network (gossip stays on: since Zenoh 1.9 peers do
+not relay, and gossip is how peers that only know the launcher find each other).
+Zenoh has no async API: subscriber callbacks hand payload bytes to the asyncio
+loop with `call_soon_threadsafe`. Publishers block rather than drop under
+congestion, so lockstep runs lose nothing.
+
+Readiness: a node declares all its subscribers, then a liveliness token
+`alive/<name>`; once it has seen the `alive` tokens of every peer it expects, the
+subscribers of those peers are known to it (declarations travel before the token
+on the same link), and it declares `ready/<name>`. The launcher starts the run
+when every node is ready.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from typing import Iterable
+
+import zenoh
+
+ROOT = "scc"
+
+
+def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False) -> zenoh.Config:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
+    listen, connect = list(listen), list(connect)
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    # A hung peer's liveliness token lapses after 1 s instead of 10 s.
+    cfg.insert_json5("transport/link/tx/lease", "1000")
+    return cfg
+
+
+class Node:
+    """A service's session under scc/<run-id>/: publishers, asyncio inboxes, liveliness."""
+
+    def __init__(self, run_id: str, name: str, listen: Iterable[str] = ("tcp/127.0.0.1:0",),
+                 connect: Iterable[str] = (), multicast: bool = False):
+        self.run_id, self.name = run_id, name
+        self.prefix = f"{ROOT}/{run_id}"
+        self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+        self.loop = asyncio.get_running_loop()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: list = []
+        self._tokens: list = []
+        self._alive: set[str] = set()
+        self._ready: set[str] = set()
+        self._live_changed = asyncio.Event()
+        self._subs.append(self.session.liveliness().declare_subscriber(
+            f"{self.prefix}/alive/**", self._on_live(self._alive), history=True))
+        self._subs.append(self.session.liveliness().declare_subscriber(
+            f"{self.prefix}/ready/**", self._on_live(self._ready), history=True))
+
+    def key(self, suffix: str) -> str:
+        return f"{self.prefix}/{suffix}"
+
+    # ------------------------------------------------------------ publish / subscribe
+
+    def put(self, suffix: str, data: bytes) -> None:
+        pub = self._pubs.get(suffix)
+        if pub is None:
+            pub = self._pubs[suffix] = self.session.declare_publisher(
+                self.key(suffix), congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE, express=True)
+        pub.put(data)
+
+    def inbox(self, suffix: str) -> asyncio.Queue:
+        """A queue of (key, payload bytes, receive time) for every sample under `suffix`."""
+        q: asyncio.Queue = asyncio.Queue()
+        loop = self.loop
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time())
+            loop.call_soon_threadsafe(q.put_nowait, item)
+
+        self._subs.append(self.session.declare_subscriber(self.key(suffix), on_sample))
+        return q
+
+    # ------------------------------------------------------------ liveliness
+
+    def _on_live(self, names: set[str]):
+        loop = self.loop
+
+        def cb(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).split("/", 3)[3]
+            loop.call_soon_threadsafe(self._set_live, names, name, sample.kind == zenoh.SampleKind.PUT)
+
+        return cb
+
+    def _set_live(self, names: set[str], name: str, up: bool) -> None:
+        (names.add if up else names.discard)(name)
+        self._live_changed.set()
+
+    async def _wait(self, names: set[str], expected: set[str], timeout: float, what: str) -> None:
+        deadline = self.loop.time() + timeout
+        while not expected <= names:
+            self._live_changed.clear()
+            left = deadline - self.loop.time()
+            if left <= 0:
+                raise TimeoutError(f"{self.name}: not {what} after {timeout:.0f} s: {', '.join(sorted(expected - names))}")
+            try:
+                await asyncio.wait_for(self._live_changed.wait(), left)
+            except asyncio.TimeoutError:
+                pass
+
+    async def announce(self, peers: Iterable[str], timeout: float = 60.0) -> None:
+        """Declare `alive`, wait for every peer's `alive`, then declare `ready` (see module doc)."""
+        self._tokens.append(self.session.liveliness().declare_token(self.key(f"alive/{self.name}")))
+        await self._wait(self._alive, set(peers), timeout, "seen alive")
+        self._tokens.append(self.session.liveliness().declare_token(self.key(f"ready/{self.name}")))
+
+    async def wait_ready(self, names: Iterable[str], timeout: float = 60.0) -> None:
+        await self._wait(self._ready, set(names), timeout, "ready")
+
+    def alive(self) -> set[str]:
+        return set(self._alive)
+
+    def close(self) -> None:
+        for t in self._tokens:
+            t.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pubs.values():
+            p.undeclare()
+        self.session.close()

@@ -1,0 +1,179 @@
+"""The emulator's binary wire format (version 1).
+
+Every message starts with a 6-byte header, big-endian:
+
+    version u8 | type u8 | slot u32
+
+then a type-specific body. A codeword adds `sensor u16 | bits u16` (header
+total 10 bytes, accounted separately from payload bits) and then the packed
+payload, exactly ceil(bits / 8) bytes with zero padding. Numeric bodies are
+float64 big-endian arrays. `decode_*` raise `WireError` on anything that does
+not parse, so a malformed message is counted and dropped, never crashes a service.
+"""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+VERSION = 1
+_HDR = struct.Struct(">BBI")
+_CW = struct.Struct(">HH")
+HEADER_BYTES = _HDR.size  # 6
+CODEWORD_HEADER_BYTES = _HDR.size + _CW.size  # 10
+
+
+class WireError(ValueError):
+    pass
+
+
+class T(IntEnum):
+    CODEWORD = 1  # sensor -> link: as sent
+    RX = 2  # link -> fusion: admitted codeword, or a notice that nothing arrives for this slot
+    GRANT = 3  # rate agent -> sensors, link, fusion: r per sensor
+    OBS = 4  # plant -> sensor: raw observation y and noise state
+    NOISE = 5  # plant -> fusion, rate agent: noise state of every sensor
+    ESTIMATE = 6  # fusion -> controller, rate agent: x̂_t, Σ_t|t, ŷ per sensor
+    CONTROL = 7  # controller -> plant, fusion: u_ctl,t
+    TRUTH = 8  # plant -> launcher/recorder only: x_t, x_des,t, J_t
+    JSON = 9  # control plane and counters
+
+
+class RxStatus(IntEnum):
+    ADMITTED = 0
+    EMPTY = 1  # the sensor sent nothing (0 bits)
+    OVER_BUDGET = 2
+    MALFORMED = 3
+    DEADLINE = 4  # missed the slot's deadline (realtime)
+    LOST = 5  # link impairment
+    TRUNCATED = 6  # over budget, cut to the grant (prefix-decodable codecs only)
+
+
+def header(kind: T, slot: int) -> bytes:
+    return _HDR.pack(VERSION, int(kind), slot)
+
+
+def parse_header(data: bytes) -> tuple[T, int, memoryview]:
+    if len(data) < HEADER_BYTES:
+        raise WireError(f"message of {len(data)} bytes is shorter than the {HEADER_BYTES}-byte header")
+    version, kind, slot = _HDR.unpack_from(data)
+    if version != VERSION:
+        raise WireError(f"wire version {version}, expected {VERSION}")
+    try:
+        kind = T(kind)
+    except ValueError:
+        raise WireError(f"unknown message type {kind}") from None
+    return kind, slot, memoryview(data)[HEADER_BYTES:]
+
+
+def _expect(data: bytes, kind: T) -> tuple[int, memoryview]:
+    k, slot, body = parse_header(data)
+    if k != kind:
+        raise WireError(f"message type {k.name}, expected {kind.name}")
+    return slot, body
+
+
+def floats(body: memoryview | bytes, n: int | None = None) -> np.ndarray:
+    if len(body) % 8 or (n is not None and len(body) != 8 * n):
+        raise WireError(f"float64 body of {len(body)} bytes, expected {8 * n if n is not None else 'a multiple of 8'}")
+    return np.frombuffer(body, dtype=">f8").astype(np.float64)
+
+
+def f8(*arrays: np.ndarray) -> bytes:
+    return b"".join(np.asarray(a, dtype=">f8").tobytes() for a in arrays)
+
+
+# ---------------------------------------------------------------- codewords
+
+
+@dataclass(frozen=True)
+class Codeword:
+    slot: int
+    sensor: int
+    bits: int
+    payload: bytes
+
+
+def encode_codeword(cw: Codeword) -> bytes:
+    return header(T.CODEWORD, cw.slot) + _CW.pack(cw.sensor, cw.bits) + cw.payload
+
+
+def decode_codeword(data: bytes) -> Codeword:
+    """Parse a codeword; checks length against bits and zero padding."""
+    slot, body = _expect(data, T.CODEWORD)
+    if len(body) < _CW.size:
+        raise WireError("codeword header truncated")
+    sensor, bits = _CW.unpack_from(body)
+    payload = bytes(body[_CW.size:])
+    if len(payload) != (bits + 7) // 8:
+        raise WireError(f"payload of {len(payload)} bytes for {bits} declared bits, expected {(bits + 7) // 8}")
+    if bits % 8 and payload[-1] & ((1 << (8 - bits % 8)) - 1):
+        raise WireError("non-zero padding bits")
+    return Codeword(slot, sensor, bits, payload)
+
+
+def encode_rx(cw: Codeword, status: RxStatus) -> bytes:
+    return header(T.RX, cw.slot) + struct.pack(">HHB", cw.sensor, cw.bits, int(status)) + cw.payload
+
+
+def decode_rx(data: bytes) -> tuple[Codeword, RxStatus]:
+    slot, body = _expect(data, T.RX)
+    sensor, bits, status = struct.unpack_from(">HHB", body)
+    return Codeword(slot, sensor, bits, bytes(body[5:])), RxStatus(status)
+
+
+# ---------------------------------------------------------------- numeric messages
+
+
+def encode_grant(slot: int, r: np.ndarray) -> bytes:
+    return header(T.GRANT, slot) + bytes(np.asarray(r, dtype=np.uint8))
+
+
+def decode_grant(data: bytes, n_sensors: int) -> tuple[int, np.ndarray]:
+    slot, body = _expect(data, T.GRANT)
+    if len(body) != n_sensors:
+        raise WireError(f"grant for {len(body)} sensors, expected {n_sensors}")
+    return slot, np.frombuffer(body, dtype=np.uint8).astype(np.int64)
+
+
+def encode_obs(slot: int, sensor: int, bad: bool, y: np.ndarray) -> bytes:
+    return header(T.OBS, slot) + struct.pack(">HB", sensor, int(bad)) + f8(y)
+
+
+def decode_obs(data: bytes) -> tuple[int, int, bool, np.ndarray]:
+    slot, body = _expect(data, T.OBS)
+    sensor, bad = struct.unpack_from(">HB", body)
+    return slot, sensor, bool(bad), floats(body[3:])
+
+
+def encode_flags(kind: T, slot: int, flags: np.ndarray) -> bytes:
+    return header(kind, slot) + bytes(np.asarray(flags, dtype=np.uint8))
+
+
+def decode_flags(data: bytes, kind: T) -> tuple[int, np.ndarray]:
+    slot, body = _expect(data, kind)
+    return slot, np.frombuffer(body, dtype=np.uint8).astype(bool)
+
+
+def encode_floats(kind: T, slot: int, *arrays: np.ndarray) -> bytes:
+    return header(kind, slot) + f8(*arrays)
+
+
+def decode_floats(data: bytes, kind: T, n: int | None = None) -> tuple[int, np.ndarray]:
+    slot, body = _expect(data, kind)
+    return slot, floats(body, n)
+
+
+def encode_json(slot: int, obj: dict) -> bytes:
+    return header(T.JSON, slot) + json.dumps(obj, separators=(",", ":")).encode()
+
+
+def decode_json(data: bytes) -> tuple[int, dict]:
+    slot, body = _expect(data, T.JSON)
+    try:
+        return slot, json.loads(bytes(body))
+    except json.JSONDecodeError as e:
+        raise WireError(f"bad JSON body: {e}") from None

@@ -1,0 +1,30 @@
+"""Controller: u_t = -K (x̂_t,ctl - x_des,t,ctl) on the fusion's estimate. Never sees the true state.
+
+The desired trajectory is known (it starts at the known x_0 and evolves as
+x_des,t+1 = A x_des,t), so the controller rolls it forward itself.
+"""
+from __future__ import annotations
+
+from scc_net import wire
+from scc_net.service import Context, as_batch, serve
+from scc_net.sim import System, control_law
+
+
+def setup(ctx: Context):
+    spec, scn = ctx.spec, ctx.scn
+    sys_ = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
+    estimates = ctx.inbox("fusion/estimate")
+
+    async def run() -> None:
+        x_des = ctx.x0()
+        for t in range(spec.slots):
+            est = wire.decode_floats((await estimates.get(t))[0], wire.T.ESTIMATE)[1]
+            u = control_law(sys_, as_batch(est[:8]), x_des)
+            ctx.node.put("controller/u", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))
+            x_des = x_des @ sys_.m["A"].T
+
+    return run
+
+
+if __name__ == "__main__":
+    serve("controller", setup)

@@ -1,0 +1,90 @@
+"""Link shim: every codeword crosses it; it admits only what fits the slot's grant.
+
+For each sensor and slot it checks the bytes themselves (parsable, version,
+length consistent with the declared bits, zero padding, the right slot, the
+right sensor) and the budget (declared payload bits <= the bits granted). Over-
+budget or malformed messages are dropped and counted (over-budget ones are
+truncated instead where the spec says so and the codec is prefix-decodable);
+they never reach fusion. Seeded Bernoulli / Gilbert-Elliott loss from the
+scenario applies to admitted codewords. In realtime mode a codeword must arrive
+within `deadline` x period of its slot's start, else it counts as nothing sent.
+Exactly one `link/rx/<s>` message per sensor and slot goes to fusion, so fusion
+never waits on a dead sensor.
+"""
+from __future__ import annotations
+
+import torch
+
+from scc_net import wire
+from scc_net.rng import link_losses
+from scc_net.schemes import codecs_for
+from scc_net.service import Context, serve
+
+COUNTERS = ("offered_bits", "admitted_bits", "dropped", "truncated", "malformed", "lost", "deadline_misses",
+            "header_bytes")
+
+
+def admit(data: bytes, s: int, t: int, granted: int, truncate: bool) -> tuple[wire.Codeword, wire.RxStatus, int]:
+    """(codeword to forward, status, offered bits) for one message from sensor s's topic."""
+    empty = wire.Codeword(t, s, 0, b"")
+    try:
+        cw = wire.decode_codeword(data)
+    except wire.WireError:
+        return empty, wire.RxStatus.MALFORMED, 0
+    if cw.slot != t or cw.sensor != s:
+        return empty, wire.RxStatus.MALFORMED, 0
+    if cw.bits > granted:
+        if not truncate:
+            return empty, wire.RxStatus.OVER_BUDGET, cw.bits
+        keep = bytearray(cw.payload[: (granted + 7) // 8])
+        if granted % 8:
+            keep[-1] &= 0xFF << (8 - granted % 8) & 0xFF
+        return wire.Codeword(t, s, granted, bytes(keep)), wire.RxStatus.TRUNCATED, cw.bits
+    if cw.bits == 0:
+        return cw, wire.RxStatus.EMPTY, 0
+    return cw, wire.RxStatus.ADMITTED, cw.bits
+
+
+def setup(ctx: Context):
+    spec, scn, node = ctx.spec, ctx.scn, ctx.node
+    codecs = codecs_for(spec.scheme, scn)
+    truncate = spec.over_budget == "truncate"
+    lost = link_losses(scn, spec.seed, 0, spec.slots)
+    grants = ctx.inbox("rate/grant")
+    tx = [ctx.inbox(f"sensor/{s}/tx") for s in range(scn.S)]
+    stats = [dict.fromkeys(COUNTERS, 0) for _ in range(scn.S)]
+
+    async def run() -> None:
+        for t in range(spec.slots):
+            deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
+            got = await grants.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
+            r = wire.decode_grant(got[0], scn.S)[1] if got else [0] * scn.S
+            for s, codec in enumerate(codecs):
+                st = stats[s]
+                granted = int(codec.bits(torch.tensor([int(r[s])]))[0])
+                msg = await tx[s].get(t, deadline=deadline)
+                if msg is None:
+                    st["deadline_misses"] += 1
+                    cw, status = wire.Codeword(t, s, 0, b""), wire.RxStatus.DEADLINE
+                else:
+                    data = msg[0]
+                    st["header_bytes"] += min(len(data), wire.CODEWORD_HEADER_BYTES)
+                    cw, status, offered = admit(data, s, t, granted, truncate and codec.prefix_decodable)
+                    st["offered_bits"] += offered
+                    if status in (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED) and lost[t, s]:
+                        cw, status = wire.Codeword(t, s, 0, b""), wire.RxStatus.LOST
+                    key = {wire.RxStatus.MALFORMED: "malformed", wire.RxStatus.OVER_BUDGET: "dropped",
+                           wire.RxStatus.TRUNCATED: "truncated", wire.RxStatus.LOST: "lost"}.get(status)
+                    if key:
+                        st[key] += 1
+                    st["admitted_bits"] += cw.bits if status in (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED) else 0
+                node.put(f"link/rx/{s}", wire.encode_rx(cw, status))
+        node.put("link/stats", wire.encode_json(spec.slots, {"sensors": stats}))
+        ctx.log.info("shim counters: %s", stats)
+
+
+    return run
+
+
+if __name__ == "__main__":
+    serve("link", setup)

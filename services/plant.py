@@ -1,0 +1,59 @@
+"""Plant service: true state, desired trajectories and noise states; raw observations out, control in.
+
+Owns the run's plant and sensor noise streams (`scc_net.rng`), so it draws the
+same numbers as the in-process simulator. Publishes per slot: `plant/noise`
+(noise state of every sensor), `plant/obs/<s>` (y_t^s for sensor s only) and,
+for the launcher and recorder, `plant/truth` (x_t, x_des,t, u_t, J_t).
+"""
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import torch
+
+from scc_net import wire
+from scc_net.plant import plant_step, stage_cost
+from scc_net.rng import draw_tapes
+from scc_net.service import Context, as_batch, serve
+from scc_net.sim import System, observe, slot_noise
+
+
+def setup(ctx: Context):
+    spec, scn, node = ctx.spec, ctx.scn, ctx.node
+    sys_ = System(scn, codecs=[], budget=0.0)
+    tapes = draw_tapes(scn, spec.seed, 1, spec.slots)
+    controls = ctx.inbox("controller/u")
+
+    async def run() -> None:
+        x = ctx.x0()
+        x_des = x.clone()
+        misses = 0
+        for t in range(spec.slots):
+            if ctx.realtime:
+                await asyncio.sleep(max(0.0, ctx.tick(t) - time.time()))
+            noise = slot_noise(tapes, t)
+            ys, _ = observe(sys_, x, noise)
+            bad = noise.bad[0].numpy()
+            node.put("plant/noise", wire.encode_flags(wire.T.NOISE, t, bad))
+            for s, y in enumerate(ys):
+                node.put(f"plant/obs/{s}", wire.encode_obs(t, s, bool(bad[s]), y[0].numpy()))
+            got = await controls.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
+            if got is None:  # realtime: the control missed the slot; the vehicle coasts
+                u = torch.zeros(1, 2, dtype=torch.float64)
+                misses += 1
+            else:
+                u = as_batch(wire.decode_floats(got[0], wire.T.CONTROL, 2)[1])
+            cost = stage_cost(x, x_des, u, scn.q_goal, scn.r_goal)
+            node.put("plant/truth", wire.encode_floats(wire.T.TRUTH, t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(),
+                                                       np.array([float(cost[0]), float(got is None)])))
+            x, x_des = plant_step(x, x_des, u, noise.v, sys_.m)
+        node.put("plant/stats", wire.encode_json(spec.slots, {"control_misses": misses}))
+        ctx.log.info("ran %d slots, %d control misses", spec.slots, misses)
+
+    return run
+
+
+if __name__ == "__main__":
+    serve("plant", setup)

@@ -1,0 +1,44 @@
+"""Rate agent: grants r_t^s to every sensor each slot from the policy and the virtual queue.
+
+It sees what the paper's U_l,t holds: the noise states W_t, its own virtual queue
+V_t and (from fusion) x̂_t-1, Σ_t-1|t-1, plus the known desired state.
+"""
+from __future__ import annotations
+
+import torch
+
+from scc_net import wire
+from scc_net.policies import PolicyObs
+from scc_net.schemes import build
+from scc_net.service import Context, as_batch, serve
+from scc_net.sim import queue_step
+
+
+def setup(ctx: Context):
+    spec, scn = ctx.spec, ctx.scn
+    sys_, policy = build(scn, spec.scheme, spec.policy, spec.rate, spec.budget)
+    noise_in, estimates = ctx.inbox("plant/noise"), ctx.inbox("fusion/estimate")
+
+    async def run() -> None:
+        pst = policy.init_state(1)
+        x0 = ctx.x0()
+        x_post, P_post, x_des = x0, scn.sigma0 * torch.eye(8, dtype=torch.float64).unsqueeze(0), x0.clone()
+        V = torch.zeros(1, dtype=torch.float64)
+        for t in range(spec.slots):
+            if t > 0:
+                got = await estimates.get(t - 1, deadline=ctx.tick(t) if ctx.realtime else None)
+                if got is not None:
+                    est = wire.decode_floats(got[0], wire.T.ESTIMATE)[1]
+                    x_post, P_post = as_batch(est[:8]), torch.as_tensor(est[8:72]).reshape(1, 8, 8)
+            bad = torch.as_tensor(wire.decode_flags((await noise_in.get(t))[0], wire.T.NOISE)[1]).unsqueeze(0)
+            r, pst = policy.act(PolicyObs(t, bad, V, x_post, P_post, x_des), pst)
+            ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
+            bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
+            V = queue_step(V, bits, sys_.budget)
+            x_des = x_des @ sys_.m["A"].T
+
+    return run
+
+
+if __name__ == "__main__":
+    serve("rate_agent", setup)
