@@ -30,6 +30,7 @@ from .sim import Rollout, metrics, slot_errors
 from .transport import Node
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
+START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 
 
 def free_port() -> int:
@@ -61,12 +62,14 @@ class Collected:
     estimate: dict[int, np.ndarray] = field(default_factory=dict)
     obs: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
     tx: dict[tuple[int, int], bytes] = field(default_factory=dict)
+    rx: dict[tuple[int, int], tuple[int, wire.RxStatus]] = field(default_factory=dict)  # bits, status
     stats: dict[str, dict] = field(default_factory=dict)
 
     def complete(self) -> bool:
         n = self.slots
         return (len(self.truth) == n and len(self.estimate) == n and len(self.obs) == n * self.S
-                and len(self.tx) == n * self.S and {"link", "plant", "fusion"} <= set(self.stats))
+                and len(self.tx) == n * self.S and len(self.rx) == n * self.S
+                and {"link", "plant", "fusion"} <= set(self.stats))
 
 
 def _ingest(c: Collected, key: str, data: bytes) -> None:
@@ -88,14 +91,25 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
             except wire.WireError:
                 slot = len([k for k in c.tx if k[1] == s])  # garbage: count it in arrival order
             c.tx[(slot, s)] = data
+        elif topic.startswith("link/rx/"):
+            cw, status = wire.decode_rx(data)
+            c.rx[(cw.slot, cw.sensor)] = (cw.bits, status)
         elif topic.endswith("/stats"):
             c.stats[topic.split("/")[0]] = wire.decode_json(data)[1]
     except (wire.WireError, ValueError):
         pass  # the launcher only observes; the link counts malformed traffic
 
 
+# Bits that count against the budget: what the shim let onto the link (a codeword the link then
+# loses was still sent), as `bits` in the simulator.
+SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST)
+
+
 def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
-    """The metrics JSON of `scc-net sim`, computed with the simulator's own error functions."""
+    """The metrics JSON of `scc-net sim`, computed with the simulator's own error functions.
+
+    `codewords_sha256` covers the codewords as the sensors sent them, in slot and sensor order.
+    """
     T, S = c.slots, c.S
     cost = torch.zeros(1, dtype=torch.float64)
     est = torch.zeros(1, dtype=torch.float64)
@@ -117,11 +131,12 @@ def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
         est, rec = est + e, rec + r
         for s in range(S):
             try:
-                cw = wire.decode_codeword(c.tx[(t, s)])
-                words += cw.payload
-                bits[0, s] += cw.bits
+                words += wire.decode_codeword(c.tx[(t, s)]).payload
             except wire.WireError:
                 pass
+            n_bits, status = c.rx[(t, s)]
+            if status in SPENT:
+                bits[0, s] += n_bits
     ro = Rollout(cost=cost / T, est=est / T, rec=rec / T, bits=bits / T, codewords=[words], traj=None)
     return metrics(ro, seed, T)
 
@@ -156,7 +171,7 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
             await node.wait_ready(names, timeout=READY_TIMEOUT)
 
         await _first(ready(), watcher)
-        node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": time.time() + 0.05}))
+        node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": time.time() + START_MARGIN}))
         bar = tqdm(total=spec.slots, desc=f"run {spec.run_id}", unit="slot", file=sys.stderr, leave=False,
                    disable=not progress)
 

@@ -77,33 +77,49 @@ class Inbox:
         self.early: dict[int, list[tuple[bytes, float]]] = {}
         self.stale = 0
 
-    async def get(self, slot: int, deadline: float | None = None) -> tuple[bytes, float] | None:
-        """The next message for `slot`; None if `deadline` (wall clock) passes first."""
-        if self.early.get(slot):
-            return self.early[slot].pop(0)
-        while True:
+    async def _next(self, slot: int, deadline: float | None) -> tuple[str, bytes, float] | None:
+        try:
+            return self.q.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+        timeout = LOCKSTEP_TIMEOUT if deadline is None else deadline - time.time()
+        if timeout <= 0:
+            return None
+        try:
+            return await asyncio.wait_for(self.q.get(), timeout)
+        except asyncio.TimeoutError:
             if deadline is None:
-                timeout = LOCKSTEP_TIMEOUT
-            else:
-                timeout = deadline - time.time()
-                if timeout <= 0:
-                    return None
-            try:
-                _, data, t_rx = await asyncio.wait_for(self.q.get(), timeout)
-            except asyncio.TimeoutError:
-                if deadline is not None:
-                    return None
                 raise TimeoutError(f"no message on {self.suffix} for slot {slot} within {LOCKSTEP_TIMEOUT:.0f} s") from None
-            try:
-                _, s, _ = wire.parse_header(data)
-            except wire.WireError:
-                s = slot  # unparseable: the caller decides (the link counts it as malformed)
-            if s == slot:
-                return data, t_rx
-            if s > slot:
-                self.early.setdefault(s, []).append((data, t_rx))
+            return None
+
+    async def get(self, slot: int, deadline: float | None = None) -> tuple[bytes, float] | None:
+        """The next message for `slot`, or None if none arrived by `deadline` (wall clock).
+
+        A message is judged by its arrival time, not by when this service gets
+        round to reading it. An unparseable message counts as the current slot's.
+        """
+        while True:
+            if self.early.get(slot):
+                data, t_rx = self.early[slot].pop(0)
             else:
+                item = await self._next(slot, deadline)
+                if item is None:
+                    return None
+                _, data, t_rx = item
+                try:
+                    s = wire.parse_header(data)[1]
+                except wire.WireError:
+                    s = slot
+                if s > slot:
+                    self.early.setdefault(s, []).append((data, t_rx))
+                    continue
+                if s < slot:
+                    self.stale += 1
+                    continue
+            if deadline is not None and t_rx > deadline:
                 self.stale += 1
+                return None
+            return data, t_rx
 
 
 @dataclass
@@ -210,3 +226,12 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
 def as_batch(a: Any) -> torch.Tensor:
     """A numpy vector as a (1, n) float64 tensor."""
     return torch.as_tensor(a, dtype=torch.float64).reshape(1, -1)
+
+
+def warm_up(codec, x0: torch.Tensor) -> None:
+    """One throwaway encode/decode, so the first real slot does not pay torch's lazy start-up."""
+    enc, dec = codec.init_state(x0)
+    w = torch.ones(1, codec.n_y, dtype=torch.float64)
+    r = torch.tensor([1])
+    q, _ = codec.encode(torch.zeros(1, codec.n_y, dtype=torch.float64), w, r, enc)
+    codec.decode(q, w, r, dec)

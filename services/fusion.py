@@ -13,7 +13,7 @@ import torch
 from scc_net import wire
 from scc_net.kalman import kf_predict
 from scc_net.schemes import codecs_for
-from scc_net.service import Context, as_batch, serve
+from scc_net.service import Context, as_batch, serve, warm_up
 from scc_net.sim import System, fuse, noise_variance
 
 
@@ -31,6 +31,8 @@ def received_rate(codec, cw: wire.Codeword, status: wire.RxStatus, granted: int)
 def setup(ctx: Context):
     spec, scn, node = ctx.spec, ctx.scn, ctx.node
     sys_ = System(scn, codecs_for(spec.scheme, scn), budget=0.0)
+    for c in sys_.codecs:
+        warm_up(c, ctx.x0())
     noise_in, grants, controls = ctx.inbox("plant/noise"), ctx.inbox("rate/grant"), ctx.inbox("controller/u")
     rx = [ctx.inbox(f"link/rx/{s}") for s in range(scn.S)]
 

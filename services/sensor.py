@@ -14,12 +14,13 @@ import torch
 from scc_net import wire
 from scc_net.rng import stream
 from scc_net.schemes import codec_for
-from scc_net.service import Context, as_batch, serve
+from scc_net.service import Context, as_batch, serve, warm_up
 
 
 def setup(ctx: Context):
     spec, scn, s = ctx.spec, ctx.scn, ctx.sensor
     codec = codec_for(spec.scheme, scn, s)
+    warm_up(codec, ctx.x0())
     obs, grants = ctx.inbox(f"plant/obs/{s}"), ctx.inbox("rate/grant")
     fault = spec.faults.get(str(s), "")
     junk = stream(spec.seed, f"fault/{s}")
@@ -40,7 +41,7 @@ def setup(ctx: Context):
             if fault == "garbage":
                 msg = junk.bytes(int(junk.integers(0, 24)))
             elif fault == "over-budget":
-                msg = wire.encode_codeword(wire.Codeword(t, s, bits + 8, payload + b"\xff"))
+                msg = wire.encode_codeword(wire.Codeword(t, s, bits + 8, payload + b"\x00"))  # well-formed, 8 bits over
             elif fault.startswith("slow:"):
                 await asyncio.sleep(float(fault[5:]))
             ctx.node.put(f"sensor/{s}/tx", msg)

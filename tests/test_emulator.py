@@ -1,0 +1,119 @@
+"""The multi-process emulator: real processes, real Zenoh on loopback.
+
+Each run spawns 7 + S Python processes, so the runs here are short (tens of slots).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from scc_net.cli import main
+
+SLOTS = "25"
+
+
+def _cli(capsys, *argv: str) -> dict:
+    assert main(list(argv) + ["--json", "--no-progress"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def _leftovers(run_id: str) -> list[str]:
+    """Command lines of live processes that belong to this run."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if run_id in cmd:
+                out.append(cmd)
+    return out
+
+
+@pytest.mark.parametrize("preset,rate", [("paper-single", ["--rate", "2"]), ("paper-multi", ["--budget", "4"])])
+def test_lockstep_equals_simulator(capsys, tmp_path, preset, rate):
+    args = ["--scenario", preset, "--scheme", "dpcm", *rate, "--slots", SLOTS, "--seed", "7"]
+    emu = _cli(capsys, "run", *args, "--mode", "lockstep", "--out", str(tmp_path))
+    ref = _cli(capsys, "sim", *args, "--episodes", "1")
+    assert emu["codewords_sha256"] == ref["codewords_sha256"]
+    assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
+    assert emu["est_mse"] == pytest.approx(ref["est_mse"], rel=1e-9)
+    assert emu["rec_mse"] == pytest.approx(ref["rec_mse"], rel=1e-9)
+    assert emu["bits_per_sensor"] == ref["bits_per_sensor"]
+    for c in emu["shim"]:
+        assert c["dropped"] == c["malformed"] == c["deadline_misses"] == 0
+        assert c["offered_bits"] == c["admitted_bits"]
+        assert c["header_bytes"] == 10 * int(SLOTS)
+    assert not _leftovers(emu["run_id"])
+    logs = Path(emu["run_dir"]) / "logs"
+    assert emu["run_id"] in (logs / "fusion.log").read_text()
+
+
+def test_lossy_links_match_simulator(capsys, tmp_path):
+    """Seeded Bernoulli and Gilbert-Elliott loss: the link service draws what the simulator draws."""
+    text = (Path(__file__).parents[1] / "scc_net/presets/paper-multi.toml").read_text()
+    text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3 }\n', 1)
+    text = text.replace('sees = "unctl"\nn_z = 1\n',
+                        'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5 }\n', 1)
+    path = tmp_path / "lossy.toml"
+    path.write_text(text)
+    args = ["--scenario", str(path), "--scheme", "dpcm", "--budget", "8", "--slots", SLOTS]
+    emu = _cli(capsys, "run", *args, "--out", str(tmp_path))
+    ref = _cli(capsys, "sim", *args, "--episodes", "1")
+    lost = [c["lost"] for c in emu["shim"]]
+    assert lost[0] > 0 and lost[2] > 0 and lost[1] == lost[3] == 0
+    assert emu["codewords_sha256"] == ref["codewords_sha256"]
+    assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
+    assert emu["rec_mse"] == pytest.approx(ref["rec_mse"], rel=1e-9)
+
+
+def test_bad_sensors_are_dropped_and_counted(capsys, tmp_path):
+    m = _cli(capsys, "run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", SLOTS,
+             "--fault", "1=garbage", "--fault", "3=over-budget", "--out", str(tmp_path))
+    n = int(SLOTS)
+    good, garbage, _, over = m["shim"]
+    assert good["admitted_bits"] == n and good["malformed"] == good["dropped"] == 0
+    assert garbage["malformed"] == n and garbage["admitted_bits"] == 0
+    assert over["dropped"] == n and over["admitted_bits"] == 0 and over["offered_bits"] == 9 * n
+    assert m["bits_per_sensor"] == [1.0, 0.0, 1.0, 0.0]  # what crossed the link
+    assert m["slots"] == n and m["lqr_cost"] > 0
+
+
+def test_realtime_counts_deadline_misses(capsys, tmp_path):
+    m = _cli(capsys, "run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", "20",
+             "--mode", "realtime", "--time-scale", "0.5", "--fault", "2=slow:0.08", "--out", str(tmp_path))
+    slow = m["shim"][2]
+    assert slow["deadline_misses"] == 20 and slow["admitted_bits"] == 0
+    assert m["shim"][0]["deadline_misses"] <= 2  # the others keep up (a loaded CI box may miss one)
+    assert m["wall_s"] >= 20 * 0.05
+
+
+def test_ctrl_c_shuts_everything_down(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",
+         "--out", str(tmp_path), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 120
+    run_id = None
+    while time.time() < deadline:
+        runs = list(tmp_path.iterdir())
+        if runs and (runs[0] / "logs" / "plant.log").exists() and "ready" in (runs[0] / "logs" / "plant.log").read_text():
+            run_id = runs[0].name
+            break
+        time.sleep(0.5)
+    assert run_id, "services never became ready"
+    assert _leftovers(run_id)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=30)
+    assert proc.returncode == 130
+    time.sleep(0.5)
+    assert not _leftovers(run_id)
