@@ -62,13 +62,16 @@ class Collected:
     estimate: dict[int, np.ndarray] = field(default_factory=dict)
     obs: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
     tx: dict[tuple[int, int], bytes] = field(default_factory=dict)
-    rx: dict[tuple[int, int], tuple[int, wire.RxStatus]] = field(default_factory=dict)  # bits, status
+    rx: dict[tuple[int, int], tuple[int, wire.RxStatus]] = field(default_factory=dict)  # by origin slot: bits, status
+    decoded: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)  # by origin slot: [s, sent, ŷ...]
+    expected_decoded: int = 0
     stats: dict[str, dict] = field(default_factory=dict)
 
     def complete(self) -> bool:
         n = self.slots
         return (len(self.truth) == n and len(self.estimate) == n and len(self.obs) == n * self.S
                 and len(self.tx) == n * self.S and len(self.rx) == n * self.S
+                and len(self.decoded) == self.expected_decoded
                 and {"link", "plant", "fusion"} <= set(self.stats))
 
 
@@ -92,8 +95,12 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
                 slot = len([k for k in c.tx if k[1] == s])  # garbage: count it in arrival order
             c.tx[(slot, s)] = data
         elif topic.startswith("link/rx/"):
-            cw, status = wire.decode_rx(data)
-            c.rx[(cw.slot, cw.sensor)] = (cw.bits, status)
+            cw, status, _ = wire.decode_rx(data)
+            if cw.slot != wire.NO_SLOT:
+                c.rx[(cw.slot, cw.sensor)] = (cw.bits, status)
+        elif topic == "fusion/decoded":
+            slot, v = wire.decode_floats(data, wire.T.DECODED)
+            c.decoded[(slot, int(v[0]))] = v[1:]
         elif topic.endswith("/stats"):
             c.stats[topic.split("/")[0]] = wire.decode_json(data)[1]
     except (wire.WireError, ValueError):
@@ -102,7 +109,7 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
 
 # Bits that count against the budget: what the shim let onto the link (a codeword the link then
 # loses was still sent), as `bits` in the simulator.
-SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST)
+SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wire.RxStatus.IN_FLIGHT)
 
 
 def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
@@ -120,11 +127,11 @@ def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
     for t in range(T):
         tr, es = c.truth[t], c.estimate[t]
         x, x_hat = torch.as_tensor(tr[:8]).unsqueeze(0), torch.as_tensor(es[:8]).unsqueeze(0)
-        flags, off = es[72:72 + S], 72 + S
         y_hats = []
         for s in range(S):
-            y_hats.append(torch.as_tensor(es[off:off + n_y[s]]).unsqueeze(0))
-            off += n_y[s]
+            d = c.decoded.get((t, s))  # never decoded (still in flight at the end): ŷ = 0
+            sent = d is not None and d[0] > 0
+            y_hats.append(torch.as_tensor(d[1:] if sent else np.zeros(n_y[s])).unsqueeze(0))
         ys = [torch.as_tensor(c.obs[(t, s)]).unsqueeze(0) for s in range(S)]
         e, r = slot_errors(x, x_hat, ys, y_hats)
         cost = cost + float(tr[18])
@@ -146,6 +153,7 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
     names = service_names(scn.S)
     node = Node(spec.run_id, "launcher", listen=listen, connect=[])
     col = Collected(spec.slots, scn.S)
+    col.expected_decoded = sum(max(0, spec.slots - sen.link.delay) for sen in scn.sensors)
     inbox = node.inbox("**")
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -201,7 +209,13 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
             f.close()
     out = summarize(col, scn, spec.seed)
     out["shim"] = col.stats["link"]["sensors"]
-    out["control_misses"] = col.stats["plant"]["control_misses"]
+    plant = col.stats["plant"]
+    out["control_misses"] = plant["control_misses"]
+    out["slots_per_s"] = spec.slots / plant["loop_s"] if plant["loop_s"] > 0 else None
+    if plant["lateness_s"]:
+        late = np.array(plant["lateness_s"]) * 1e3
+        out["slot_start_jitter_ms"] = {"median": float(np.median(late)), "p99": float(np.percentile(late, 99)),
+                                       "max": float(late.max())}
     return out
 
 

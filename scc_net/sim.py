@@ -4,7 +4,9 @@ B independent episodes advance together in float64 torch. One slot t:
 
   1. sensors observe   y_t^s = C^s x_t + w_t^s,  W_t^s = good·I or bad·I
   2. codecs            q = enc(y, diag W, r), (ŷ, Ŵ) = dec(q, diag W, r)
-  3. fusion            x̂_t, Σ_t|t from the prior and every sensor that sent
+  3. fusion            x̂_t, Σ_t|t from the prior and every codeword that has arrived
+                       (a link with a delay of d slots delivers slot t's codeword at t + d:
+                       the filter re-runs the last D = max d slots, see `fuse_window`)
   4. controller        u_t = −K (x̂_t,ctl − x_des,t,ctl)
   5. cost              J_t = e_tᵀ Q_goal e_t + u_tᵀ R_goal u_t   (e_t: TRUE deviation)
   6. plant             x_t+1 = F x_t + G u_t + H x_des,t + v_t
@@ -51,19 +53,31 @@ class System:
         self.m = self.plant.t
         self.C = [torch.as_tensor(s.C, dtype=DTYPE) for s in self.scn.sensors]
         self.good, self.bad = self.scn.noise.good, self.scn.noise.bad
+        self.delays = [s.link.delay for s in self.scn.sensors]
+        self.D = max(self.delays)
 
 
 class SimState(NamedTuple):
     t: int
     x: torch.Tensor  # (B, 8) true state
     x_des: torch.Tensor  # (B, 8) desired states of both vehicles
-    x_prior: torch.Tensor  # (B, 8) x̂_t|t-1
+    x_prior: torch.Tensor  # (B, 8) prior of the oldest slot in the fusion window (x̂_t|t-1 when D = 0)
     P_prior: torch.Tensor  # (B, 8, 8)
     x_post: torch.Tensor  # (B, 8) x̂_t-1 (last slot's estimate; x_0 at the start)
     P_post: torch.Tensor  # (B, 8, 8)
     V: torch.Tensor  # (B,) virtual queue
     enc: tuple  # per sensor
     dec: tuple  # per sensor
+    window: tuple = ()  # the last D slots' `Pending` records (empty when no link has a delay)
+
+
+class Pending(NamedTuple):
+    """One slot of the fusion window: what was decoded for it, and how the filter moved on."""
+
+    meas: list[Decoded]  # per sensor
+    sent: list[torch.Tensor]  # per sensor (B,) bool: a usable codeword for this slot exists
+    x_des: torch.Tensor
+    u: torch.Tensor | None = None  # the control applied after this slot (None for the current one)
 
 
 class SlotNoise(NamedTuple):
@@ -111,8 +125,33 @@ def observe(sys_: System, x: torch.Tensor, noise: SlotNoise) -> tuple[list[torch
     return ys, ws
 
 
-def fuse(sys_: System, x_prior, P_prior, meas: list[Decoded], sent: list[torch.Tensor]):
-    return kf_update(x_prior, P_prior, sys_.C, meas, sent)
+def fuse_window(sys_: System, x_prior, P_prior, window: tuple, current: Pending):
+    """x̂_t, Σ_t|t and the posterior of the window's oldest slot.
+
+    Slot k's codeword from sensor s counts once it has arrived, i.e. t − k >= d_s.
+    With no delays the window is empty and this is one Kalman update.
+    """
+    slots = (*window, current)
+    x, P = x_prior, P_prior
+    oldest = None
+    for i, rec in enumerate(slots):
+        age = len(slots) - 1 - i
+        avail = [m if age >= d else torch.zeros_like(m) for m, d in zip(rec.sent, sys_.delays)]
+        x, P = kf_update(x, P, sys_.C, rec.meas, avail)
+        if i == 0:
+            oldest = (x, P)
+        if rec.u is not None:
+            x, P = kf_predict(x, P, rec.u, rec.x_des, sys_.m)
+    return x, P, oldest
+
+
+def advance_window(sys_: System, x_prior, P_prior, window: tuple, current: Pending, oldest_post):
+    """(prior of the new oldest slot, window) after slot t's control u_t is known."""
+    window = (*window, current)
+    if len(window) <= sys_.D:
+        return x_prior, P_prior, window
+    x_p, P_p = kf_predict(*oldest_post, window[0].u, window[0].x_des, sys_.m)
+    return x_p, P_p, window[1:]
 
 
 def queue_step(V: torch.Tensor, bits: torch.Tensor, budget: float) -> torch.Tensor:
@@ -143,11 +182,12 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
         enc.append(e), dec.append(dd), meas.append(d), qs.append(q)
         sent.append(codec.sent(r_s) & ~noise.lost[:, s])
         bits.append(codec.bits(r_s))
-    x_hat, P = fuse(sys_, st.x_prior, st.P_prior, meas, sent)
+    x_hat, P, oldest = fuse_window(sys_, st.x_prior, st.P_prior, st.window, Pending(meas, sent, st.x_des))
     u = control_law(sys_, x_hat, st.x_des)
     cost = stage_cost(st.x, st.x_des, u, sys_.plant.q_goal, sys_.plant.r_goal)
     x_next, x_des_next = plant_step(st.x, st.x_des, u, noise.v, sys_.m)
-    x_prior, P_prior = kf_predict(x_hat, P, u, st.x_des, sys_.m)
+    x_prior, P_prior, window = advance_window(sys_, st.x_prior, st.P_prior, st.window,
+                                              Pending(meas, sent, st.x_des, u), oldest)
     bits_t = torch.stack(bits, -1)
     y_hat = [torch.where(m.unsqueeze(-1), d.y_hat, torch.zeros_like(d.y_hat)) for d, m in zip(meas, sent)]
     est, rec = slot_errors(st.x, x_hat, ys, y_hat)
@@ -156,16 +196,20 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
         q=qs, x=st.x, x_hat=x_hat, x_des=st.x_des, u=u, y=ys, y_hat=y_hat,
     )
     nxt = SimState(st.t + 1, x_next, x_des_next, x_prior, P_prior, x_hat, P, queue_step(st.V, bits_t, sys_.budget),
-                   tuple(enc), tuple(dec))
+                   tuple(enc), tuple(dec), window)
     return nxt, out
 
 
-def slot_noise(tapes: Tapes, t: int) -> SlotNoise:
+def slot_noise(tapes: Tapes, t: int, in_flight: np.ndarray | None = None) -> SlotNoise:
+    """Slot t's randomness; `in_flight` (S,) bool marks links whose codeword would arrive after the episode."""
+    lost = torch.as_tensor(tapes.lost[:, t])
+    if in_flight is not None:
+        lost = lost | torch.as_tensor(in_flight)
     return SlotNoise(
         v=torch.as_tensor(tapes.v[:, t]),
         n=[torch.as_tensor(n[:, t]) for n in tapes.n],
         bad=torch.as_tensor(tapes.bad[:, t]),
-        lost=torch.as_tensor(tapes.lost[:, t]),
+        lost=lost,
     )
 
 
@@ -214,8 +258,11 @@ def rollout(
         it = range(slots)
         if progress:
             it = tqdm(it, desc=f"sim {sys_.scn.name}", unit="slot", file=sys.stderr, leave=False)
+        delays = np.array(sys_.delays)
         for t in it:
-            noise = slot_noise(tapes, t)
+            # A codeword that would arrive after the episode's end never reaches fusion: it counts as
+            # sent (bits spent) and lost (ŷ = 0 in rec_mse), exactly as the emulator sees it.
+            noise = slot_noise(tapes, t, in_flight=t + delays >= slots)
             r, pst = policy.act(observation(st, noise.bad), pst)
             V_t = st.V
             st, out = step(sys_, st, r, noise)

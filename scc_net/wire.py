@@ -36,7 +36,8 @@ class T(IntEnum):
     GRANT = 3  # rate agent -> sensors, link, fusion: r per sensor
     OBS = 4  # plant -> sensor: raw observation y and noise state
     NOISE = 5  # plant -> fusion, rate agent: noise state of every sensor
-    ESTIMATE = 6  # fusion -> controller, rate agent: x̂_t, Σ_t|t, ŷ per sensor
+    ESTIMATE = 6  # fusion -> controller, rate agent: x̂_t, Σ_t|t, which sensors counted
+    DECODED = 10  # fusion -> launcher/recorder: ŷ of one sensor's codeword (slot = its origin slot)
     CONTROL = 7  # controller -> plant, fusion: u_ctl,t
     TRUTH = 8  # plant -> launcher/recorder only: x_t, x_des,t, J_t
     JSON = 9  # control plane and counters
@@ -50,6 +51,7 @@ class RxStatus(IntEnum):
     DEADLINE = 4  # missed the slot's deadline (realtime)
     LOST = 5  # link impairment
     TRUNCATED = 6  # over budget, cut to the grant (prefix-decodable codecs only)
+    IN_FLIGHT = 7  # admitted, but its delay ends after the run (reported once the run is over)
 
 
 def header(kind: T, slot: int) -> bytes:
@@ -115,14 +117,19 @@ def decode_codeword(data: bytes) -> Codeword:
     return Codeword(slot, sensor, bits, payload)
 
 
-def encode_rx(cw: Codeword, status: RxStatus) -> bytes:
-    return header(T.RX, cw.slot) + struct.pack(">HHB", cw.sensor, cw.bits, int(status)) + cw.payload
+NO_SLOT = 0xFFFFFFFF  # an RX that delivers nothing (a delayed link's first slots)
+_RX = struct.Struct(">HIHB")  # sensor, origin slot, bits, status
 
 
-def decode_rx(data: bytes) -> tuple[Codeword, RxStatus]:
-    slot, body = _expect(data, T.RX)
-    sensor, bits, status = struct.unpack_from(">HHB", body)
-    return Codeword(slot, sensor, bits, bytes(body[5:])), RxStatus(status)
+def encode_rx(cw: Codeword, status: RxStatus, delivered: int) -> bytes:
+    """What the link hands fusion in slot `delivered`: the codeword of slot cw.slot (earlier if delayed)."""
+    return header(T.RX, delivered) + _RX.pack(cw.sensor, cw.slot, cw.bits, int(status)) + cw.payload
+
+
+def decode_rx(data: bytes) -> tuple[Codeword, RxStatus, int]:
+    delivered, body = _expect(data, T.RX)
+    sensor, origin, bits, status = _RX.unpack_from(body)
+    return Codeword(origin, sensor, bits, bytes(body[_RX.size:])), RxStatus(status), delivered
 
 
 # ---------------------------------------------------------------- numeric messages

@@ -6,7 +6,8 @@ right sensor) and the budget (declared payload bits <= the bits granted). Over-
 budget or malformed messages are dropped and counted (over-budget ones are
 truncated instead where the spec says so and the codec is prefix-decodable);
 they never reach fusion. Seeded Bernoulli / Gilbert-Elliott loss from the
-scenario applies to admitted codewords. In realtime mode a codeword must arrive
+scenario applies to admitted codewords (their bits still count as spent), and a
+link with a delay of d slots delivers slot t's codeword in slot t + d. In realtime mode a codeword must arrive
 within `deadline` x period of its slot's start, else it counts as nothing sent.
 Exactly one `link/rx/<s>` message per sensor and slot goes to fusion, so fusion
 never waits on a dead sensor.
@@ -20,6 +21,7 @@ from scc_net.rng import link_losses
 from scc_net.schemes import codecs_for
 from scc_net.service import Context, serve
 
+ON_LINK = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED)  # admitted onto the link
 COUNTERS = ("offered_bits", "admitted_bits", "dropped", "truncated", "malformed", "lost", "deadline_misses",
             "header_bytes")
 
@@ -53,8 +55,10 @@ def setup(ctx: Context):
     grants = ctx.inbox("rate/grant")
     tx = [ctx.inbox(f"sensor/{s}/tx") for s in range(scn.S)]
     stats = [dict.fromkeys(COUNTERS, 0) for _ in range(scn.S)]
+    delays = [sen.link.delay for sen in scn.sensors]
 
     async def run() -> None:
+        pipes: list[list[tuple[wire.Codeword, wire.RxStatus]]] = [[] for _ in range(scn.S)]
         for t in range(spec.slots):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
             got = await grants.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
@@ -71,17 +75,27 @@ def setup(ctx: Context):
                     st["header_bytes"] += min(len(data), wire.CODEWORD_HEADER_BYTES)
                     cw, status, offered = admit(data, s, t, granted, truncate and codec.prefix_decodable)
                     st["offered_bits"] += offered
-                    if status in (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED) and lost[t, s]:
-                        cw, status = wire.Codeword(t, s, 0, b""), wire.RxStatus.LOST
+                    if status in ON_LINK:
+                        st["admitted_bits"] += cw.bits
+                        if lost[t, s]:  # the bits were spent, nothing arrives
+                            cw, status = wire.Codeword(t, s, cw.bits, b""), wire.RxStatus.LOST
                     key = {wire.RxStatus.MALFORMED: "malformed", wire.RxStatus.OVER_BUDGET: "dropped",
                            wire.RxStatus.TRUNCATED: "truncated", wire.RxStatus.LOST: "lost"}.get(status)
                     if key:
                         st[key] += 1
-                    st["admitted_bits"] += cw.bits if status in (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED) else 0
-                node.put(f"link/rx/{s}", wire.encode_rx(cw, status))
+                pipes[s].append((cw, status))
+                # Deliver what is due now (slot t - d_s), or a placeholder while the pipe fills.
+                if pipes[s][0][0].slot + delays[s] == t:
+                    node.put(f"link/rx/{s}", wire.encode_rx(*pipes[s].pop(0), delivered=t))
+                else:
+                    none = wire.Codeword(wire.NO_SLOT, s, 0, b"")
+                    node.put(f"link/rx/{s}", wire.encode_rx(none, wire.RxStatus.EMPTY, delivered=t))
+        for s, pipe in enumerate(pipes):  # the run ends before these arrive
+            for cw, status in pipe:
+                out = wire.RxStatus.IN_FLIGHT if status in (*ON_LINK, wire.RxStatus.LOST) else status
+                node.put(f"link/rx/{s}", wire.encode_rx(cw, out, delivered=spec.slots))
         node.put("link/stats", wire.encode_json(spec.slots, {"sensors": stats}))
         ctx.log.info("shim counters: %s", stats)
-
 
     return run
 

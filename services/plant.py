@@ -30,9 +30,12 @@ def setup(ctx: Context):
         x = ctx.x0()
         x_des = x.clone()
         misses = 0
+        lateness = []  # realtime: slot start minus its scheduled tick, seconds
+        t_start = time.time()
         for t in range(spec.slots):
             if ctx.realtime:
                 await asyncio.sleep(max(0.0, ctx.tick(t) - time.time()))
+                lateness.append(time.time() - ctx.tick(t))
             noise = slot_noise(tapes, t)
             ys, _ = observe(sys_, x, noise)
             bad = noise.bad[0].numpy()
@@ -49,7 +52,9 @@ def setup(ctx: Context):
             node.put("plant/truth", wire.encode_floats(wire.T.TRUTH, t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(),
                                                        np.array([float(cost[0]), float(got is None)])))
             x, x_des = plant_step(x, x_des, u, noise.v, sys_.m)
-        node.put("plant/stats", wire.encode_json(spec.slots, {"control_misses": misses}))
+        loop_s = time.time() - t_start
+        node.put("plant/stats", wire.encode_json(spec.slots, {"control_misses": misses, "loop_s": loop_s,
+                                                                "lateness_s": lateness}))
         ctx.log.info("ran %d slots, %d control misses", spec.slots, misses)
 
     return run

@@ -57,12 +57,12 @@ def test_lockstep_equals_simulator(capsys, tmp_path, preset, rate):
     assert emu["run_id"] in (logs / "fusion.log").read_text()
 
 
-def test_lossy_links_match_simulator(capsys, tmp_path):
-    """Seeded Bernoulli and Gilbert-Elliott loss: the link service draws what the simulator draws."""
+def test_impaired_links_match_simulator(capsys, tmp_path):
+    """Seeded Bernoulli and Gilbert-Elliott loss and delays: the link service and fusion do what the simulator does."""
     text = (Path(__file__).parents[1] / "scc_net/presets/paper-multi.toml").read_text()
-    text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3 }\n', 1)
+    text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3, delay = 2 }\n', 1)
     text = text.replace('sees = "unctl"\nn_z = 1\n',
-                        'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5 }\n', 1)
+                        'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5, delay = 1 }\n', 1)
     path = tmp_path / "lossy.toml"
     path.write_text(text)
     args = ["--scenario", str(path), "--scheme", "dpcm", "--budget", "8", "--slots", SLOTS]
@@ -73,6 +73,8 @@ def test_lossy_links_match_simulator(capsys, tmp_path):
     assert emu["codewords_sha256"] == ref["codewords_sha256"]
     assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
     assert emu["rec_mse"] == pytest.approx(ref["rec_mse"], rel=1e-9)
+    assert emu["est_mse"] == pytest.approx(ref["est_mse"], rel=1e-9)
+    assert emu["bits_per_sensor"] == ref["bits_per_sensor"]
 
 
 def test_bad_sensors_are_dropped_and_counted(capsys, tmp_path):

@@ -1,0 +1,143 @@
+"""Emulator speed: lockstep slots per second against the Zenoh hop floor, and realtime jitter.
+
+    python bench/emulator.py [--slots 300] [--rt-slots 100] [--json]
+
+1. Lockstep: `scc-net run` on paper-multi with dpcm (equal budget 4); slots per
+   second of the plant's slot loop (process start-up excluded).
+2. Hop floor, measured in the same run of this script: the same processes and
+   chain of hops (plant -> S sensors -> link shim -> fusion -> controller ->
+   plant) over the same `scc_net.transport.Node`s, passing empty messages with no
+   compute. The ratio lockstep / floor says what the codecs, the filter and
+   Python cost on top of the transport.
+3. Realtime: `scc-net run --mode realtime` at dt = 0.1 s, slot-start lateness
+   (median, p99) of the plant against its schedule.
+Numbers, not assertions: nothing here fails on a slow machine.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from scc_net.emulator import free_port, new_run_id
+
+ROLES = ("plant", "link", "fusion", "controller")
+
+
+async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int) -> None:
+    """One process of the floor chain: wait for the upstream message(s) of slot t, pass an empty one on."""
+    from scc_net.service import Inbox
+    from scc_net.transport import Node
+    from scc_net.wire import header, T
+
+    names = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
+    node = Node(run_id, role, connect=[endpoint])
+    if role == "plant":
+        ins = [Inbox(node, "u", "lockstep")]
+    elif role.startswith("sensor-"):
+        ins = [Inbox(node, f"obs/{role[7:]}", "lockstep")]
+    elif role == "link":
+        ins = [Inbox(node, f"tx/{s}", "lockstep") for s in range(S)]
+    elif role == "fusion":
+        ins = [Inbox(node, f"rx/{s}", "lockstep") for s in range(S)]
+    else:
+        ins = [Inbox(node, "est", "lockstep")]
+    start = node.inbox("start")
+    await node.announce([n for n in names if n != role] + ["launcher"])
+    await start.get()
+    t0 = time.time()
+    for t in range(slots):
+        if role == "plant":
+            for s in range(S):
+                node.put(f"obs/{s}", header(T.OBS, t))
+            await ins[0].get(t)
+        else:
+            for q in ins:
+                await q.get(t)
+            if role.startswith("sensor-"):
+                node.put(f"tx/{role[7:]}", header(T.CODEWORD, t))
+            elif role == "link":
+                for s in range(S):
+                    node.put(f"rx/{s}", header(T.RX, t))
+            elif role == "fusion":
+                node.put("est", header(T.ESTIMATE, t))
+            else:
+                node.put("u", header(T.CONTROL, t))
+    if role == "plant":
+        node.put("done", json.dumps({"loop_s": time.time() - t0}).encode())
+    await asyncio.sleep(0.5)
+    node.close()
+
+
+async def _floor(slots: int, S: int = 4) -> float:
+    from scc_net.transport import Node
+
+    run_id, port = new_run_id("floor", 0), free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    node = Node(run_id, "launcher", listen=[endpoint])
+    done = node.inbox("done")
+    roles = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
+    procs = [subprocess.Popen([sys.executable, __file__, "--role", r, run_id, endpoint, str(slots), str(S)])
+             for r in roles]
+    try:
+        await node.announce(roles, timeout=120)
+        await node.wait_ready(roles, timeout=120)
+        node.put("start", b"go")
+        _, data, _ = await asyncio.wait_for(done.get(), 300)
+        return slots / json.loads(data)["loop_s"]
+    finally:
+        for p in procs:
+            p.wait(timeout=30)
+        node.close()
+
+
+def _run(args: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as out:
+        res = subprocess.run([sys.executable, "-m", "scc_net", "run", *args, "--json", "--no-progress", "--out", out],
+                             capture_output=True, text=True, check=True)
+    return json.loads(res.stdout)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--slots", type=int, default=300, help="lockstep slots for the emulator and the floor")
+    ap.add_argument("--rt-slots", type=int, default=100, help="realtime slots at dt = 0.1 s")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--role", nargs=5, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.role:
+        role, run_id, endpoint, slots, S = a.role
+        asyncio.run(_role(role, run_id, endpoint, int(slots), int(S)))
+        return
+    lock = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.slots)])
+    floor = asyncio.run(_floor(a.slots))
+    rt = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.rt_slots),
+               "--mode", "realtime"])
+    res = {
+        "lockstep_slots_per_s": lock["slots_per_s"],
+        "floor_slots_per_s": floor,
+        "floor_over_lockstep": floor / lock["slots_per_s"],
+        "realtime_jitter_ms": rt["slot_start_jitter_ms"],
+        "realtime_deadline_misses": sum(c["deadline_misses"] for c in rt["shim"]),
+        "realtime_control_misses": rt["control_misses"],
+        "slots": a.slots,
+    }
+    if a.json:
+        print(json.dumps(res))
+        return
+    print(f"lockstep emulator (paper-multi, dpcm, 4 sensors): {res['lockstep_slots_per_s']:8.1f} slots/s")
+    print(f"hop floor (same chain, empty messages):           {res['floor_slots_per_s']:8.1f} slots/s")
+    print(f"floor / lockstep:                                 {res['floor_over_lockstep']:8.2f} x")
+    j = res["realtime_jitter_ms"]
+    print(f"realtime dt = 0.1 s, slot-start lateness: median {j['median']:.3f} ms, p99 {j['p99']:.3f} ms, "
+          f"max {j['max']:.3f} ms; deadline misses {res['realtime_deadline_misses']}, "
+          f"control misses {res['realtime_control_misses']}")
+
+
+if __name__ == "__main__":
+    main()
