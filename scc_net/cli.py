@@ -86,7 +86,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def run_sim(args: argparse.Namespace) -> dict:
     scn = load(args.scenario)
-    slots = args.slots or scn.slots
+    slots = scn.slots if args.slots is None else args.slots
     if slots < 1 or args.episodes < 1 or args.batch < 1:
         raise ValueError("--slots, --episodes and --batch: expected positive integers")
     system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget)
@@ -112,7 +112,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
     from .service import RunSpec
 
     scn = load(args.scenario)
-    slots = args.slots or scn.slots
+    slots = scn.slots if args.slots is None else args.slots
     if slots < 1:
         raise ValueError("--slots: expected a positive integer")
     system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget)  # validates the combination

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .kalman import Decoded, kf_predict, kf_update
-from .plant import Plant, lqr_control
+from .plant import Plant, lqr_control, mv
 from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, pack_rows, unpack
 from .scenario import MAX_BITS, Scenario
 
@@ -137,12 +137,12 @@ class PCA(Codec):
         self.err_prec = torch.linalg.inv(self.err_cov)
 
     def encode(self, y, w, r, state):
-        c = ((y - self.mu) @ self.V) / self.sd
+        c = mv(self.V.T, y - self.mu) / self.sd
         return gauss_quantize(c, r, self.steps), state
 
     def decode(self, q, w, r, state):
         c = gauss_dequantize(q, r, self.steps)
-        y_hat = self.mu + (c * self.sd) @ self.V.T
+        y_hat = self.mu + mv(self.V, c * self.sd)
         cov = self.err_cov[r]
         return Decoded(y_hat, torch.diagonal(cov, dim1=-2, dim2=-1), self.err_prec[r]), state
 
@@ -194,7 +194,7 @@ class DPCM(Codec):
         x, P, x_des = state
         L, Li, M, D = basis
         c = gauss_dequantize(q, r, self.steps)
-        y_hat = x @ self.C.T + (L @ (D @ c.unsqueeze(-1))).squeeze(-1)
+        y_hat = mv(self.C, x) + mv(L, mv(D, c))
         delta = torch.diag_embed(self.mse[r].unsqueeze(-1).expand(-1, self.n_z))
         eye_z = torch.eye(self.n_z, dtype=w.dtype)
         R_m = eye_z - M + delta  # noise of c given the state: projected W plus quantization
@@ -207,12 +207,12 @@ class DPCM(Codec):
         x_post, P_post = kf_update(x, P, [self.C], [out], [r > 0])
         u = lqr_control(x_post, x_des, self.m["K"])
         x_next, P_next = kf_predict(x_post, P_post, u, x_des, self.m)
-        return out, (x_next, P_next, x_des @ self.m["A"].T)
+        return out, (x_next, P_next, mv(self.m["A"], x_des))
 
     def encode(self, y, w, r, state):
         basis = self._basis(w, state)
         L, Li, _, D = basis
-        nu = y - state[0] @ self.C.T
+        nu = y - mv(self.C, state[0])
         c = ((Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ D).squeeze(-2)
         q = gauss_quantize(c, r, self.steps)
         _, state = self._advance(q, w, r, state, basis)

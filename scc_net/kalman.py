@@ -16,6 +16,8 @@ from typing import NamedTuple, Sequence
 
 import torch
 
+from .plant import mv
+
 
 class Decoded(NamedTuple):
     """A decoder's output for one sensor and slot."""
@@ -30,7 +32,7 @@ def kf_predict(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """x̂_t+1|t = F x̂_t + G u_t + H x_des,t;  Σ_t+1|t = F Σ_t|t Fᵀ + Q (model: `scc_net.plant`)."""
     F = m["F"]
-    x_pred = x @ F.T + u_ctl @ m["G"].T + x_des @ m["H"].T
+    x_pred = mv(F, x) + mv(m["G"], u_ctl) + mv(m["H"], x_des)
     P_pred = F @ P @ F.T + m["Q"]
     return x_pred, P_pred
 
@@ -51,7 +53,7 @@ def kf_update(
         else:
             CtL = C_s.T @ d.precision
         w = m_s.to(x_pred.dtype)
-        innov = d.y_hat - x_pred @ C_s.T
+        innov = d.y_hat - mv(C_s, x_pred)
         info = info + w[:, None, None] * (CtL @ C_s)
         grad = grad + w[:, None] * (CtL @ innov.unsqueeze(-1)).squeeze(-1)
     P = torch.linalg.inv(info)

@@ -59,20 +59,30 @@ class Plant:
         self.t = {k: torch.as_tensor(getattr(self, k), dtype=torch.float64) for k in names}
 
 
+def mv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """M x for a batch of vectors x (..., n).
+
+    A batched matrix-vector product, not `x @ M.T`: a 2-D GEMM's summation order
+    depends on the batch size, and episode e must give the same bits whether it
+    runs alone or in a batch of 1024 (uc codewords are raw float64).
+    """
+    return (M @ x.unsqueeze(-1)).squeeze(-1)
+
+
 def lqr_control(x_hat: torch.Tensor, x_des: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """u_ctl = -K (x̂_ctl - x_des_ctl).
 
     The paper writes u = -K x̂; tracking a moving reference needs the deviation.
     """
-    return -(x_hat[..., :N_X_CTL] - x_des[..., :N_X_CTL]) @ K.T
+    return -mv(K, x_hat[..., :N_X_CTL] - x_des[..., :N_X_CTL])
 
 
 def plant_step(
     x: torch.Tensor, x_des: torch.Tensor, u_ctl: torch.Tensor, v: torch.Tensor, m: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One slot of the true plant: (x_{t+1}, x_des,t+1)."""
-    x_next = x @ m["F"].T + u_ctl @ m["G"].T + x_des @ m["H"].T + v
-    return x_next, x_des @ m["A"].T
+    x_next = mv(m["F"], x) + mv(m["G"], u_ctl) + mv(m["H"], x_des) + v
+    return x_next, mv(m["A"], x_des)
 
 
 def stage_cost(

@@ -5,6 +5,7 @@ prints it without a traceback. `dumps(load(x))` is TOML that `load` accepts back
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -127,13 +128,13 @@ def _no_extra(d: dict, allowed: set[str], where: str) -> None:
 
 
 def _positive(v: float, key: str, where: str, strict: bool = True) -> float:
-    if v < 0 or (strict and v == 0):
+    if not math.isfinite(v) or v < 0 or (strict and v == 0):
         raise ScenarioError(f"{where}{key}: expected a {'positive' if strict else 'non-negative'} number, got {v!r}")
     return v
 
 
 def _prob(v: float, key: str, where: str) -> float:
-    if not 0.0 <= v <= 1.0:
+    if not 0.0 <= v <= 1.0:  # also rejects NaN
         raise ScenarioError(f"{where}{key}: expected a probability in [0, 1], got {v!r}")
     return v
 

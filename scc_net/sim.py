@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from .codecs import Codec
 from .kalman import Decoded, kf_predict, kf_update
-from .plant import N_X, Plant, lqr_control, plant_step, stage_cost
+from .plant import N_X, Plant, lqr_control, mv, plant_step, stage_cost
 from .policies import PolicyObs, RatePolicy
 from .rng import Tapes
 from .scenario import Scenario
@@ -120,7 +120,7 @@ def observe(sys_: System, x: torch.Tensor, noise: SlotNoise) -> tuple[list[torch
     ys, ws = [], []
     for s, (C, n) in enumerate(zip(sys_.C, noise.n)):
         w = var[:, s : s + 1].expand(-1, C.shape[0])
-        ys.append(x @ C.T + torch.sqrt(w) * n)
+        ys.append(mv(C, x) + torch.sqrt(w) * n)
         ws.append(w)
     return ys, ws
 

@@ -6,6 +6,7 @@ x_des,t+1 = A x_des,t), so the controller rolls it forward itself.
 from __future__ import annotations
 
 from scc_net import wire
+from scc_net.plant import mv
 from scc_net.service import Context, as_batch, serve
 from scc_net.sim import System, control_law
 
@@ -21,7 +22,7 @@ def setup(ctx: Context):
             est = wire.decode_floats((await estimates.get(t))[0], wire.T.ESTIMATE)[1]
             u = control_law(sys_, as_batch(est[:8]), x_des)
             ctx.node.put("controller/u", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))
-            x_des = x_des @ sys_.m["A"].T
+            x_des = mv(sys_.m["A"], x_des)
 
     return run
 

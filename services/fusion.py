@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from scc_net import wire
+from scc_net.plant import mv
 from scc_net.kalman import Decoded
 from scc_net.schemes import codecs_for
 from scc_net.service import Context, as_batch, serve, warm_up
@@ -82,7 +83,7 @@ def setup(ctx: Context):
             node.put("fusion/estimate", wire.encode_floats(wire.T.ESTIMATE, t, x_hat[0].numpy(), P[0].numpy(), flags))
             u = as_batch(wire.decode_floats((await controls.get(t))[0], wire.T.CONTROL, 2)[1])
             x_prior, P_prior, window = advance_window(sys_, x_prior, P_prior, window, current._replace(u=u), oldest)
-            x_des = x_des @ sys_.m["A"].T
+            x_des = mv(sys_.m["A"], x_des)
             var_hist.pop(t - sys_.D - 1, None), r_hist.pop(t - sys_.D - 1, None)
         node.put("fusion/stats", wire.encode_json(spec.slots, {"undecodable": undecodable}))
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 
 from scc_net import wire
+from scc_net.plant import mv
 from scc_net.policies import PolicyObs
 from scc_net.schemes import build
 from scc_net.service import Context, as_batch, serve
@@ -35,7 +36,7 @@ def setup(ctx: Context):
             ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
             bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
             V = queue_step(V, bits, sys_.budget)
-            x_des = x_des @ sys_.m["A"].T
+            x_des = mv(sys_.m["A"], x_des)
 
     return run
 
