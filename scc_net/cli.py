@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="inject a sensor fault: garbage, over-budget or slow:SECONDS (repeatable)")
     run.add_argument("--over-budget", choices=("drop", "truncate"), default="drop",
                      help="link shim's action on over-budget codewords (truncate: prefix-decodable codecs only)")
+    run.add_argument("--record", type=Path, default=None, metavar="PATH",
+                     help="MCAP file for every message and state (default: <out>/<run-id>/run.mcap)")
+    run.add_argument("--no-record", action="store_true", help="run without the recorder")
     run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     scn = sub.add_parser("scenario", help="list presets or print one as TOML")
@@ -124,8 +127,10 @@ def run_emulation(args: argparse.Namespace) -> dict:
         faults[s] = kind
     if args.time_scale <= 0 or not 0 < args.deadline <= 1:
         raise ValueError("--time-scale: expected > 0; --deadline: expected a fraction in (0, 1]")
+    run_id = new_run_id(args.scheme, args.seed)
+    record = None if args.no_record else str(args.record or args.out / run_id / "run.mcap")
     spec = RunSpec(
-        run_id=new_run_id(args.scheme, args.seed), scenario=tomllib.loads(dumps(scn)), scheme=args.scheme,
+        run_id=run_id, record=record, scenario=tomllib.loads(dumps(scn)), scheme=args.scheme,
         policy=args.policy, rate=args.rate, budget=args.budget, slots=slots, seed=args.seed, mode=args.mode,
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget,

@@ -43,12 +43,14 @@ def new_run_id(scheme: str, seed: int) -> str:
     return f"{time.strftime('%Y%m%d-%H%M%S')}-{scheme}-s{seed}-{secrets.token_hex(2)}"
 
 
-def commands(spec_path: Path, n_sensors: int) -> dict[str, list[str]]:
+def commands(spec_path: Path, n_sensors: int, record: bool) -> dict[str, list[str]]:
     py = [sys.executable, "-m"]
     cmds = {"plant": py + ["services.plant"], "link": py + ["services.link"], "fusion": py + ["services.fusion"],
             "controller": py + ["services.controller"], "rate_agent": py + ["services.rate_agent"]}
     for s in range(n_sensors):
         cmds[f"sensor-{s}"] = py + ["services.sensor", "--sensor", str(s)]
+    if record:
+        cmds["recorder"] = py + ["services.recorder"]
     return {k: v + ["--spec", str(spec_path)] for k, v in cmds.items()}
 
 
@@ -150,7 +152,7 @@ def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
 
 async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[str], progress: bool) -> dict:
     scn = spec.scn()
-    names = service_names(scn.S)
+    names = service_names(scn.S, spec.record is not None)
     node = Node(spec.run_id, "launcher", listen=listen, connect=[])
     col = Collected(spec.slots, scn.S)
     col.expected_decoded = sum(max(0, spec.slots - sen.link.delay) for sen in scn.sensors)
@@ -159,7 +161,7 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
     logs = []
     try:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        for name, cmd in commands(spec_path, scn.S).items():
+        for name, cmd in commands(spec_path, scn.S, spec.record is not None).items():
             f = open(log_dir / f"{name}.log", "w")
             logs.append(f)
             procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -187,7 +189,7 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
             last = time.time()
             while not col.complete():
                 try:
-                    key, data, _ = await asyncio.wait_for(inbox.get(), 1.0)
+                    key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
                 except asyncio.TimeoutError:
                     if time.time() - last > 60:
                         missing = spec.slots - len(col.truth)
@@ -257,5 +259,6 @@ def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress:
     spec.save(spec_path)
     t0 = time.time()
     out = asyncio.run(_launch(spec, spec_path, log_dir, listen, progress))
-    out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3))
+    out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3),
+               recording=spec.record)
     return out

@@ -48,6 +48,7 @@ class RunSpec:
     connect: list[str] = field(default_factory=list)
     faults: dict[str, str] = field(default_factory=dict)  # sensor index -> garbage | over-budget | slow:SECONDS
     over_budget: str = "drop"  # drop | truncate (prefix-decodable codecs only)
+    record: str | None = None  # MCAP path: the recorder service runs when set
 
     def scn(self) -> Scenario:
         return parse(self.scenario)
@@ -64,8 +65,9 @@ class RunSpec:
         return cls(**json.loads(Path(path).read_text()))
 
 
-def service_names(n_sensors: int) -> list[str]:
-    return ["plant", *[f"sensor-{s}" for s in range(n_sensors)], "link", "fusion", "controller", "rate_agent"]
+def service_names(n_sensors: int, record: bool = False) -> list[str]:
+    names = ["plant", *[f"sensor-{s}" for s in range(n_sensors)], "link", "fusion", "controller", "rate_agent"]
+    return names + ["recorder"] if record else names
 
 
 class Inbox:
@@ -77,7 +79,7 @@ class Inbox:
         self.early: dict[int, list[tuple[bytes, float]]] = {}
         self.stale = 0
 
-    async def _next(self, slot: int, deadline: float | None) -> tuple[str, bytes, float] | None:
+    async def _next(self, slot: int, deadline: float | None) -> tuple[str, bytes, float, float] | None:
         try:
             return self.q.get_nowait()
         except asyncio.QueueEmpty:
@@ -105,7 +107,7 @@ class Inbox:
                 item = await self._next(slot, deadline)
                 if item is None:
                     return None
-                _, data, t_rx = item
+                _, data, t_rx, _ = item
                 try:
                     s = wire.parse_header(data)[1]
                 except wire.WireError:
@@ -188,11 +190,11 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     try:
-        peers = set(service_names(scn.S)) | {"launcher"}
+        peers = set(service_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
         log.info("ready")
         while True:  # wait for start
-            _, data, _ = await ctl.get()
+            _, data, _, _ = await ctl.get()
             _, msg = wire.decode_json(data)
             if msg.get("cmd") == "start":
                 ctx.t0 = float(msg.get("t0", time.time()))
@@ -201,7 +203,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
 
         async def watch_ctl() -> None:
             while True:
-                _, data, _ = await ctl.get()
+                _, data, _, _ = await ctl.get()
                 if wire.decode_json(data)[1].get("cmd") == "stop":
                     return
 
@@ -209,6 +211,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
         done, pending = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
         for p in pending:
             p.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)  # let them clean up (the recorder closes its file)
         if task in done:
             task.result()  # re-raise a failure
             log.info("done")

@@ -36,6 +36,8 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multic
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
     # A hung peer's liveliness token lapses after 1 s instead of 10 s.
     cfg.insert_json5("transport/link/tx/lease", "1000")
+    # Every sample carries its publisher's clock (HLC): the recorder's publish_time.
+    cfg.insert_json5("timestamping/enabled", "true")
     return cfg
 
 
@@ -73,12 +75,14 @@ class Node:
         pub.put(data)
 
     def inbox(self, suffix: str) -> asyncio.Queue:
-        """A queue of (key, payload bytes, receive time) for every sample under `suffix`."""
+        """A queue of (key, payload bytes, receive time, publish time) for every sample under `suffix`."""
         q: asyncio.Queue = asyncio.Queue()
         loop = self.loop
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time())
+            t_rx = time.time()
+            t_pub = sample.timestamp.get_time().timestamp() if sample.timestamp is not None else t_rx
+            item = (str(sample.key_expr), sample.payload.to_bytes(), t_rx, t_pub)
             loop.call_soon_threadsafe(q.put_nowait, item)
 
         self._subs.append(self.session.declare_subscriber(self.key(suffix), on_sample))

@@ -38,6 +38,7 @@ class T(IntEnum):
     NOISE = 5  # plant -> fusion, rate agent: noise state of every sensor
     ESTIMATE = 6  # fusion -> controller, rate agent: x̂_t, Σ_t|t, which sensors counted
     DECODED = 10  # fusion -> launcher/recorder: ŷ of one sensor's codeword (slot = its origin slot)
+    QUEUE = 11  # rate agent -> recorder: virtual queue V_t before slot t's grant
     CONTROL = 7  # controller -> plant, fusion: u_ctl,t
     TRUTH = 8  # plant -> launcher/recorder only: x_t, x_des,t, J_t
     JSON = 9  # control plane and counters

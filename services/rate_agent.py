@@ -34,6 +34,7 @@ def setup(ctx: Context):
             bad = torch.as_tensor(wire.decode_flags((await noise_in.get(t))[0], wire.T.NOISE)[1]).unsqueeze(0)
             r, pst = policy.act(PolicyObs(t, bad, V, x_post, P_post, x_des), pst)
             ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
+            ctx.node.put("rate/queue", wire.encode_floats(wire.T.QUEUE, t, V.numpy()))
             bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
             V = queue_step(V, bits, sys_.budget)
             x_des = mv(sys_.m["A"], x_des)
