@@ -79,6 +79,29 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--no-record", action="store_true", help="run without the recorder")
     run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
+    rp = sub.add_parser("replay", help="republish a recording onto Zenoh, or --verify it offline", description=(
+        "Publish a recording's messages back onto Zenoh under scc/<run-id>/ with the recorded timing, acting as "
+        "the run's launcher, so that a new service started with `python -m services.<name> --spec SPEC "
+        "--standalone --connect ENDPOINT` runs against recorded traffic. With --verify, re-decode the recorded "
+        "admitted codewords through the run's codecs, Kalman filter and controller offline and check every "
+        "estimate and control against the record."))
+    rp.add_argument("file", type=Path, metavar="FILE")
+    rp.add_argument("--verify", action="store_true", help="check the record offline instead of publishing")
+    rp.add_argument("--speed", type=float, default=1.0, metavar="X", help="time factor; 0 = as fast as possible")
+    rp.add_argument("--topics", default=None, metavar="A,B", help="topic prefixes to publish (default: all)")
+    rp.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
+    rp.add_argument("--run-id", default=None, help="publish under this run id (default: the recorded one)")
+    rp.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="endpoint to listen on (default tcp/127.0.0.1:7447)")
+    rp.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
+    rp.add_argument("--wait-for", action="append", default=None, metavar="SERVICE",
+                    help="wait until this service is ready before publishing (repeatable)")
+    rp.add_argument("--json", action="store_true")
+
+    inf = sub.add_parser("info", help="summarize a recording: scenario, duration, channels, bits, metrics")
+    inf.add_argument("file", type=Path, metavar="FILE")
+    inf.add_argument("--json", action="store_true")
+
     scn = sub.add_parser("scenario", help="list presets or print one as TOML")
     scn_sub = scn.add_subparsers(dest="scn_cmd", metavar="ACTION")
     scn_sub.add_parser("list", help="list the presets")
@@ -141,6 +164,27 @@ def run_emulation(args: argparse.Namespace) -> dict:
     return m
 
 
+def run_recording_cmd(args: argparse.Namespace) -> int:
+    from . import recording, replay
+
+    if not args.file.is_file():
+        raise ValueError(f"{args.file}: no such file")
+    rec = recording.read(args.file)
+    if rec.truncated:
+        print(f"scc-net: warning: {args.file} is incomplete: {rec.truncated}; "
+              f"using the {rec.complete_slots} complete slots", file=sys.stderr)
+    if args.cmd == "info":
+        m = replay.info(rec)
+    elif args.verify:
+        m = replay.verify(rec)
+    else:
+        topics = args.topics.split(",") if args.topics else None
+        m = {"published": replay.replay(rec, args.speed, topics, args.loop, args.run_id, args.listen, args.connect,
+                                        args.wait_for)}
+    print(json.dumps(m)) if args.json else _print_table(m)
+    return 0 if m.get("ok", True) else 1
+
+
 def _print_table(m: dict) -> None:
     w = max(len(k) for k in m)
     for k, v in m.items():
@@ -160,6 +204,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd in ("sim", "run"):
             m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
             print(json.dumps(m)) if args.json else _print_table(m)
+        elif args.cmd in ("replay", "info"):
+            return run_recording_cmd(args)
         elif args.cmd == "scenario":
             if args.scn_cmd == "show":
                 sys.stdout.write(dumps(load(args.name)))

@@ -140,10 +140,10 @@ def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
         est, rec = est + e, rec + r
         for s in range(S):
             try:
-                words += wire.decode_codeword(c.tx[(t, s)]).payload
+                words += wire.decode_codeword(c.tx.get((t, s), b"")).payload
             except wire.WireError:
                 pass
-            n_bits, status = c.rx[(t, s)]
+            n_bits, status = c.rx.get((t, s), (0, wire.RxStatus.EMPTY))  # absent: a cut recording
             if status in SPENT:
                 bits[0, s] += n_bits
     ro = Rollout(cost=cost / T, est=est / T, rec=rec / T, bits=bits / T, codewords=[words], traj=None)

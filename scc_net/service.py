@@ -161,6 +161,8 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
                     help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
     ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (default: the launcher's, from the spec)")
+    ap.add_argument("--standalone", action="store_true",
+                    help="wait only for a launcher (e.g. `scc-net replay`), not for the run's other services")
     args = ap.parse_args()
     torch.set_num_threads(1)  # batch-1 work; leave the other core to Zenoh and the other services
     spec = RunSpec.load(args.spec)
@@ -171,7 +173,7 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
     log = logging.getLogger(node_name)
     try:
         asyncio.run(_main(node_name, setup, spec, sensor, args.listen or ["tcp/127.0.0.1:0"],
-                          args.connect or spec.connect, log))
+                          args.connect or spec.connect, log, args.standalone))
     except KeyboardInterrupt:
         pass
     except Exception:
@@ -179,7 +181,8 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
         sys.exit(1)
 
 
-async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, listen, connect, log) -> None:
+async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, listen, connect, log,
+                standalone: bool = False) -> None:
     scn = spec.scn()
     node = Node(spec.run_id, name, listen=listen, connect=connect)
     ctx = Context(spec, scn, node, log, sensor)
@@ -190,7 +193,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     try:
-        peers = set(service_names(scn.S, spec.record is not None)) | {"launcher"}
+        peers = {"launcher"} if standalone else set(service_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
         log.info("ready")
         while True:  # wait for start

@@ -1,0 +1,190 @@
+"""MCAP recordings: round trip, offline verification, a killed run, info and replay."""
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+import tomllib
+
+from scc_net import recording, replay, wire
+from scc_net.scenario import load, parse
+from scc_net.cli import main
+from scc_net.transport import Node
+
+SLOTS = 30
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("rec")
+    argv = ["run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(SLOTS),
+            "--out", str(out), "--json", "--no-progress"]
+    import contextlib
+    import io
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(argv) == 0
+    return json.loads(buf.getvalue())
+
+
+def test_file_is_standard_mcap_with_json_schemas(run):
+    with open(run["recording"], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count > 20 * SLOTS
+        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"plant/truth", "fusion/estimate", "controller/u", "rate/grant", "rate/queue", "link/stats",
+                "sensor/0/tx", "link/rx/0", "plant/noise"} <= topics
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["run"]["spec"])["run_id"] == run["run_id"]
+        assert parse(tomllib.loads(meta["scenario"]["toml"])) == load("paper-multi")
+        for _, ch, msg in reader.iter_messages(topics=["plant/truth"]):
+            body = json.loads(msg.data)
+            assert msg.log_time > 0 and msg.publish_time > 0 and "slot" in body
+            assert abs(msg.log_time - msg.publish_time) < 5e9  # both real clocks
+
+
+def test_round_trip_codewords_and_metrics(run):
+    rec = recording.read(run["recording"])
+    assert rec.truncated is None and rec.complete_slots == SLOTS
+    sent = {(r.body["slot"], r.body["sensor"]): base64.b64decode(r.body["payload"]) for r in rec.topic("sensor/")}
+    admitted = {(r.body["origin_slot"], r.body["sensor"]): base64.b64decode(r.body["payload"])
+                for r in rec.topic("link/rx/") if r.body["status"] == "ADMITTED"}
+    assert len(admitted) == 4 * SLOTS and admitted == sent  # every admitted codeword, bit-exact
+    for r in rec.records:  # the JSON fields and the stored wire bytes agree
+        assert recording.to_json(r.topic, r.raw, 4) == r.body
+    m = replay.info(rec)["metrics"]
+    for k in ("lqr_cost", "est_mse", "rec_mse", "codewords_sha256", "bits_per_sensor"):
+        assert m[k] == run[k]
+
+
+def test_verify_passes_then_fails_on_one_flipped_bit(run, tmp_path):
+    rec = recording.read(run["recording"])
+    assert replay.verify(rec)["ok"]
+    bad = tmp_path / "flipped.mcap"
+    _rewrite(Path(run["recording"]), bad, topic="link/rx/1", slot=7)
+    res = replay.verify(recording.read(bad))
+    assert not res["ok"] and res["mismatches"] > 0
+    assert any("slot 7" in m for m in res["first_mismatches"])
+    assert main(["replay", str(bad), "--verify", "--json"]) == 1
+
+
+def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
+    """Copy a recording, flipping the last payload bit of one message."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        summary = reader.get_summary()
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                for cid, c in summary.channels.items()}
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        for _, ch, msg in reader.iter_messages(log_time_order=False):
+            data = msg.data
+            body = json.loads(data)
+            if ch.topic == topic and body["slot"] == slot:
+                raw = bytearray(base64.b64decode(body["wire"]))
+                raw[-1] ^= 0x80  # the 1-bit codeword's only payload bit
+                body = recording.to_json(topic, bytes(raw), 4)
+                data = json.dumps(body).encode()
+            w.add_message(cids[ch.id], msg.log_time, data, msg.publish_time)
+        w.finish()
+
+
+def test_killed_run_is_readable_up_to_the_kill(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",
+         "--time-scale", "0.2", "--out", str(tmp_path), "--no-progress"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        path = None
+        while time.time() < deadline:
+            found = list(tmp_path.glob("*/run.mcap"))
+            if found and found[0].stat().st_size > 100_000:
+                path = found[0]
+                break
+            time.sleep(0.5)
+        assert path, "the run never recorded"
+        run_id = path.parent.name
+        # Kill every process of the run at once, recorder included: no clean shutdown.
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    if run_id in (d / "cmdline").read_bytes().decode(errors="replace"):
+                        os.kill(int(d.name), signal.SIGKILL)
+                except (OSError, ProcessLookupError):
+                    pass
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    rec = recording.read(path)
+    assert rec.truncated is not None and rec.complete_slots > 5
+    res = replay.verify(rec)
+    assert res["ok"] and res["slots_checked"] == rec.complete_slots
+    assert main(["info", str(path), "--json"]) == 0
+
+
+def test_info_and_errors(run, capsys, tmp_path):
+    assert main(["info", run["recording"]]) == 0
+    out = capsys.readouterr().out
+    assert "paper-multi" in out and "plant/truth" in out
+    assert main(["info", str(tmp_path / "missing.mcap")]) == 2
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    assert main(["info", str(junk)]) == 2
+    assert "not an scc-net recording" in capsys.readouterr().err
+
+
+def test_replay_feeds_a_new_fusion(run, tmp_path):
+    """A fresh fusion service, fed only recorded traffic, reproduces the recorded estimates."""
+    rec = recording.read(run["recording"])
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    spec = Path(run["run_dir"]) / "spec.json"
+    fusion = subprocess.Popen([sys.executable, "-m", "services.fusion", "--spec", str(spec), "--standalone",
+                               "--connect", ep], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        got = asyncio.run(_replay_and_listen(rec, ep))
+    finally:
+        fusion.terminate()
+        fusion.wait(timeout=30)
+    want = {r.body["slot"]: r.raw for r in rec.topic("fusion/estimate")}
+    assert got == want
+
+
+async def _replay_and_listen(rec, ep) -> dict[int, bytes]:
+    listener = Node(rec.spec["run_id"], "listener", connect=[ep])
+    est = listener.inbox("fusion/estimate")
+    task = asyncio.get_running_loop().run_in_executor(None, lambda: replay.replay(
+        rec, speed=0, topics=["plant/noise", "rate/grant", "link/rx", "controller/u"], listen=[ep],
+        wait_for=["fusion"]))
+    got: dict[int, bytes] = {}
+    try:
+        while len(got) < SLOTS:
+            _, data, _, _ = await asyncio.wait_for(est.get(), 60)
+            got[wire.parse_header(data)[1]] = data
+        await task
+    finally:
+        listener.close()
+    return got
+
+
+def _free_port() -> int:
+    from scc_net.emulator import free_port
+    return free_port()
