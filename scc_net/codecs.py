@@ -167,6 +167,7 @@ class DPCM(Codec):
         self.m = plant.t
         self.sigma0 = sigma0
         self.steps, self.mse = gauss_tables(MAX_BITS)
+        self.eye_y = torch.eye(self.n_y, dtype=torch.float64)
         # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
         # vehicle plus a small MSE term so the other directions still get refined.
         theta = np.zeros((8, 8))
@@ -183,11 +184,12 @@ class DPCM(Codec):
         PC = P @ self.C.T  # (B, 8, n_y)
         CPC = self.C @ PC
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
-        Li = torch.linalg.solve_triangular(L, torch.eye(self.n_y, dtype=w.dtype).expand_as(L), upper=False)
+        Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
         G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
         _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
         D = U[:, :, -self.n_z:]
-        M = D.transpose(-1, -2) @ (Li @ CPC @ Li.transpose(-1, -2)) @ D  # signal part of c's covariance
+        H = D.transpose(-1, -2) @ (Li @ self.C)  # c = H (x − x̃) + noise
+        M = H @ P @ H.transpose(-1, -2)  # signal part of c's covariance
         return L, Li, M, D
 
     def _advance(self, q, w, r, state, basis) -> tuple[Decoded, State]:
@@ -196,13 +198,12 @@ class DPCM(Codec):
         c = gauss_dequantize(q, r, self.steps)
         y_hat = mv(self.C, x) + mv(L, mv(D, c))
         delta = torch.diag_embed(self.mse[r].unsqueeze(-1).expand(-1, self.n_z))
-        eye_z = torch.eye(self.n_z, dtype=w.dtype)
-        R_m = eye_z - M + delta  # noise of c given the state: projected W plus quantization
+        R_m = torch.eye(self.n_z, dtype=w.dtype) - M + delta  # noise of c given the state: projected W plus quantization
         LiT_D = Li.transpose(-1, -2) @ D
         prec = LiT_D @ torch.linalg.solve(R_m, LiT_D.transpose(-1, -2))
-        # diag Ŵ: covariance of y − ŷ, L[(I − DDᵀ) + D diag(δ_r) Dᵀ]Lᵀ, reported for the record.
-        inner = torch.eye(self.n_y, dtype=w.dtype) - D @ D.transpose(-1, -2) + D @ delta @ D.transpose(-1, -2)
-        w_hat = torch.diagonal(L @ inner @ L.transpose(-1, -2), dim1=-2, dim2=-1)
+        # diag Ŵ: covariance of y − ŷ, L[I − D diag(1 − δ_r) Dᵀ]Lᵀ = S − (LD) diag(1 − δ_r) (LD)ᵀ, for the record.
+        LD = L @ D
+        w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[r]).unsqueeze(-1).unsqueeze(-1)).sum(-1)
         out = Decoded(y_hat, w_hat, prec)
         x_post, P_post = kf_update(x, P, [self.C], [out], [r > 0])
         u = lqr_control(x_post, x_des, self.m["K"])
