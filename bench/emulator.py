@@ -88,7 +88,7 @@ async def _floor(slots: int, S: int = 4) -> float:
         await node.announce(roles, timeout=120)
         await node.wait_ready(roles, timeout=120)
         node.put("start", b"go")
-        _, data, _ = await asyncio.wait_for(done.get(), 300)
+        _, data, _, _ = await asyncio.wait_for(done.get(), 300)
         return slots / json.loads(data)["loop_s"]
     finally:
         for p in procs:

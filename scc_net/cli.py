@@ -2,6 +2,9 @@
 
     scc-net run       multi-process emulation over Zenoh (lockstep or realtime), same metrics + shim counters
     scc-net sim       in-process batched simulation, prints metrics (JSON with --json)
+    scc-net replay    republish a recording onto Zenoh, or --verify it offline
+    scc-net info      summarize a recording
+    scc-net plot      PNG figures of a recorded run (trajectories, bits, cost)
     scc-net scenario  list presets, or print one as TOML that --scenario accepts back
 """
 from __future__ import annotations
@@ -107,6 +110,9 @@ def _parser() -> argparse.ArgumentParser:
     scn_sub.add_parser("list", help="list the presets")
     show = scn_sub.add_parser("show", help="print a preset or file as TOML that --scenario accepts back")
     show.add_argument("name", metavar="NAME|FILE")
+
+    from .plots import add_plot_parser
+    add_plot_parser(sub)
     return ap
 
 
@@ -201,6 +207,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "plot":
+            from .plots import cmd_plot
+            return cmd_plot(args)
         if args.cmd in ("sim", "run"):
             m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
             print(json.dumps(m)) if args.json else _print_table(m)

@@ -50,9 +50,8 @@ def _title(rec: Recording, what: str) -> tuple[str, str | None]:
             f"run {spec.get('run_id', '?')}")
     if not rec.truncated:
         return head, None
-    reason = textwrap.shorten(rec.truncated, 110, placeholder=" ...")
-    return head, (f"TRUNCATED recording: {rec.complete_slots} of {spec.get('slots', '?')} slots plotted "
-                  f"({reason})")
+    reason = textwrap.shorten(rec.truncated, 95, placeholder=" ...")
+    return head, f"TRUNCATED recording: {rec.complete_slots} of {spec.get('slots', '?')} slots plotted\n({reason})"
 
 
 def _suptitle(fig: Figure, rec: Recording, what: str) -> None:
@@ -87,12 +86,28 @@ def _lost(rec: Recording, T: int) -> dict[int, tuple[list[int], list[int]]]:
     return out
 
 
+def _maybe_log(ax, v: np.ndarray, decades: float = 2.0) -> None:
+    """Log y scale if the positive values span more than `decades` (from the 2nd percentile up, so a
+    near-zero first slot does not decide), with the axis clipped there."""
+    pos = v[np.isfinite(v) & (v > 0)]
+    if len(pos) > 1:
+        lo, hi = np.percentile(pos, 2), pos.max()
+        if hi / lo > 10 ** decades:
+            ax.set_yscale("log")
+            ax.set_ylim(lo / 2, hi * 2)
+
+
 def _empty(ax, msg: str = "no complete slot in the recording") -> None:
     ax.text(0.5, 0.5, msg, ha="center", va="center", transform=ax.transAxes, color="0.4")
 
 
 def _slot_axis(ax, dt: float | None) -> None:
     ax.set_xlabel("slot t" + (f"   (dt = {dt:g} s)" if dt else ""))
+
+
+# a panel's legend in its title row, right-aligned, so that it never hides data
+_ABOVE = dict(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncols=2, frameon=False, fontsize=9,
+              borderaxespad=0.1, borderpad=0.2)
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -107,7 +122,7 @@ def _save(fig: Figure, path: Path) -> Path:
 def plot_trajectories(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(8.5, 7.4), layout="constrained")
     T = len(d["x"])
-    for off, color, name in ((0, CTL, "controlled"), (4, UNCTL, "autonomous")):
+    for off, color in ((0, CTL), (4, UNCTL)):
         if T == 0:
             break
         x, xh, xd = d["x"][:, off:off + 2], d["x_hat"][:, off:off + 2], d["x_des"][:, off:off + 2]
@@ -131,9 +146,7 @@ def plot_trajectories(rec: Recording, d: dict[str, np.ndarray], path: Path) -> P
                Line2D([], [], ls="", marker="o", ms=8, mfc="white", mec="0.25", mew=2, label="start"),
                Line2D([], [], ls="", marker="s", ms=7, label=f"end (slot {max(T - 1, 0)})", **k)]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=9)
-    head, warn = _title(rec, "Trajectories")
-    ax.set_title(head if warn is None else head + "\n" + warn, fontsize=10.5,
-                 color="black" if warn is None else "firebrick", loc="left")
+    _suptitle(fig, rec, "Trajectories")
     return _save(fig, path)
 
 
@@ -147,7 +160,9 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
     fig, axes = plt.subplots(S + 1, 1, figsize=(10, 1.55 * S + 2.9), sharex=True, layout="constrained",
                              gridspec_kw={"height_ratios": [1] * S + [1.3]})
     top = max(1.0, float(np.nanmax(np.concatenate([granted.ravel(), admitted.ravel(), offered.ravel(), [0]]))))
-    w = 1 if T <= SMOOTH_ABOVE else int(np.ceil(T / 70))  # many slots: admitted as a moving mean
+    # many slots: admitted bits as a moving mean over a multiple of 4 slots, so that time-sharing
+    # patterns of period 2 or 4 average out instead of zigzagging
+    w = 1 if T <= SMOOTH_ABOVE else 4 * int(np.ceil(T / 280))
     lost = _lost(rec, T)
     for s, ax in enumerate(axes[:S]):
         for a, b in _runs(d["bad"][:, s]):
@@ -166,7 +181,7 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
             _empty(ax)
         link = sensors[s].get("link")
         desc = f"sensor {s}  (n_z = {int(n_z[s])}" + (f", sees {sensors[s]['sees']}" if "sees" in sensors[s] else "")
-        desc += (", link " + ", ".join(f"{k} {v}" for k, v in link.items()) if link else "") + ")"
+        desc += (", link " + ", ".join(f"{k}={v}" for k, v in link.items()) if link else "") + ")"
         mean = f"mean {granted[:, s].mean():.2f} granted, {admitted[:, s].mean():.2f} admitted" if T else ""
         ax.set_title(desc, fontsize=9, loc="left", pad=3)
         ax.set_title(mean, fontsize=8.5, loc="right", pad=3, color="0.3")
@@ -175,9 +190,9 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         ax.grid(True, axis="y", alpha=0.3)
     axq = axes[S]
     budget = rec.spec.get("budget")
-    if T:
-        axq.plot(t, d["V"], color="tab:purple", lw=1.0 if T > SMOOTH_ABOVE else 1.5)
-        axq.axhline(0, color="0.3", lw=0.8, ls="--")
+    if T and np.isfinite(d["V"]).any():
+        axq.plot(t, d["V"], color="tab:purple", lw=1.0 if T > SMOOTH_ABOVE else 1.5, zorder=3)
+        axq.axhline(0, color="0.3", lw=0.8, ls="--", zorder=2)
         tot = granted.sum(1).mean()
         note = (f"budget R = {budget:g} bits/slot;  mean granted Σ_s r·n_z = {tot:.3g} bits/slot"
                 if budget is not None else f"no budget (fixed rate);  mean granted {tot:.3g} bits/slot")
@@ -187,7 +202,7 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         pad = max(1.0, 0.15 * (hi - lo))
         axq.set_ylim(lo - pad, hi + 2.2 * pad)  # headroom for the note
     else:
-        _empty(axq)
+        _empty(axq, "no virtual queue in the recording" if T else "no complete slot in the recording")
     axq.set_title("virtual queue  V_{t+1} = V_t + Σ_s R_t^s − R", fontsize=9, loc="left", pad=3)
     axq.set_ylabel("V [bits]")
     axq.grid(True, alpha=0.3)
@@ -219,27 +234,21 @@ def plot_cost(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         run_mean = np.cumsum(cost) / (t + 1)
         axc.plot(t, cost, color=CTL, lw=0.9, alpha=0.75, label="J_t = eᵀQe + uᵀRu")
         axc.plot(t, run_mean, color="black", lw=1.8, label=f"running mean  (final {run_mean[-1]:.4g})")
-        pos = cost[cost > 0]
-        if len(pos) > 1:
-            lo, hi = np.percentile(pos, 2), pos.max()
-            if hi / lo > 100:  # spans decades: log scale, clipped at the 2nd percentile
-                axc.set_yscale("log")
-                axc.set_ylim(lo / 2, hi * 2)
-        axc.legend(loc="upper right", fontsize=9, framealpha=0.9)
+        _maybe_log(axc, cost)
+        axc.legend(**_ABOVE)
 
         err = d["x"] - d["x_hat"]
         mse = (err ** 2).sum(1) / 8
         tr = np.trace(d["Sigma"], axis1=1, axis2=2)
         axe.plot(t, mse, color=UNCTL, lw=1.0, label=f"‖x − x̂‖²/8  (mean {mse.mean():.4g})")
         axe.plot(t, tr / 8, color="0.2", lw=1.4, ls="--", label="tr Σ / 8  (filter's expected value)")
-        if len(mse) > 1 and (mse > 0).all() and mse.max() / max(np.percentile(mse, 2), 1e-300) > 1000:
-            axe.set_yscale("log")
-        axe.legend(loc="upper right", fontsize=9, framealpha=0.9)
+        _maybe_log(axe, np.concatenate([mse, tr / 8]))
+        axe.legend(**_ABOVE)
 
         nrm = np.sqrt((err ** 2).sum(1))
         axs.plot(t, nrm, color=UNCTL, lw=1.0, label="‖x − x̂‖")
         axs.plot(t, np.sqrt(np.maximum(tr, 0)), color="0.2", lw=1.4, ls="--", label="√tr Σ  (reference)")
-        axs.legend(loc="upper right", fontsize=9, framealpha=0.9)
+        axs.legend(**_ABOVE)
         axs.set_xlim(-0.5, T - 0.5)
     axc.set_title("LQR cost of the controlled vehicle (true deviation)", fontsize=9, loc="left", pad=3)
     axc.set_ylabel("J_t")
@@ -287,6 +296,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if path.is_dir() and (path / "run.mcap").is_file():
         path = path / "run.mcap"
     try:
+        if path.is_dir():
+            raise ValueError(f"{path}: a folder without run.mcap")
         if not path.is_file():
             raise ValueError(f"{path}: no such file")
         rec = read(path)
@@ -294,7 +305,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
             print(f"scc-net: warning: {path}: truncated recording, plotting {rec.complete_slots} complete slots "
                   f"({rec.truncated})", file=sys.stderr)
         written = plot_recording(rec, args.out if args.out is not None else path.parent)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
         msg = str(e) if isinstance(e, ValueError) else f"{path}: {type(e).__name__}: {e}"
         print(f"scc-net: error: {msg}", file=sys.stderr)
         return 2
