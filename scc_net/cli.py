@@ -5,6 +5,7 @@
     scc-net replay    republish a recording onto Zenoh, or --verify it offline
     scc-net info      summarize a recording
     scc-net plot      PNG figures of a recorded run (trajectories, bits, cost)
+    scc-net view      a recording in the Rerun viewer (native, or --web on 127.0.0.1)
     scc-net scenario  list presets, or print one as TOML that --scenario accepts back
 """
 from __future__ import annotations
@@ -80,6 +81,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--record", type=Path, default=None, metavar="PATH",
                      help="MCAP file for every message and state (default: <out>/<run-id>/run.mcap)")
     run.add_argument("--no-record", action="store_true", help="run without the recorder")
+    run.add_argument("--rerun", nargs="?", const="spawn", choices=("spawn", "web"), default=None,
+                     help="stream the run to Rerun: a native viewer (default) or the web viewer on 127.0.0.1")
+    run.add_argument("--rerun-port", type=int, default=9090, metavar="P", help="web viewer port for --rerun web")
     run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     rp = sub.add_parser("replay", help="republish a recording onto Zenoh, or --verify it offline", description=(
@@ -112,7 +116,9 @@ def _parser() -> argparse.ArgumentParser:
     show.add_argument("name", metavar="NAME|FILE")
 
     from .plots import add_plot_parser
+    from .viewer import add_view_parser
     add_plot_parser(sub)
+    add_view_parser(sub)
     return ap
 
 
@@ -164,10 +170,26 @@ def run_emulation(args: argparse.Namespace) -> dict:
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget,
     )
-    out = run(spec, args.out, listen=args.listen, progress=not args.no_progress)
-    m = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **out}
-    m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
-    return m
+    live = None
+    if args.rerun:
+        from .viewer import LiveView
+        live = LiveView(spec, scn, mode=args.rerun, web_port=args.rerun_port)
+        if args.rerun == "web":
+            print(f"rerun: {live.url}", file=sys.stderr)
+    try:
+        out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live)
+        m = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **out}
+        m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
+        if args.rerun == "web":  # show the result, then keep serving the view until Ctrl-C
+            _emit(m, args.json)
+            print(f"rerun: serving {live.url} until Ctrl-C", file=sys.stderr)
+            live.close(keep_serving=True)
+            live.wait()
+            return None
+        return m
+    finally:
+        if live is not None:
+            live.close()
 
 
 def run_recording_cmd(args: argparse.Namespace) -> int:
@@ -187,8 +209,12 @@ def run_recording_cmd(args: argparse.Namespace) -> int:
         topics = args.topics.split(",") if args.topics else None
         m = {"published": replay.replay(rec, args.speed, topics, args.loop, args.run_id, args.listen, args.connect,
                                         args.wait_for)}
-    print(json.dumps(m)) if args.json else _print_table(m)
+    _emit(m, args.json)
     return 0 if m.get("ok", True) else 1
+
+
+def _emit(m: dict, as_json: bool) -> None:
+    print(json.dumps(m), flush=True) if as_json else _print_table(m)
 
 
 def _print_table(m: dict) -> None:
@@ -210,9 +236,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "plot":
             from .plots import cmd_plot
             return cmd_plot(args)
+        if args.cmd == "view":
+            from .viewer import cmd_view
+            return cmd_view(args)
         if args.cmd in ("sim", "run"):
             m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
-            print(json.dumps(m)) if args.json else _print_table(m)
+            if m is not None:
+                _emit(m, args.json)
         elif args.cmd in ("replay", "info"):
             return run_recording_cmd(args)
         elif args.cmd == "scenario":

@@ -150,7 +150,7 @@ def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
     return metrics(ro, seed, T)
 
 
-async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[str], progress: bool) -> dict:
+async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[str], progress: bool, live=None) -> dict:
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
     node = Node(spec.run_id, "launcher", listen=listen, connect=[])
@@ -198,6 +198,8 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
                 last = time.time()
                 n = len(col.truth)
                 _ingest(col, key, data)
+                if live is not None:
+                    live.on_message(key, data)
                 bar.update(len(col.truth) - n)
 
         await _first(collect(), watcher)
@@ -248,8 +250,10 @@ def _reap(procs: dict[str, subprocess.Popen], grace: float = 10.0) -> None:
         deadline = time.time() + 3.0
 
 
-def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True) -> dict:
-    """Run one emulation; returns the metrics dict (with `shim`, `run_id`, `run_dir`)."""
+def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True, live=None) -> dict:
+    """Run one emulation; returns the metrics dict (with `shim`, `run_id`, `run_dir`).
+
+    `live`: a `scc_net.viewer.LiveView` that gets every message as it arrives (`scc-net run --rerun`)."""
     run_dir = out_dir / spec.run_id
     log_dir = run_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -258,7 +262,7 @@ def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress:
     spec_path = run_dir / "spec.json"
     spec.save(spec_path)
     t0 = time.time()
-    out = asyncio.run(_launch(spec, spec_path, log_dir, listen, progress))
+    out = asyncio.run(_launch(spec, spec_path, log_dir, listen, progress, live))
     out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3),
                recording=spec.record)
     return out
