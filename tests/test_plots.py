@@ -16,21 +16,15 @@ import pytest
 from scc_net import plots, recording
 from scc_net.cli import main
 
-SLOTS = 30
+from .conftest import RECORDED_SLOTS
+
+SLOTS = RECORDED_SLOTS
 
 
-@pytest.fixture(scope="module")
-def run_mcap(tmp_path_factory) -> Path:
-    """One short paper-multi run; returns its MCAP file."""
-    out = tmp_path_factory.mktemp("plot-run")
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(["run", "--scenario", "paper-multi", "--slots", str(SLOTS), "--budget", "4", "--out", str(out),
-                   "--json", "--no-progress"])
-    assert rc == 0
-    path = Path(json.loads(buf.getvalue())["recording"])
-    assert path.is_file()
-    return path
+@pytest.fixture
+def run_mcap(recorded_run) -> Path:
+    """The session's recorded paper-multi run (tests/conftest.py)."""
+    return Path(recorded_run["recording"])
 
 
 def _check_pngs(paths: list[Path], where: Path) -> None:

@@ -22,20 +22,14 @@ from scc_net.scenario import load, parse
 from scc_net.cli import main
 from scc_net.transport import Node
 
-SLOTS = 30
+from .conftest import RECORDED_SLOTS
+
+SLOTS = RECORDED_SLOTS
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("rec")
-    argv = ["run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(SLOTS),
-            "--out", str(out), "--json", "--no-progress"]
-    import contextlib
-    import io
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        assert main(argv) == 0
-    return json.loads(buf.getvalue())
+@pytest.fixture
+def run(recorded_run) -> dict:
+    return recorded_run
 
 
 def test_file_is_standard_mcap_with_json_schemas(run):

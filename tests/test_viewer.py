@@ -15,20 +15,16 @@ from rerun.chunk import RrdReader
 from scc_net import recording, viewer
 from scc_net.cli import main
 
-SLOTS = 40
+from .conftest import RECORDED_SLOTS
+
+SLOTS = RECORDED_SLOTS
 S = 4  # paper-multi
 
 
-@pytest.fixture(scope="module")
-def run_mcap(tmp_path_factory) -> Path:
-    """One small emulation (budget 6 over 4 sensors: r time-shares between 1 and 2)."""
-    out = tmp_path_factory.mktemp("viewer")
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(["run", "--scenario", "paper-multi", "--slots", str(SLOTS), "--budget", "6", "--out", str(out),
-                   "--json", "--no-progress"])
-    assert rc == 0
-    return Path(json.loads(buf.getvalue())["recording"])
+@pytest.fixture
+def run_mcap(recorded_run) -> Path:
+    """The session's recorded paper-multi run (tests/conftest.py)."""
+    return Path(recorded_run["recording"])
 
 
 def _read(rrd: Path) -> tuple[dict[str, int], dict[str, list], set[str], list]:
