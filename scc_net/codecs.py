@@ -188,6 +188,9 @@ class DPCM(Codec):
         G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
         _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
         D = U[:, :, -self.n_z:]
+        # Eigenvectors have no sign of their own, and LAPACK builds pick differently: fix each
+        # column's largest entry positive, so the bitstream is the same on every machine.
+        D = D * torch.sign(torch.gather(D, -2, D.abs().argmax(dim=-2, keepdim=True)))
         H = D.transpose(-1, -2) @ (Li @ self.C)  # c = H (x − x̃) + noise
         M = H @ P @ H.transpose(-1, -2)  # signal part of c's covariance
         return L, Li, M, D

@@ -228,7 +228,7 @@ class Rollout:
     est: torch.Tensor  # (E,)
     rec: torch.Tensor  # (E, S)
     bits: torch.Tensor  # (E, S) mean bits per slot
-    codewords: list[bytearray] | None
+    codewords: list[bytes] | None  # per episode, every codeword in slot, sensor order
     traj: dict[str, np.ndarray] | None
 
 
@@ -253,7 +253,7 @@ def rollout(
         est = x0.new_zeros(E)
         rec = x0.new_zeros(E, sys_.scn.S)
         bits = x0.new_zeros(E, sys_.scn.S)
-        words = [bytearray() for _ in range(E)] if hash_codewords else None
+        per_slot: list[np.ndarray] = []  # (E,) object arrays: slot t's codewords of each episode, sensors joined
         traj: dict[str, list] = {k: [] for k in TRAJ_KEYS} if record else {}
         it = range(slots)
         if progress:
@@ -270,24 +270,25 @@ def rollout(
             est = est + out.est_err
             rec = rec + out.rec_err
             bits = bits + out.bits.to(DTYPE)
-            if words is not None:
+            if hash_codewords:
                 rn = r.numpy()
-                packed = [c.pack(q.detach().numpy(), rn[:, s]) for s, (c, q) in enumerate(zip(sys_.codecs, out.q))]
-                for e in range(E):
-                    for s in range(len(packed)):
-                        words[e] += packed[s][e]
+                joined = np.full(E, b"", dtype=object)
+                for s, (c, q) in enumerate(zip(sys_.codecs, out.q)):
+                    joined = joined + np.array(c.pack(q.detach().numpy(), rn[:, s]), dtype=object)
+                per_slot.append(joined)
             if record:
                 for k, v in (("x", out.x), ("x_hat", out.x_hat), ("x_des", out.x_des), ("u", out.u),
                              ("bits", out.bits), ("V", V_t), ("bad", noise.bad), ("cost", out.cost),
                              ("y", torch.cat(out.y, -1)), ("y_hat", torch.cat(out.y_hat, -1))):
                     traj[k].append(v.detach().numpy().copy())
     return Rollout(
-        cost=cost / slots, est=est / slots, rec=rec / slots, bits=bits / slots, codewords=words,
+        cost=cost / slots, est=est / slots, rec=rec / slots, bits=bits / slots,
+        codewords=[b"".join(col[e] for col in per_slot) for e in range(E)] if hash_codewords else None,
         traj={k: np.stack(v, 1) for k, v in traj.items()} if record else None,
     )
 
 
-def sha256_codewords(words: list[bytearray]) -> str:
+def sha256_codewords(words: list[bytes]) -> str:
     h = hashlib.sha256()
     for w in words:
         h.update(w)
