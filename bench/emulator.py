@@ -22,7 +22,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 from scc_net.emulator import free_port, new_run_id
 
@@ -38,15 +37,15 @@ async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int) -> No
     names = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
     node = Node(run_id, role, connect=[endpoint])
     if role == "plant":
-        ins = [Inbox(node, "u", "lockstep")]
+        ins = [Inbox(node, "u")]
     elif role.startswith("sensor-"):
-        ins = [Inbox(node, f"obs/{role[7:]}", "lockstep")]
+        ins = [Inbox(node, f"obs/{role[7:]}")]
     elif role == "link":
-        ins = [Inbox(node, f"tx/{s}", "lockstep") for s in range(S)]
+        ins = [Inbox(node, f"tx/{s}") for s in range(S)]
     elif role == "fusion":
-        ins = [Inbox(node, f"rx/{s}", "lockstep") for s in range(S)]
+        ins = [Inbox(node, f"rx/{s}") for s in range(S)]
     else:
-        ins = [Inbox(node, "est", "lockstep")]
+        ins = [Inbox(node, "est")]
     start = node.inbox("start")
     await node.announce([n for n in names if n != role] + ["launcher"])
     await start.get()

@@ -200,7 +200,7 @@ class Recording:
         bits_admitted (T, S), bits_offered (T, S)."""
         T, S = self.complete_slots, self.n_sensors
         by = lambda prefix: {r.body["slot"]: r.body for r in self.topic(prefix) if 0 <= r.body.get("slot", -1) < T}
-        truth, est, ctrl = by("plant/truth"), by("fusion/estimate"), by("controller/u")
+        truth, est = by("plant/truth"), by("fusion/estimate")
         noise, grant, queue = by("plant/noise"), by("rate/grant"), by("rate/queue")
         out = {
             "x": np.array([truth[t]["x"] for t in range(T)]).reshape(T, 8),

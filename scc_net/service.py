@@ -73,9 +73,9 @@ def service_names(n_sensors: int, record: bool = False) -> list[str]:
 class Inbox:
     """Messages of one topic, handed out by slot: early ones wait, stale ones are counted and dropped."""
 
-    def __init__(self, node: Node, suffix: str, mode: str):
+    def __init__(self, node: Node, suffix: str):
         self.q = node.inbox(suffix)
-        self.suffix, self.mode = suffix, mode
+        self.suffix = suffix
         self.early: dict[int, list[tuple[bytes, float]]] = {}
         self.stale = 0
 
@@ -134,7 +134,7 @@ class Context:
     t0: float = 0.0  # realtime: wall-clock start of slot 0
 
     def inbox(self, suffix: str) -> Inbox:
-        return Inbox(self.node, suffix, self.spec.mode)
+        return Inbox(self.node, suffix)
 
     @property
     def realtime(self) -> bool:

@@ -6,7 +6,6 @@ and writes the summary.
 """
 from __future__ import annotations
 
-import asyncio
 from dataclasses import asdict
 from pathlib import Path
 

@@ -2,10 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
-import io
-import json
 import shutil
 from pathlib import Path
 
@@ -14,7 +11,6 @@ import numpy as np
 import pytest
 
 from scc_net import plots, recording
-from scc_net.cli import main
 
 from .conftest import RECORDED_SLOTS
 

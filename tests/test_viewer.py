@@ -1,9 +1,6 @@
 """Rerun views (`scc_net.viewer`): MCAP -> .rrd, read back with Rerun's own reader; the live stream."""
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 import socket
 import urllib.request
 from pathlib import Path
@@ -13,7 +10,6 @@ import pytest
 from rerun.chunk import RrdReader
 
 from scc_net import recording, viewer
-from scc_net.cli import main
 
 from .conftest import RECORDED_SLOTS
 
