@@ -6,6 +6,7 @@
     scc-net info      summarize a recording
     scc-net plot      PNG figures of a recorded run (trajectories, bits, cost)
     scc-net view      a recording in the Rerun viewer (native, or --web on 127.0.0.1)
+    scc-net bound     steady-state rate-cost lower bound J_lb(R) per noise regime (SDP)
     scc-net scenario  list presets, or print one as TOML that --scenario accepts back
 """
 from __future__ import annotations
@@ -115,10 +116,12 @@ def _parser() -> argparse.ArgumentParser:
     show = scn_sub.add_parser("show", help="print a preset or file as TOML that --scenario accepts back")
     show.add_argument("name", metavar="NAME|FILE")
 
+    from .bound import add_bound_parser
     from .plots import add_plot_parser
     from .viewer import add_view_parser
     add_plot_parser(sub)
     add_view_parser(sub)
+    add_bound_parser(sub)
     return ap
 
 
@@ -239,6 +242,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "view":
             from .viewer import cmd_view
             return cmd_view(args)
+        if args.cmd == "bound":
+            from .bound import cmd_bound
+            return cmd_bound(args)
         if args.cmd in ("sim", "run"):
             m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
             if m is not None:

@@ -152,13 +152,15 @@ class DPCM(Codec):
 
     Encoder and decoder run the same local Kalman filter on this sensor's
     *decoded* data only, so they stay in lockstep without feedback. The local
-    model lets both vehicles follow their LQR law toward the (known) desired
-    trajectory; the sensor does not see u_ctl. Each slot:
-      ν = y − C x̃_t|t-1,  S = C Σ̃ Cᵀ + W = L Lᵀ  (whitening),
-      D = top-N_z eigenvectors of L⁻¹ C Σ̃ Cᵀ L⁻ᵀ (the most informative directions),
+    model has the controlled vehicle follow u = −K(x̃_ctl − x_des) on the local
+    estimate (exact for one sensor, where the local filter is the fusion's; the
+    sensor never sees u_ctl). Each slot:
+      ν = y − C x̃_t|t-1,  S = C Σ̃ Cᵀ + W = L Lᵀ  (whitening),  G = L⁻¹ C Σ̃,
+      D = top-N_z eigenvectors of G Θ̄ Gᵀ, Θ̄ = blkdiag(Θ/tr Θ, 0) + 0.1 I/8: the directions
+          whose measurement most reduces the controller's weighted error (sign canonical),
       c = Dᵀ L⁻¹ ν  (unit variance), quantized with the Gaussian-optimal step.
     The decoder hands the filter ŷ = C x̃ + L D ĉ with the exact precision of that
-    projected measurement, Λ = L⁻ᵀ D diag(1 − μ + δ_r)⁻¹ Dᵀ L⁻¹ (rank N_z).
+    projected measurement, Λ = L⁻ᵀ D (I − M + δ_r I)⁻¹ Dᵀ L⁻¹ (rank N_z), M = Dᵀ L⁻¹ C Σ̃ Cᵀ L⁻ᵀ D.
     """
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1):

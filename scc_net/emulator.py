@@ -233,7 +233,7 @@ async def _first(main, watcher: asyncio.Task):
     return task.result()
 
 
-def _reap(procs: dict[str, subprocess.Popen], grace: float = 10.0) -> None:
+def _reap(procs: dict[str, subprocess.Popen], grace: float = 3.0) -> None:
     """Wait for services to exit after stop; SIGTERM, then SIGKILL their process groups."""
     deadline = time.time() + grace
     for sig in (None, signal.SIGTERM, signal.SIGKILL):

@@ -183,47 +183,50 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
 
 async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, listen, connect, log,
                 standalone: bool = False) -> None:
+    """announce -> wait for start -> body -> wait for stop; a stop (ctl or signal) ends any phase at once."""
     scn = spec.scn()
     node = Node(spec.run_id, name, listen=listen, connect=connect)
     ctx = Context(spec, scn, node, log, sensor)
     ctl = node.inbox("ctl")
     body = setup(ctx)
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
+    started, stop = asyncio.Event(), asyncio.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    try:
+
+    async def read_ctl() -> None:
+        while True:
+            _, data, _, _ = await ctl.get()
+            try:
+                msg = wire.decode_json(data)[1]
+            except wire.WireError:
+                continue
+            if msg.get("cmd") == "start" and not started.is_set():
+                ctx.t0 = float(msg.get("t0", time.time()))
+                started.set()
+            elif msg.get("cmd") == "stop":
+                stop.set()
+
+    async def lifecycle() -> None:
         peers = {"launcher"} if standalone else set(service_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
         log.info("ready")
-        while True:  # wait for start
-            _, data, _, _ = await ctl.get()
-            _, msg = wire.decode_json(data)
-            if msg.get("cmd") == "start":
-                ctx.t0 = float(msg.get("t0", time.time()))
-                break
-        task = asyncio.create_task(body())
+        await started.wait()
+        await body()
+        log.info("done")
+        # Stay until the launcher says stop, so late readers still get our messages.
+        await asyncio.wait_for(stop.wait(), LOCKSTEP_TIMEOUT)
 
-        async def watch_ctl() -> None:
-            while True:
-                _, data, _, _ = await ctl.get()
-                if wire.decode_json(data)[1].get("cmd") == "stop":
-                    return
-
-        waiters = [task, asyncio.create_task(watch_ctl()), asyncio.create_task(stop.wait())]
-        done, pending = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-        for p in pending:
-            p.cancel()
-        await asyncio.gather(*pending, return_exceptions=True)  # let them clean up (the recorder closes its file)
-        if task in done:
-            task.result()  # re-raise a failure
-            log.info("done")
-            # Stay until the launcher says stop, so late readers still get our messages.
-            if not stop.is_set():
-                ctl_wait = asyncio.create_task(watch_ctl())
-                await asyncio.wait([ctl_wait, asyncio.create_task(stop.wait())], return_when=asyncio.FIRST_COMPLETED,
-                                   timeout=LOCKSTEP_TIMEOUT)
-        else:
+    reader, life, stopper = (asyncio.create_task(c) for c in (read_ctl(), lifecycle(), stop.wait()))
+    try:
+        await asyncio.wait([life, stopper], return_when=asyncio.FIRST_COMPLETED)
+        for t in (life, reader, stopper):
+            t.cancel()
+        # Let the body clean up (the recorder closes its file), and re-raise a real failure.
+        results = await asyncio.gather(life, reader, stopper, return_exceptions=True)
+        if isinstance(results[0], Exception) and not isinstance(results[0], asyncio.TimeoutError):
+            raise results[0]
+        if not life.done() or stop.is_set():
             log.info("stopped")
     finally:
         node.close()

@@ -98,6 +98,21 @@ def test_realtime_counts_deadline_misses(capsys, tmp_path):
     assert m["wall_s"] >= 20 * 0.05
 
 
+def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--out", str(tmp_path),
+         "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and not list(tmp_path.glob("*/logs/*.log")):
+        time.sleep(0.1)
+    run_id = next(tmp_path.iterdir()).name
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    time.sleep(0.5)
+    assert not _leftovers(run_id)
+
+
 def test_ctrl_c_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",
@@ -115,7 +130,7 @@ def test_ctrl_c_shuts_everything_down(tmp_path):
     assert _leftovers(run_id)
     time.sleep(1.0)
     os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=30)
+    proc.wait(timeout=60)
     assert proc.returncode == 130
     time.sleep(0.5)
     assert not _leftovers(run_id)

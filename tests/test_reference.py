@@ -3,17 +3,19 @@
 uc: the same closed loop in information form (torch) and gain form (numpy);
 per-episode cost and estimation MSE agree to 1e-9 relative.
 
-dpcm: the same codec math in float64, so the same codeword indices, except
-that an eigenvector's sign is arbitrary: torch's MKL and numpy's OpenBLAS pick
-opposite signs for some DPCM directions, and scc_net.codecs.DPCM fixes none (a
-flipped direction maps index q to 2^r − 1 − q; ŷ is unchanged). The test
-therefore records torch's directions D (wrapping each codec's `_basis`, the
-library untouched) and lets the reference adopt their signs, nothing else: the
-directions must agree to |cos| ≈ 1, and then the wire bytes must be identical
-and the costs agree to 1e-8 relative. The recorder also checks that encoder and
-decoder computed the same basis. `test_dpcm_bitstream_backend_independent`
-states the property the library should have (a bitstream that does not depend on
-the LAPACK build) and is expected to fail until DPCM canonicalizes the signs.
+dpcm: the same codec math in float64, so the same codeword indices. An
+eigenvector's sign is arbitrary and LAPACK builds pick differently (torch's MKL
+and numpy's OpenBLAS flip some DPCM directions relative to each other; a flipped
+direction maps index q to 2^r − 1 − q and leaves ŷ unchanged), so both
+scc_net.codecs.DPCM and the reference fix it: each direction's largest-|·|
+entry is positive. `test_dpcm_bitstream_backend_independent` checks that rule:
+identical wire bytes with no help. `test_dpcm_matches_reference` also records
+torch's directions D (wrapping each codec's `_basis`; the library untouched) and
+lets the reference adopt their signs, nothing else, so a change of the sign
+rule alone cannot hide a change of the math: the directions must agree to
+|cos| ≈ 1, the wire bytes must be identical and the costs agree to 1e-8
+relative. The recorder also checks that encoder and decoder computed the same
+basis.
 """
 from __future__ import annotations
 

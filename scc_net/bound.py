@@ -1,0 +1,352 @@
+"""Steady-state rate-cost lower bound (issue 7).
+
+What no codec can beat: the least long-run LQG cost at R bits per slot (over all
+sensors together), after Tanaka, Kim, Parrilo and Mitter, "Semidefinite programming
+approach to Gaussian sequential rate-distortion trade-offs", IEEE TAC 2017, and
+Tanaka, Esfahani and Mitter, "LQG control with minimum directed information:
+semidefinite programming approach", IEEE TAC 2018.
+
+**Construction.** Put every sensor's observation at one encoder (stack the C^s,
+W = blkdiag(σ_s² I)); distributed encoders can only do worse, so this is a valid
+lower bound for them. That encoder can run the full steady-state Kalman filter on
+the model of `scc_net.plant` (x' = F x + G u + H x_des + v, v ~ N(0, q I)), with
+
+    P⁻ = DARE(F, C, qI, W),  Sᵢ = C P⁻ Cᵀ + W,  L = P⁻ Cᵀ Sᵢ⁻¹,  P = P⁻ − L C P⁻.
+
+The cost splits as J = tr(S Q_ctl) + tr(Θ P_ctl) + tr(Θ E[(x̂ − x̌)(x̂ − x̌)ᵀ]_ctl) with
+x̂ the filter's estimate, x̌ the controller's, Θ = Kᵀ(R_goal + B4ᵀ S B4)K; the first
+two terms are the uncompressed cost J_uc. The controlled vehicle's block of x̂ is a
+fully observed Gauss–Markov process,
+
+    x̂_ctl,t+1 = A4 x̂_ctl,t + B4 u_t + w̃_t,   w̃ ~ N(0, W̃),  W̃ = (L Sᵢ Lᵀ)_ctl = (P⁻ − P)_ctl,
+
+and the least tr(Θ P) (P: the error covariance of the controller's estimate of
+x̂_ctl, a posteriori) at directed information R bits per slot is the SDP
+
+    min tr(Θ P)  s.t.  ½ (log det W̃ − log det Π) / ln 2 ≤ R,  Π ≻ 0,
+                       P ⪯ A4 P A4ᵀ + W̃,  [[P − Π, P A4ᵀ], [A4 P, A4 P A4ᵀ + W̃]] ⪰ 0,
+
+so J_lb(R) = J_uc + that minimum. Directed information lower-bounds the expected
+length of any causal code, fixed- or variable-length. The SDP is solved in
+coordinates where W̃ = I (x ↦ W̃^{-1/2} x; the raw problem is badly conditioned),
+with cvxpy and Clarabel (log det is exponential-cone representable). J_lb(R) is
+non-increasing in R and tends to J_uc as R → ∞; A4 has all its eigenvalues at 1,
+so every R > 0 is feasible and J_lb → ∞ as R → 0.
+
+**Noise regimes.** scc-net's sensor noise switches (a Markov chain or a schedule).
+The bound is computed for fixed regimes, and they bound the switching system
+differently:
+
+- ``good`` (σ² = noise.good at every sensor): a *valid lower bound* on the long-run
+  cost of the switching system at rate R. The switching system's sensors are the
+  all-good ones plus extra independent noise, which an encoder of the all-good
+  system could add itself, so nothing achievable there beats the all-good optimum.
+- ``bad`` (σ² = noise.bad everywhere): *not* a lower bound for the switching
+  system, only the bound of its worst regime (the switching system can do better).
+- ``seg1``… (schedule scenarios, one per segment's good/bad pattern): the bound if
+  that segment's noise held for ever; between ``good`` and ``bad``, and not a bound
+  on the schedule as a whole.
+
+All numbers are long-run (steady-state) averages; a finite run that starts from a
+nearly known state (sigma0 = 1e-4) has a short transient below the steady state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from .plant import N_X, N_X_CTL, Plant
+from .scenario import PRESETS, Scenario, ScenarioError, load
+
+DEFAULT_RATES = (0.5, 1, 2, 3, 4, 6, 9, 12, 18)
+LN2 = math.log(2.0)
+
+REGIME_MEANING = {
+    "good": "valid lower bound on the switching system's long-run cost",
+    "bad": "NOT a lower bound for the switching system: the bound of its worst regime",
+    "seg": "the bound if this segment's noise held for ever; between good and bad, not a bound on the schedule",
+}
+
+
+# ---------------------------------------------------------------- regimes and the steady-state filter
+
+
+def regimes(scn: Scenario) -> dict[str, tuple[float, ...]]:
+    """Regime name -> σ² per sensor: good, bad and, for a schedule, seg1, seg2, … (one per segment)."""
+    S, nz = scn.S, scn.noise
+    out = {"good": (nz.good,) * S, "bad": (nz.bad,) * S}
+    if nz.model == "schedule":
+        for j, (_, bad) in enumerate(nz.segments, 1):
+            out[f"seg{j}"] = tuple(nz.bad if b else nz.good for b in bad)
+    return out
+
+
+def _meaning(name: str) -> str:
+    return REGIME_MEANING.get(name, REGIME_MEANING["seg"] if name.startswith("seg") else "given noise")
+
+
+def _resolve(src: Any, regime: Any) -> tuple[Plant, np.ndarray, np.ndarray, str, list[float] | None]:
+    """(plant, stacked C, W, regime name, σ² per sensor or None) from a Scenario or (plant, C, W)."""
+    if isinstance(src, Scenario):
+        table = regimes(src)
+        if isinstance(regime, str):
+            if regime not in table:
+                raise ValueError(f"regime {regime!r}: expected one of {', '.join(table)}")
+            name, s2 = regime, table[regime]
+        else:
+            s2 = tuple(float(v) for v in regime)
+            if len(s2) != src.S:
+                raise ValueError(f"regime: expected {src.S} noise variances (one per sensor), got {len(s2)}")
+            name = "custom"
+        C = np.vstack([s.C for s in src.sensors])
+        W = sla.block_diag(*[v * np.eye(s.n_y) for v, s in zip(s2, src.sensors)])
+        return src.plant(), C, W, name, list(s2)
+    if not (isinstance(src, (tuple, list)) and len(src) == 3):
+        raise TypeError("steady_state: expected a Scenario or a tuple (plant, C, W)")
+    plant, C, W = src
+    Cs = [np.atleast_2d(np.asarray(c, dtype=float)) for c in (C if isinstance(C, (list, tuple)) else [C])]
+    if any(c.shape[1] != N_X for c in Cs):
+        raise ValueError(f"C: expected {N_X} columns (y = C x)")
+    Cst = np.vstack(Cs)
+    Wa = np.asarray(W, dtype=float)
+    s2 = None
+    if Wa.ndim == 0:
+        s2 = [float(Wa)] * len(Cs)
+        Wm = float(Wa) * np.eye(Cst.shape[0])
+    elif Wa.ndim == 1 and len(Wa) == len(Cs):  # σ² per sensor
+        s2 = [float(v) for v in Wa]
+        Wm = sla.block_diag(*[v * np.eye(c.shape[0]) for v, c in zip(Wa, Cs)])
+    elif Wa.shape == (Cst.shape[0], Cst.shape[0]):
+        Wm = Wa
+    else:
+        raise ValueError(f"W: expected σ², one σ² per sensor, or a {Cst.shape[0]}x{Cst.shape[0]} matrix")
+    return plant, Cst, Wm, "given", s2
+
+
+def steady_state(src: Any, regime: Any = "good") -> dict:
+    """Steady-state fusion Kalman filter with every observation at one place.
+
+    `src` is a Scenario (then `regime` is a name from `regimes(src)` or σ² per sensor)
+    or a tuple (plant, C, W): C one (n_y, 8) matrix or a list of them, W a σ², σ² per
+    sensor or the full noise covariance (`regime` is then ignored). Returns J_uc =
+    tr(S Q_ctl) + tr(Θ P_ctl) and W_tilde = (L Sᵢ Lᵀ)_ctl, plus the filter's matrices
+    (P_pred, P, L, S_innov) and what `lower_bound` needs (A_ctl, theta).
+    """
+    plant, C, W, name, s2 = _resolve(src, regime)
+    try:
+        P_pred = sla.solve_discrete_are(plant.F.T, C.T, plant.Q, W)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise ValueError(f"no steady-state Kalman filter for regime {name!r} (is (F, C) detectable?): {e}") from None
+    S_innov = C @ P_pred @ C.T + W
+    L = np.linalg.solve(S_innov, C @ P_pred).T  # P⁻ Cᵀ Sᵢ⁻¹ (Sᵢ, P⁻ symmetric)
+    P = P_pred - L @ C @ P_pred
+    P = 0.5 * (P + P.T)
+    c = slice(0, N_X_CTL)
+    W_tilde = (L @ S_innov @ L.T)[c, c]
+    J_process = float(np.trace(plant.S) * plant.q)  # tr(S Q_ctl), Q_ctl = q I4
+    J_est = float(np.trace(plant.theta @ P[c, c]))
+    return {
+        "regime": name, "sigma2": s2, "J_uc": J_process + J_est, "J_process": J_process, "J_estimation": J_est,
+        "W_tilde": 0.5 * (W_tilde + W_tilde.T), "P_pred": P_pred, "P": P, "L": L, "S_innov": S_innov,
+        "A_ctl": plant.A4, "theta": plant.theta,
+    }
+
+
+# ---------------------------------------------------------------- the SDP
+
+
+def _whiten(A: np.ndarray, W: np.ndarray, Theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(W^{-1/2} A W^{1/2}, W^{1/2} Θ W^{1/2}, log det W): the problem in coordinates where W = I."""
+    A, W, Theta = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, W, Theta))
+    w, V = np.linalg.eigh(0.5 * (W + W.T))
+    if w.min() <= 1e-10 * max(w.max(), 1e-300):
+        raise ValueError(f"W_tilde is singular (eigenvalues {w}): the bound needs a full-rank update noise")
+    Wh, Wih = (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+    T = Wh @ Theta @ Wh
+    return Wih @ A @ Wh, 0.5 * (T + T.T), float(np.sum(np.log(w)))
+
+
+def _lmis(cp: Any, A1: np.ndarray, P: Any, Pi: Any) -> list:
+    n = A1.shape[0]
+    M = A1 @ P @ A1.T + np.eye(n)
+    Z = cp.bmat([[P - Pi, P @ A1.T], [A1 @ P, M]])
+    return [M - P >> 0, 0.5 * (Z + Z.T) >> 0]
+
+
+def _solve(prob: Any, what: str = "") -> float | None:
+    """Objective value; None where the solver finds the problem infeasible."""
+    import cvxpy as cp
+
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as e:
+        raise RuntimeError(f"rate-cost SDP{what}: the solver failed (a rate very near the minimum "
+                           f"gives a huge, ill-conditioned cost): {e}") from None
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        return None
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise RuntimeError(f"rate-cost SDP{what}: solver status {prob.status}")
+    return float(prob.value)
+
+
+def min_stabilizing_rate(A: np.ndarray) -> tuple[float, bool]:
+    """(Σ log₂|λ| over the eigenvalues of A with |λ| ≥ 1, whether there is any): below that rate, and at it
+    when there is such an eigenvalue, no code keeps the cost finite (data-rate theorem)."""
+    lam = np.abs(np.linalg.eigvals(np.atleast_2d(A)))
+    big = lam >= 1.0 - 1e-9
+    return float(np.sum(np.log2(np.maximum(lam[big], 1.0)))), bool(big.any())
+
+
+def rate_cost(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rates: Sequence[float]) -> list[float]:
+    """min tr(Θ P) at directed information ≤ R bits per slot, for each R (inf where infeasible).
+
+    For a fully observed x' = A x + B u + w, w ~ N(0, W) (W ≻ 0). The problem is
+    built once, with R as a parameter, and solved per rate.
+    """
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    r_min, marginal = min_stabilizing_rate(A)  # the raw A: whitening blurs A4's Jordan blocks
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    R = cp.Parameter(nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.trace(T1 @ P)), _lmis(cp, A1, P, Pi) + [-0.5 * cp.log_det(Pi) <= R * LN2])
+    out = []
+    for r in rates:
+        r = float(r)
+        if not r >= 0 or math.isinf(r):
+            raise ValueError(f"rate {r!r}: expected a finite number of bits per slot >= 0")
+        if r < r_min or (r == r_min and marginal):  # below the data-rate theorem's minimum: no finite cost
+            out.append(math.inf)
+            continue
+        R.value = r
+        v = _solve(prob, f" at R = {r:g} bits per slot")
+        out.append(math.inf if v is None else max(v, 0.0))
+    return out
+
+
+def min_rate(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, D: float) -> float:
+    """The dual form: least directed information (bits per slot) with tr(Θ P) ≤ D (inf if infeasible)."""
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    prob = cp.Problem(cp.Minimize(-0.5 * cp.log_det(Pi) / LN2), _lmis(cp, A1, P, Pi) + [cp.trace(T1 @ P) <= D])
+    v = _solve(prob, f" at D = {D:g}")
+    return math.inf if v is None else max(v, 0.0)
+
+
+def scalar_rate_sdp(a: float, sigma2: float, theta: float, D: float) -> float:
+    """The scalar SDP built directly (no whitening): min ½ log₂(σ²/π) s.t. θp ≤ D, p ≤ a²p + σ²,
+    [[p − π, ap], [ap, a²p + σ²]] ⪰ 0. Its closed form is `scalar_rate_closed_form`."""
+    import cvxpy as cp
+
+    p, pi = cp.Variable(), cp.Variable()
+    M = cp.reshape(cp.hstack([p - pi, a * p, a * p, a * a * p + sigma2]), (2, 2), order="C")
+    cons = [p <= a * a * p + sigma2, M >> 0, theta * p <= D]
+    prob = cp.Problem(cp.Minimize(0.5 * (math.log(sigma2) - cp.log(pi)) / LN2), cons)
+    v = _solve(prob)
+    return math.inf if v is None else max(v, 0.0)
+
+
+def scalar_rate_closed_form(a: float, sigma2: float, theta: float, D: float) -> float:
+    """R(D) = max(0, ½ log₂(a² + σ²θ/D)) for x' = a x + u + w, w ~ N(0, σ²), cost θ·E(x − x̌)²."""
+    return max(0.0, 0.5 * math.log2(a * a + sigma2 * theta / D))
+
+
+def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[float]:
+    """J_lb(R) = J_uc + min tr(Θ P) for each rate R (bits per slot over all sensors); inf if infeasible.
+
+    `src`: a Scenario, a tuple (plant, C, W) (see `steady_state`) or a `steady_state` result.
+    """
+    ss = src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+    return [ss["J_uc"] + v for v in rate_cost(ss["A_ctl"], ss["W_tilde"], ss["theta"], rates)]
+
+
+def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES) -> dict:
+    """J_uc and J_lb(R) for every regime of `scn` (see `regimes`), with what each one bounds."""
+    t0 = time.perf_counter()
+    rows = []
+    for name in regimes(scn):
+        ss = steady_state(scn, name)
+        rows.append({"regime": name, "sigma2": ss["sigma2"], "J_uc": ss["J_uc"],
+                     "J_lb": lower_bound(ss, rates), "meaning": _meaning(name)})
+    return {"scenario": scn.name, "sensors": scn.S, "rates": [float(r) for r in rates], "regimes": rows,
+            "solve_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def add_bound_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `bound` on the subparsers of `scc-net`; returns its parser."""
+    p = subparsers.add_parser("bound", help="steady-state rate-cost lower bound J_lb(R) per noise regime", description=(
+        "Print J_uc (the uncompressed steady-state LQG cost, from the steady-state Kalman filter) and the "
+        "rate-cost lower bound J_lb(R) (Tanaka et al., TAC 2017/2018) at R bits per slot over all sensors, "
+        "with every observation at one encoder, for each noise regime: good (a valid lower bound for the "
+        "switching system), bad (its worst regime, not a lower bound) and, for a schedule, each segment."))
+    p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
+                   help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
+    p.add_argument("--rates", default=",".join(f"{r:g}" for r in DEFAULT_RATES), metavar="R1,R2,...",
+                   help="bits per slot over all sensors, comma-separated (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    return p
+
+
+def _parse_rates(text: str) -> list[float]:
+    try:
+        rates = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        rates = []
+    if not rates or any(not (r > 0 and math.isfinite(r)) for r in rates):
+        raise ValueError(f"--rates {text!r}: expected comma-separated positive numbers of bits per slot")
+    return rates
+
+
+def _fmt(v: float) -> str:
+    return "inf" if math.isinf(v) else f"{v:.2f}"
+
+
+def format_table(res: dict) -> str:
+    rates, rows = res["rates"], res["regimes"]
+    head = ["regime", "sigma2", "J_uc"] + [f"R={r:g}" for r in rates]
+    body = [[r["regime"], ",".join(f"{v:g}" for v in r["sigma2"]), _fmt(r["J_uc"])] + [_fmt(v) for v in r["J_lb"]]
+            for r in rows]
+    w = [max(len(x[i]) for x in [head] + body) for i in range(len(head))]
+    line = lambda cells: "  ".join(c.ljust(w[0]) if i == 0 else c.rjust(w[i]) for i, c in enumerate(cells))
+    title = (f"rate-cost lower bound, {res['scenario']}: J_lb(R) at R bits per slot over all {res['sensors']} "
+             f"sensor(s), every observation at one encoder (valid for distributed encoders); "
+             f"J_uc from the steady-state Kalman filter")
+    out = [title, line(head)]
+    out += [line(b) for b in body]
+    out += [f"{r['regime']}: {r['meaning']}" for r in rows if not r["regime"].startswith("seg")]
+    if any(r["regime"].startswith("seg") for r in rows):
+        out.append(f"seg1..: {REGIME_MEANING['seg']}")
+    out.append(f"({sum(len(r['J_lb']) for r in rows)} SDPs in {res['solve_s']:.2f} s)")
+    return "\n".join(out)
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    """`scc-net bound`: the table (or JSON, inf as null); 2 and one line on stderr on a bad argument."""
+    try:
+        rates = _parse_rates(args.rates)
+        res = bound_table(load(args.scenario), rates)
+    except (ScenarioError, ValueError, RuntimeError) as e:
+        print(f"scc-net: error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        for r in res["regimes"]:
+            r["J_lb"] = [None if math.isinf(v) else v for v in r["J_lb"]]
+        print(json.dumps(res), flush=True)
+    else:
+        print(format_table(res), flush=True)
+    return 0

@@ -1,0 +1,125 @@
+"""Steady-state rate-cost lower bound (scc_net.bound, issue 7)."""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from scc_net import bound, scenario
+from scc_net.plant import Plant
+
+C8 = np.random.default_rng(0).uniform(-0.2, 0.2, (8, 8))
+
+
+@pytest.fixture(scope="module")
+def ss1():
+    return bound.steady_state((Plant(), C8, 1.0))
+
+
+@pytest.fixture(scope="module")
+def ss30():
+    return bound.steady_state((Plant(), C8, 30.0))
+
+
+def test_expected_numbers(ss1, ss30):
+    """The issue's numbers (spec: 0.5 %; these match to 1e-4)."""
+    assert ss1["J_uc"] == pytest.approx(129.61, rel=1e-4)
+    assert ss30["J_uc"] == pytest.approx(405.16, rel=1e-4)
+    assert bound.lower_bound(ss1, [1, 3]) == pytest.approx([142.75, 131.36], rel=1e-4)
+    assert bound.lower_bound(ss30, [3]) == pytest.approx([409.00], rel=1e-4)
+
+
+def test_w_tilde_is_the_filter_update(ss1):
+    """W̃ = (L Sᵢ Lᵀ)_ctl = (P⁻ − P)_ctl, symmetric positive definite."""
+    W = ss1["W_tilde"]
+    assert np.allclose(W, (ss1["P_pred"] - ss1["P"])[:4, :4], atol=1e-9)
+    assert np.allclose(W, W.T) and np.linalg.eigvalsh(W).min() > 0
+
+
+@pytest.mark.parametrize("D", [0.2, 0.5, 1.0, 2.0, 5.0, 20.0])
+def test_scalar_closed_form(D):
+    """R(D) = ½ log₂(a² + σ²θ/D) for a = 1.2, σ² = 1, θ = 2: the scalar SDP built directly and the general one."""
+    a, s2, th = 1.2, 1.0, 2.0
+    R = bound.scalar_rate_closed_form(a, s2, th, D)
+    assert bound.scalar_rate_sdp(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
+    assert bound.min_rate(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
+    # the inverse, through the whitened rate_cost: D(R) = σ²θ / (4^R − a²)
+    assert bound.rate_cost(a, s2, th, [R])[0] == pytest.approx(D, rel=1e-5)
+
+
+def test_scalar_edges():
+    # stable a: zero rate costs the open-loop error variance σ²θ/(1 − a²); R(D) clips at 0
+    assert bound.rate_cost(0.5, 1.0, 2.0, [0.0])[0] == pytest.approx(2.0 / 0.75, rel=1e-6)
+    assert bound.scalar_rate_sdp(0.5, 1.0, 2.0, 10.0) == pytest.approx(0.0, abs=1e-6)
+    # unstable a: below log₂|a| no finite cost (data-rate theorem)
+    assert bound.rate_cost(1.2, 1.0, 2.0, [0.99 * math.log2(1.2)]) == [math.inf]
+    with pytest.raises(ValueError):
+        bound.rate_cost(1.2, 1.0, 2.0, [-1.0])
+
+
+def test_monotone_and_above_j_uc():
+    ss = bound.steady_state(scenario.load("paper-single"), "good")
+    rates = [0.25, 0.5, 1, 2, 4, 8, 16, 24]
+    lb = bound.lower_bound(ss, rates)
+    assert all(v >= ss["J_uc"] for v in lb)
+    assert all(b <= a * (1 + 1e-7) for a, b in itertools.pairwise(lb))
+    assert lb[0] > 1.2 * ss["J_uc"] and lb[-1] == pytest.approx(ss["J_uc"], rel=1e-6)
+    assert bound.lower_bound(ss, [0.0]) == [math.inf]  # A4's eigenvalues are all 1
+
+
+def test_stacked_sensors_match_matrices():
+    """A Scenario regime is the stacked C with block-diagonal W."""
+    scn = scenario.load("paper-multi")
+    s2 = bound.regimes(scn)["seg1"]
+    assert s2 == (1.0, 30.0, 1.0, 30.0)
+    a = bound.steady_state(scn, "seg1")
+    b = bound.steady_state((scn.plant(), [s.C for s in scn.sensors], list(s2)))
+    assert a["J_uc"] == pytest.approx(b["J_uc"], rel=1e-12)
+    assert np.allclose(a["W_tilde"], b["W_tilde"])
+    with pytest.raises(ValueError):
+        bound.steady_state(scn, "nope")
+
+
+def _cli(capsys, *argv):
+    ap = argparse.ArgumentParser(prog="scc-net")
+    bound.add_bound_parser(ap.add_subparsers(dest="cmd"))
+    rc = bound.cmd_bound(ap.parse_args(["bound", *argv]))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("preset,names", [("paper-single", ["good", "bad"]),
+                                          ("paper-multi", ["good", "bad", "seg1", "seg2", "seg3", "seg4"])])
+def test_cli_table(capsys, preset, names):
+    rc, out, err = _cli(capsys, "--scenario", preset, "--rates", "1,3")
+    assert rc == 0, err
+    lines = out.splitlines()
+    head = next(i for i, l in enumerate(lines) if l.split()[:3] == ["regime", "sigma2", "J_uc"])
+    assert lines[head].split()[3:] == ["R=1", "R=3"]
+    rows = [l.split() for l in lines[head + 1: head + 1 + len(names)]]
+    assert [r[0] for r in rows] == names
+    for r in rows:
+        j_uc, j1, j3 = map(float, r[2:5])
+        assert j1 >= j3 >= j_uc > 0
+    assert "good: valid lower bound" in out and "bad: NOT a lower bound" in out
+
+
+def test_cli_json_orders_regimes(capsys):
+    rc, out, err = _cli(capsys, "--scenario", "paper-multi", "--rates", "0.5,2", "--json")
+    assert rc == 0, err
+    res = json.loads(out)
+    rows = {r["regime"]: r for r in res["regimes"]}
+    assert res["rates"] == [0.5, 2.0] and res["sensors"] == 4
+    for k in range(2):  # all-good <= every segment <= all-bad
+        for name in ("seg1", "seg2", "seg3", "seg4"):
+            assert rows["good"]["J_lb"][k] <= rows[name]["J_lb"][k] <= rows["bad"]["J_lb"][k]
+
+
+@pytest.mark.parametrize("rates", ["a,b", "0", "-1,2", ""])
+def test_cli_bad_rates(capsys, rates):
+    rc, out, err = _cli(capsys, "--scenario", "paper-single", f"--rates={rates}")
+    assert rc == 2 and err.startswith("scc-net: error: --rates") and out == ""
