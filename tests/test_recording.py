@@ -182,3 +182,23 @@ async def _replay_and_listen(rec, ep) -> dict[int, bytes]:
 def _free_port() -> int:
     from scc_net.emulator import free_port
     return free_port()
+
+
+def test_shipped_sample_verifies_against_current_code():
+    """recordings/samples/ must stay decodable by today's codecs, filter and controller, bit for bit."""
+    sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
+    rec = recording.read(sample)
+    assert rec.truncated is None and rec.complete_slots == 100
+    res = replay.verify(rec)
+    assert res["ok"], res["first_mismatches"]
+    m = replay.info(rec)["metrics"]
+    sim_args = ["sim", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "6", "--slots", "100",
+                "--seed", "1", "--episodes", "1", "--json", "--no-progress"]
+    import contextlib
+    import io
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(sim_args) == 0
+    ref = json.loads(buf.getvalue())
+    assert m["codewords_sha256"] == ref["codewords_sha256"]
+    assert m["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
