@@ -88,8 +88,9 @@ class Inbox:
         if timeout <= 0:
             return None
         try:
-            return await asyncio.wait_for(self.q.get(), timeout)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout):  # no extra task per message, unlike wait_for
+                return await self.q.get()
+        except TimeoutError:
             if deadline is None:
                 raise TimeoutError(f"no message on {self.suffix} for slot {slot} within {LOCKSTEP_TIMEOUT:.0f} s") from None
             return None
