@@ -206,6 +206,8 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
         bar.close()
         watcher.cancel()
     finally:
+        for t in asyncio.all_tasks() - {asyncio.current_task()}:
+            t.cancel()  # the child watcher and any readiness wait, before the session goes
         node.put("ctl", wire.encode_json(0, {"cmd": "stop"}))
         _reap(procs)
         node.close()
@@ -224,11 +226,14 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
 
 
 async def _first(main, watcher: asyncio.Task):
-    """Run `main` unless the child watcher raises first."""
+    """Run `main` unless the child watcher raises first; on cancellation (Ctrl-C) cancel `main` too."""
     task = asyncio.ensure_future(main)
-    done, _ = await asyncio.wait([task, watcher], return_when=asyncio.FIRST_COMPLETED)
+    try:
+        done, _ = await asyncio.wait([task, watcher], return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        if not task.done():
+            task.cancel()
     if watcher in done:
-        task.cancel()
         watcher.result()
     return task.result()
 
