@@ -21,7 +21,7 @@ from .kalman import kf_predict, kf_update
 from .policies import RatePolicy
 from .rng import draw_tapes
 from .scenario import MAX_BITS, Scenario
-from .sim import System, observation, reset, slot_noise, step
+from .sim import System, noise_variance, observation, reset, slot_noise, step
 
 LEVELS = ("L1", "L2", "L3")
 
@@ -60,7 +60,7 @@ def collect(scn: Scenario, seed: int, episodes: int, slots: int) -> Trajectories
         for t in range(slots):
             noise = slot_noise(tapes, t)
             nxt, out = step(sys_, st, r, noise)
-            var = torch.where(noise.bad, sys_.bad, sys_.good)[:, :1].expand(-1, out.y[0].shape[1])
+            var = noise_variance(sys_, noise.bad)[:, :1].expand(-1, out.y[0].shape[1])
             for k, v in (("y", out.y[0]), ("w", var), ("x", st.x), ("x_post", st.x_post), ("P_post", st.P_post),
                          ("x_des", st.x_des), ("u_prev", u_prev), ("x_des_prev", x_des_prev)):
                 keep[k].append(v.clone())
