@@ -20,11 +20,10 @@ from typing import Sequence
 import torch
 
 from . import __version__
-from .codecs import SCHEMES
 from .policies import POLICIES
 from .rng import draw_tapes
 from .scenario import PRESETS, ScenarioError, dumps, load
-from .schemes import build
+from .schemes import SCHEMES, build
 from .sim import Rollout, metrics, rollout
 
 
@@ -33,6 +32,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--scheme", default="dpcm", choices=SCHEMES, help="codec scheme (default: %(default)s)")
+    p.add_argument("--models", type=Path, default=None, metavar="DIR",
+                   help="trained checkpoints for the learned schemes ae-l1 ... gru-l3 (default: the shipped models/)")
     p.add_argument("--policy", choices=POLICIES, default=None,
                    help="rate policy (default: fixed with --rate, equal with --budget)")
     p.add_argument("--rate", type=int, default=None, metavar="r",
@@ -57,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes (default: %(default)s)")
     sim.add_argument("--batch", type=int, default=256, metavar="B", help="episodes stepped together (default: %(default)s)")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    sim.add_argument("--no-paired", action="store_true",
+                     help="skip the uncompressed run on the same noise behind lqr_cost_excess (cost minus uc's)")
 
     run = sub.add_parser("run", help="multi-process emulation over Zenoh", description=(
         "Spawn the plant, one sensor per sensor, the link shim, fusion, controller and rate agent as separate "
@@ -116,8 +119,38 @@ def _parser() -> argparse.ArgumentParser:
     show = scn_sub.add_parser("show", help="print a preset or file as TOML that --scenario accepts back")
     show.add_argument("name", metavar="NAME|FILE")
 
+    tr = sub.add_parser("train", help="train codecs (and, later, rate agents)")
+    tr_sub = tr.add_subparsers(dest="train_cmd", metavar="WHAT")
+    tc = tr_sub.add_parser("codec", help="train one sensor's AE or GRU-AE codec at one semantic level", description=(
+        "Train sensor k's codec alone (as in the paper) at level L1 (reconstruction of y, offline on uncompressed "
+        "trajectories), L2 (state estimation through the differentiable Kalman filter fed the decoder's W-hat, "
+        "offline) or L3 (LQR cost of closed-loop rollouts, backpropagated through time). Bits per element are drawn "
+        "from 1..6 per episode, so one codec serves every rate. A fixed noise schedule is replaced by the Markov "
+        "chain between its two regimes for training. Writes <out>/<scenario>/<arch>-<level>/s<k>.pt with a JSON "
+        "card, a training-curve CSV and PNG; a checkpoint (.ckpt) every --eval-every steps makes an interrupted "
+        "run resume where it stopped when started again with the same arguments."))
+    tc.add_argument("--scenario", default="paper-single", metavar="NAME|FILE", help="(default: %(default)s)")
+    tc.add_argument("--sensor", type=int, default=0, metavar="k", help="sensor index (default: %(default)s)")
+    tc.add_argument("--arch", choices=("gru", "ae"), default="gru", help="GRU-AE or AE (default: %(default)s)")
+    tc.add_argument("--level", choices=("L1", "L2", "L3"), default="L1", help="semantic level (default: %(default)s)")
+    tc.add_argument("--size", choices=("small", "paper"), default="small",
+                    help="widths: small 64/128/64 GRU 64, or the paper's 512/2048/512 GRU 512 (default: %(default)s)")
+    tc.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (default: L1 300, L2 200, L3 150)")
+    tc.add_argument("--batch", type=int, default=64, metavar="B", help="episodes per step (default: %(default)s)")
+    tc.add_argument("--slots", type=int, default=100, metavar="T", help="slots per training rollout (default: %(default)s)")
+    tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
+    tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
+    tc.add_argument("--init", default="auto", metavar="auto|none|PATH",
+                    help="initial weights: auto = the level below's checkpoint of the same arch in --out if there "
+                         "is one (L2 from L1, L3 from L2), none = random (default: %(default)s)")
+    tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
+    tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
+    tc.add_argument("--no-progress", action="store_true")
+
     from .bound import add_bound_parser
     from .plots import add_plot_parser
+    from .reproduce import add_reproduce_parser
+    add_reproduce_parser(sub)
     from .viewer import add_view_parser
     add_plot_parser(sub)
     add_view_parser(sub)
@@ -130,18 +163,28 @@ def run_sim(args: argparse.Namespace) -> dict:
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1 or args.episodes < 1 or args.batch < 1:
         raise ValueError("--slots, --episodes and --batch: expected positive integers")
-    system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget)
+    system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models)
+    paired = None if args.scheme == "uc" or args.no_paired else build(scn, "uc", rate=0)
     parts: list[Rollout] = []
+    uc_cost: list[torch.Tensor] = []
     for first in range(0, args.episodes, args.batch):
         n = min(args.batch, args.episodes - first)
         tapes = draw_tapes(scn, args.seed, n, slots, first_episode=first)
         parts.append(rollout(system, policy, tapes, slots, progress=not args.no_progress))
+        if paired is not None:  # the same noise, uncompressed: common random numbers
+            uc_cost.append(rollout(*paired, tapes, slots, hash_codewords=False).cost)
     ro = Rollout(
         cost=torch.cat([p.cost for p in parts]), est=torch.cat([p.est for p in parts]),
         rec=torch.cat([p.rec for p in parts]), bits=torch.cat([p.bits for p in parts]),
         codewords=[w for p in parts for w in p.codewords], traj=None,
     )
     out = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **metrics(ro, args.seed, slots)}
+    if args.scheme == "uc":
+        out |= {"lqr_cost_excess": 0.0, "lqr_cost_excess_sem": 0.0 if args.episodes > 1 else None}
+    elif paired is not None:
+        ex = ro.cost - torch.cat(uc_cost)
+        out |= {"lqr_cost_excess": float(ex.mean()),
+                "lqr_cost_excess_sem": float(ex.std() / len(ex) ** 0.5) if len(ex) > 1 else None}
     out["budget_met"] = bool(out["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
     return out
 
@@ -156,7 +199,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1:
         raise ValueError("--slots: expected a positive integer")
-    system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget)  # validates the combination
+    system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models)  # validates it all
     faults = {}
     for f in args.fault:
         s, _, kind = f.partition("=")
@@ -171,7 +214,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
         run_id=run_id, record=record, scenario=tomllib.loads(dumps(scn)), scheme=args.scheme,
         policy=args.policy, rate=args.rate, budget=args.budget, slots=slots, seed=args.seed, mode=args.mode,
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
-        over_budget=args.over_budget,
+        over_budget=args.over_budget, models=str(args.models.resolve()) if args.models else None,
     )
     live = None
     if args.rerun:
@@ -216,6 +259,22 @@ def run_recording_cmd(args: argparse.Namespace) -> int:
     return 0 if m.get("ok", True) else 1
 
 
+def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
+    from .models import DEFAULT_MODELS
+    from .train import TrainConfig, train_codec
+
+    if args.train_cmd != "codec":
+        raise ValueError("train: expected `scc-net train codec ...` (see --help)")
+    torch.set_num_threads(1) if args.size == "small" else None  # small nets: threads cost more than they give
+    cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
+                      steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
+                      eval_every=args.eval_every, init=args.init)
+    card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
+    print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",
+                                           "final_heldout_loss")}))
+    return 0
+
+
 def _emit(m: dict, as_json: bool) -> None:
     print(json.dumps(m), flush=True) if as_json else _print_table(m)
 
@@ -245,6 +304,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "bound":
             from .bound import cmd_bound
             return cmd_bound(args)
+        if args.cmd == "reproduce":
+            from .reproduce import cmd_reproduce
+            return cmd_reproduce(args)
+        if args.cmd == "train":
+            return cmd_train(args, list(argv) if argv is not None else sys.argv[1:])
         if args.cmd in ("sim", "run"):
             m = run_sim(args) if args.cmd == "sim" else run_emulation(args)
             if m is not None:

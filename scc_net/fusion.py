@@ -35,8 +35,8 @@ def received_rate(codec: Codec, cw: wire.Codeword, status: wire.RxStatus, grante
 
 
 class FusionCentre:
-    def __init__(self, scn: Scenario, scheme: str, x0: torch.Tensor):
-        self.sys = System(scn, codecs_for(scheme, scn), budget=0.0)
+    def __init__(self, scn: Scenario, scheme: str, x0: torch.Tensor, models: str | None = None):
+        self.sys = System(scn, codecs_for(scheme, scn, models), budget=0.0)
         self.S = scn.S
         self.dec = [c.init_state(x0)[1] for c in self.sys.codecs]
         self.x_prior = x0

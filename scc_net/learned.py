@@ -34,13 +34,15 @@ def mlp(n_in: int, widths: tuple[int, ...]) -> nn.Sequential:
 class LearnedCodec(nn.Module, Codec):
     """GRU-AE (recurrent=True) or AE (recurrent=False) for one sensor."""
 
-    def __init__(self, n_y: int, n_z: int, size: str = "small", recurrent: bool = True, y_scale: float = 1.0):
+    def __init__(self, n_y: int, n_z: int, size: str = "small", recurrent: bool = True, y_scale: float = 1.0,
+                 learned_w: bool = True):
         nn.Module.__init__(self)
         Codec.__init__(self, n_y, n_z)
         if size not in SIZES:
             raise ValueError(f"size: expected one of {', '.join(SIZES)}, got {size!r}")
         enc_w, hid, dec_w = SIZES[size]
-        self.size, self.recurrent, self.hidden = size, recurrent, hid
+        # learned_w False (L1 codecs): the decoder's Ŵ head is not trained, so the filter gets the known W.
+        self.size, self.recurrent, self.hidden, self.learned_w = size, recurrent, hid, learned_w
         self.register_buffer("y_scale", torch.tensor(float(y_scale), dtype=torch.float64))
         self.enc_in = mlp(2 * n_y + n_z, enc_w)
         self.enc_gru = nn.GRUCell(enc_w[-1], hid) if recurrent else None
@@ -75,5 +77,5 @@ class LearnedCodec(nn.Module, Codec):
             f = h = self.dec_gru(f, h)
         out = self.dec_out(f)
         y_hat = out[:, : self.n_y] * self.y_scale
-        w_hat = nn.functional.softplus(out[:, self.n_y:]) * self.y_scale**2 + 1e-6
+        w_hat = nn.functional.softplus(out[:, self.n_y:]) * self.y_scale**2 + 1e-6 if self.learned_w else w
         return Decoded(y_hat, w_hat), h

@@ -39,7 +39,7 @@ def verify(rec: Recording) -> dict:
     scn = spec.scn()
     T, S = rec.complete_slots, scn.S
     x0 = torch.as_tensor(initial_state(scn, spec.seed, 0)).unsqueeze(0)
-    fc = FusionCentre(scn, spec.scheme, x0)
+    fc = FusionCentre(scn, spec.scheme, x0, spec.models)
     ctl = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
     by: dict[tuple[str, int], bytes] = {}
     rx: dict[tuple[int, int], bytes] = {}

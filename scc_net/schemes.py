@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .codecs import SCHEMES, Codec, Uncompressed, make_codec
+from pathlib import Path
+
+from .codecs import SCHEMES as CLASSICAL, Codec, Uncompressed, make_codec
+from .models import LEARNED_SCHEMES, load_scheme
 from .policies import Fixed, RatePolicy, make_policy
 from .rng import draw_tapes
 from .scenario import Scenario, dumps
@@ -18,6 +21,8 @@ from .sim import System, rollout
 PCA_FIT_SEED = 2**31 - 1
 PCA_FIT_EPISODES = 16
 
+
+SCHEMES = CLASSICAL + LEARNED_SCHEMES
 
 _PCA_CACHE: dict[str, list[np.ndarray]] = {}
 
@@ -39,9 +44,12 @@ def _collect_uc(scn: Scenario) -> list[np.ndarray]:
     return [y[:, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def codecs_for(scheme: str, scn: Scenario) -> list[Codec]:
+def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[Codec]:
+    """One codec per sensor; learned schemes load <models>/<scenario>/<scheme>/s<k>.pt (default: models/)."""
     if scheme not in SCHEMES:
         raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
+    if scheme in LEARNED_SCHEMES:
+        return list(load_scheme(scheme, scn, models))
     kw = {"fit_data": pca_fit_data(scn)} if scheme == "pca" else {}
     return [make_codec(scheme, scn, s, **kw) for s in range(scn.S)]
 
@@ -66,11 +74,11 @@ def resolve_policy(
 
 
 def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | None = None,
-          budget: float | None = None) -> tuple[System, RatePolicy]:
+          budget: float | None = None, models: Path | str | None = None) -> tuple[System, RatePolicy]:
     pol, R = resolve_policy(scn, policy, rate, budget)
-    return System(scn, codecs_for(scheme, scn), budget=R, control=scheme != "no-control"), pol
+    return System(scn, codecs_for(scheme, scn, models), budget=R, control=scheme != "no-control"), pol
 
 
-def codec_for(scheme: str, scn: Scenario, s: int) -> Codec:
+def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = None) -> Codec:
     """The codec of one sensor (what a sensor service, or the fusion for one link, runs)."""
-    return codecs_for(scheme, scn)[s]
+    return codecs_for(scheme, scn, models)[s]

@@ -49,6 +49,7 @@ class RunSpec:
     faults: dict[str, str] = field(default_factory=dict)  # sensor index -> garbage | over-budget | slow:SECONDS
     over_budget: str = "drop"  # drop | truncate (prefix-decodable codecs only)
     record: str | None = None  # MCAP path: the recorder service runs when set
+    models: str | None = None  # checkpoint folder of the learned schemes (None: the shipped models/)
 
     def scn(self) -> Scenario:
         return parse(self.scenario)

@@ -12,6 +12,8 @@ serves every rate.
 from __future__ import annotations
 
 import dataclasses
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,6 +34,15 @@ def single_sensor(scn: Scenario, s: int) -> Scenario:
     if noise.model == "schedule":
         noise = dataclasses.replace(noise, segments=tuple((n, (bad[s],)) for n, bad in noise.segments))
     return dataclasses.replace(scn, sensors=(scn.sensors[s],), noise=noise)
+
+
+def training_scenario(scn: Scenario, s: int) -> Scenario:
+    """What sensor s's codec trains on: s alone, and a fixed noise schedule replaced by the Markov chain
+    between the same two regimes, so that short training rollouts see both (the codec takes W as input)."""
+    one = single_sensor(scn, s)
+    if one.noise.model == "schedule":
+        one = dataclasses.replace(one, noise=dataclasses.replace(one.noise, model="markov", segments=()))
+    return one
 
 
 @dataclasses.dataclass
@@ -73,24 +84,30 @@ def random_rates(episodes: int, gen: torch.Generator) -> torch.Tensor:
     return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
 
 
-def _codec_pass(codec: Codec, data: Trajectories, r: torch.Tensor):
-    E, T, _ = data.y.shape
+def _codec_pass(codec: Codec, data: Trajectories, r: torch.Tensor, t0: int = 0, window: int | None = None):
+    """Decoded slots t0 .. t0+window−1; slots before t0 only warm the codec's state up (no gradient):
+    truncated backpropagation through time over a window of a full-length episode."""
+    T = data.y.shape[1]
+    window = T - t0 if window is None else window
     enc, dec = codec.init_state(data.x[:, 0])
-    for t in range(T):
-        q, enc = codec.encode(data.y[:, t], data.w[:, t], r, enc)
-        d, dec = codec.decode(q, data.w[:, t], r, dec)
-        yield t, d
+    for t in range(t0 + window):
+        with torch.set_grad_enabled(t >= t0 and torch.is_grad_enabled()):
+            q, enc = codec.encode(data.y[:, t], data.w[:, t], r, enc)
+            d, dec = codec.decode(q, data.w[:, t], r, dec)
+        if t >= t0:
+            yield t, d
 
 
-def l1_loss(codec: Codec, data: Trajectories, r: torch.Tensor) -> torch.Tensor:
-    errs = [((data.y[:, t] - d.y_hat) ** 2).mean(-1) for t, d in _codec_pass(codec, data, r)]
+def l1_loss(codec: Codec, data: Trajectories, r: torch.Tensor, t0: int = 0, window: int | None = None) -> torch.Tensor:
+    errs = [((data.y[:, t] - d.y_hat) ** 2).mean(-1) for t, d in _codec_pass(codec, data, r, t0, window)]
     return torch.stack(errs, 1).mean()
 
 
-def l2_loss(codec: Codec, scn: Scenario, data: Trajectories, r: torch.Tensor) -> torch.Tensor:
+def l2_loss(codec: Codec, scn: Scenario, data: Trajectories, r: torch.Tensor, t0: int = 0,
+            window: int | None = None) -> torch.Tensor:
     m, C = scn.plant().t, torch.as_tensor(scn.sensors[0].C)
     errs = []
-    for t, d in _codec_pass(codec, data, r):
+    for t, d in _codec_pass(codec, data, r, t0, window):
         if t == 0:
             x_p, P_p = data.x_post[:, 0], data.P_post[:, 0]
         else:
@@ -110,20 +127,233 @@ class PerEpisodeRate(RatePolicy):
         return self.r.unsqueeze(-1), state
 
 
-def l3_loss(codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor) -> torch.Tensor:
-    """Mean LQR cost of closed-loop rollouts with the codec in the loop (BPTT through everything)."""
+def l3_loss(codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
+            first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
+    """Mean LQR cost over slots burn_in .. burn_in+slots−1 of closed-loop rollouts with the codec in the
+    loop, backpropagated through time over those slots (the burn-in runs the same loop without gradient)."""
     sys_ = System(scn, [codec], budget=0.0)
-    tapes = draw_tapes(scn, seed, episodes, slots)
+    tapes = draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode)
     pol = PerEpisodeRate(r)
     st = reset(sys_, torch.as_tensor(tapes.x0))
     cost = torch.zeros(episodes, dtype=torch.float64)
-    for t in range(slots):
+    for t in range(burn_in + slots):
         noise = slot_noise(tapes, t)
         rr, _ = pol.act(observation(st, noise.bad), None)
-        st, out = step(sys_, st, rr, noise)
-        cost = cost + out.cost
+        with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
+            st, out = step(sys_, st, rr, noise)
+        if t >= burn_in:
+            cost = cost + out.cost
     return (cost / slots).mean()
 
 
 def y_scale(data: Trajectories) -> float:
     return float(np.sqrt(float(data.y.var())))
+
+
+# ---------------------------------------------------------------- the training loop behind `scc-net train codec`
+
+HELDOUT_SEED = 2**31 - 2  # held-out episodes, disjoint from every run seed's streams
+DEFAULT_STEPS = {"L1": 300, "L2": 200, "L3": 150}
+DEFAULT_LR = {"L1": 1e-3, "L2": 3e-4, "L3": 3e-4}
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    scenario: str
+    sensor: int
+    arch: str
+    level: str
+    size: str = "small"
+    steps: int | None = None  # None: DEFAULT_STEPS[level]
+    seed: int = 1
+    batch: int = 64
+    slots: int = 100  # backpropagation window, at a random offset in a full-length episode (truncated BPTT)
+    pool: int = 256  # L1/L2: uncompressed full-length training episodes collected once
+    lr: float | None = None
+    eval_every: int = 50
+    heldout: int = 36  # held-out episodes (r = 1..6, six each)
+    init: str = "auto"  # auto | none | PATH
+
+    def __post_init__(self) -> None:
+        from .models import ARCHS
+        if self.arch not in ARCHS:
+            raise ValueError(f"--arch: expected one of {', '.join(ARCHS)}, got {self.arch!r}")
+        if self.level not in LEVELS:
+            raise ValueError(f"--level: expected one of {', '.join(LEVELS)}, got {self.level!r}")
+        self.steps = DEFAULT_STEPS[self.level] if self.steps is None else self.steps
+        self.lr = DEFAULT_LR[self.level] if self.lr is None else self.lr
+        for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout"):
+            if getattr(self, k) < (0 if k == "steps" else 1):
+                raise ValueError(f"--{k.replace('_', '-')}: expected a positive integer, got {getattr(self, k)}")
+
+
+def heldout_rates(n: int) -> torch.Tensor:
+    return torch.arange(n) % MAX_BITS + 1
+
+
+def level_loss(level: str, codec: Codec, scn: Scenario, data: Trajectories | None, r: torch.Tensor,
+               seed: int, first_episode: int, t0: int, window: int) -> torch.Tensor:
+    """The level's loss over slots t0 .. t0+window−1 of full-length episodes (earlier slots: burn-in)."""
+    if level == "L1":
+        return l1_loss(codec, data, r, t0, window)
+    if level == "L2":
+        return l2_loss(codec, scn, data, r, t0, window)
+    return l3_loss(codec, scn, seed, len(r), window, r, first_episode=first_episode, burn_in=t0)
+
+
+def sees_controlled(scn: Scenario) -> bool:
+    return bool(np.any(scn.sensors[0].C[:, :4] != 0))
+
+
+def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEED) -> dict[str, dict[str, float]]:
+    """Full-length closed-loop metrics of a one-sensor codec at each r = 1..6 (no gradient)."""
+    from .policies import Fixed
+    from .sim import rollout
+    out = {}
+    for r in range(1, MAX_BITS + 1):
+        sys_ = System(scn, [codec], budget=float(codec.n_z * r))
+        ro = rollout(sys_, Fixed(r, 1), draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
+        out[str(codec.n_z * r)] = {"lqr_cost": float(ro.cost.mean()), "est_mse": float(ro.est.mean()),
+                                   "rec_mse": float(ro.rec.mean())}
+    return out
+
+
+def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[str] | None = None) -> dict:
+    """Train one sensor's codec at one level; resumable from <out>/s<k>.ckpt, writes s<k>.pt + card + curve."""
+    import subprocess
+    import time
+
+    from tqdm import tqdm
+
+    from . import models
+    from .scenario import load
+
+    full = load(cfg.scenario)
+    if not 0 <= cfg.sensor < full.S:
+        raise ValueError(f"--sensor: expected 0..{full.S - 1} for {full.name!r}, got {cfg.sensor}")
+    scn = training_scenario(full, cfg.sensor)
+    scheme = models.scheme_name(cfg.arch, cfg.level)
+    path = Path(out) / full.name / scheme / f"s{cfg.sensor}.pt"
+    ckpt = path.with_suffix(".ckpt")
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    data = held = None
+    if cfg.level in ("L1", "L2"):
+        data = collect(scn, cfg.seed, cfg.pool, scn.slots)
+        held = collect(scn, HELDOUT_SEED, cfg.heldout, scn.slots)
+    scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
+    window = min(cfg.slots, scn.slots)
+    init_from = None
+    if cfg.init == "auto" and cfg.level != "L1":
+        lower = path.parent.parent / models.scheme_name(cfg.arch, LEVELS[LEVELS.index(cfg.level) - 1]) / path.name
+        init_from = lower if lower.is_file() else None
+    elif cfg.init not in ("auto", "none"):
+        init_from = Path(cfg.init)
+    if init_from is not None:
+        codec, init_meta = models.load(init_from, full, cfg.sensor)
+        if (init_meta["arch"], init_meta["size"]) != (cfg.arch, cfg.size):
+            raise ValueError(f"--init {init_from}: a {init_meta['arch']}/{init_meta['size']} codec, "
+                             f"expected {cfg.arch}/{cfg.size}")
+        codec.train()
+        codec.learned_w = cfg.level != "L1"
+        scale = init_meta["y_scale"]
+    else:
+        codec = models.LearnedCodec(scn.sensors[0].n_y, scn.sensors[0].n_z, size=cfg.size,
+                                    recurrent=models.ARCHS[cfg.arch], y_scale=scale, learned_w=cfg.level != "L1")
+    meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale)
+    note = None
+    steps = cfg.steps
+    if cfg.level == "L3" and not sees_controlled(scn):
+        # The LQR cost does not depend on a sensor that sees only the autonomous vehicle: its L3 gradient
+        # is zero up to rounding, which Adam would amplify into noise. Keep the initial weights.
+        note = "sensor sees only the autonomous vehicle: the L3 loss does not depend on its codec; weights = init"
+        steps = 0
+    opt = torch.optim.Adam(codec.parameters(), lr=cfg.lr)
+    curve: list[dict] = []
+    step, wall = 0, 0.0
+    if ckpt.is_file():
+        blob = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if blob["config"] != dataclasses.asdict(cfg):
+            raise ValueError(f"{ckpt}: a checkpoint of a different configuration; delete it or use the same "
+                             f"arguments ({blob['config']})")
+        codec.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["opt"])
+        gen.set_state(blob["gen"])
+        torch.set_rng_state(blob["torch_rng"])
+        step, curve, wall = blob["step"], blob["curve"], blob["wall"]
+        print(f"train: resuming {ckpt} at step {step}", file=sys.stderr)
+    h_rates = heldout_rates(cfg.heldout)
+
+    def heldout_loss() -> float:
+        with torch.no_grad():
+            return float(level_loss(cfg.level, codec, scn, held, h_rates, HELDOUT_SEED, 0, 0, scn.slots))
+
+    bar = tqdm(total=steps, initial=step, desc=f"train {scheme} s{cfg.sensor}", unit="step", file=sys.stderr,
+               disable=not progress)
+    start = time.perf_counter() - wall
+    while step < steps:
+        r = random_rates(cfg.batch, gen)
+        idx = torch.randint(0, cfg.pool, (cfg.batch,), generator=gen)
+        batch = None if data is None else Trajectories(**{k: v[idx] for k, v in dataclasses.asdict(data).items()})
+        t0 = int(torch.randint(0, scn.slots - window + 1, (), generator=gen))
+        loss = level_loss(cfg.level, codec, scn, batch, r, cfg.seed, step * cfg.batch, t0, window)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(codec.parameters(), 1.0)
+        opt.step()
+        step += 1
+        bar.update()
+        bar.set_postfix(loss=f"{loss.item():.4g}")
+        if step % cfg.eval_every == 0 or step == steps:
+            curve.append({"step": step, "train_loss": loss.item(), "heldout_loss": heldout_loss(),
+                          "wall_s": time.perf_counter() - start})
+            tmp = ckpt.with_suffix(".tmp")
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"config": dataclasses.asdict(cfg), "model": codec.state_dict(), "opt": opt.state_dict(),
+                        "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step, "curve": curve,
+                        "wall": time.perf_counter() - start}, tmp)
+            tmp.replace(ckpt)
+    bar.close()
+    wall = time.perf_counter() - start
+    codec.eval()
+    models.save(path, codec, meta)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    card = {
+        "scheme": scheme, **{k: meta[k] for k in ("scenario", "sensor", "arch", "size", "level", "n_y", "n_z")},
+        "command": "scc-net " + " ".join(argv) if argv else None, "seed": cfg.seed, "git_commit": commit,
+        "config": dataclasses.asdict(cfg), "init_from": str(init_from) if init_from else None,
+        "steps": steps, "wall_time_s": round(wall, 1),
+        "parameters": sum(p.numel() for p in codec.parameters()),
+        "final_heldout_loss": heldout_loss() if cfg.level != "L3" or steps else None,
+        "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
+                         "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
+        "note": note,
+    }
+    models.write_card(path, card)
+    _write_curve(path, curve, f"{full.name} {scheme} sensor {cfg.sensor} ({cfg.size})")
+    ckpt.unlink(missing_ok=True)
+    return card
+
+
+def _write_curve(path: Path, curve: list[dict], title: str) -> None:
+    import csv
+
+    from .plots import plt
+    with open(path.with_suffix(".curve.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "train_loss", "heldout_loss", "wall_s"])
+        w.writeheader()
+        w.writerows(curve)
+    if not curve:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot([c["step"] for c in curve], [c["train_loss"] for c in curve], label="train (last batch)")
+    ax.plot([c["step"] for c in curve], [c["heldout_loss"] for c in curve], label="held-out (r = 1..6)")
+    ax.set(xlabel="step", ylabel="loss", yscale="log", title=title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path.with_suffix(".curve.png"), dpi=110)
+    plt.close(fig)

@@ -18,7 +18,7 @@ from scc_net.service import Context, serve, warm_up
 
 def setup(ctx: Context):
     spec, scn, node = ctx.spec, ctx.scn, ctx.node
-    fc = FusionCentre(scn, spec.scheme, ctx.x0())
+    fc = FusionCentre(scn, spec.scheme, ctx.x0(), spec.models)
     for c in fc.sys.codecs:
         warm_up(c, ctx.x0())
     noise_in, grants, controls = ctx.inbox("plant/noise"), ctx.inbox("rate/grant"), ctx.inbox("controller/u")

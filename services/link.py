@@ -49,7 +49,7 @@ def admit(data: bytes, s: int, t: int, granted: int, truncate: bool) -> tuple[wi
 
 def setup(ctx: Context):
     spec, scn, node = ctx.spec, ctx.scn, ctx.node
-    codecs = codecs_for(spec.scheme, scn)
+    codecs = codecs_for(spec.scheme, scn, spec.models)
     truncate = spec.over_budget == "truncate"
     lost = link_losses(scn, spec.seed, 0, spec.slots)
     grants = ctx.inbox("rate/grant")

@@ -19,7 +19,7 @@ from scc_net.service import Context, as_batch, serve, warm_up
 
 def setup(ctx: Context):
     spec, scn, s = ctx.spec, ctx.scn, ctx.sensor
-    codec = codec_for(spec.scheme, scn, s)
+    codec = codec_for(spec.scheme, scn, s, spec.models)
     warm_up(codec, ctx.x0())
     obs, grants = ctx.inbox(f"plant/obs/{s}"), ctx.inbox("rate/grant")
     fault = spec.faults.get(str(s), "")

@@ -1,0 +1,84 @@
+"""Trained codec checkpoints on disk: where they live, what they hold, and loading them safely.
+
+Layout: <models>/<scenario name>/<scheme>/s<k>.pt with s<k>.json (the card) beside it,
+one file per sensor k. A checkpoint records the sensor it was trained for (N_y, N_z
+and the SHA-256 of its C), so a scenario that does not match is refused by name
+instead of silently decoding garbage.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .learned import LearnedCodec
+from .scenario import Scenario
+
+FORMAT = "scc-net-codec/1"
+ARCHS = {"gru": True, "ae": False}  # arch -> recurrent
+LEVELS = ("L1", "L2", "L3")
+LEARNED_SCHEMES = tuple(f"{a}-{lv.lower()}" for a in ARCHS for lv in LEVELS)
+DEFAULT_MODELS = Path(__file__).resolve().parent.parent / "models"
+
+
+def scheme_name(arch: str, level: str) -> str:
+    return f"{arch}-{level.lower()}"
+
+
+def model_path(models: Path | str | None, scn_name: str, scheme: str, s: int) -> Path:
+    return Path(models or DEFAULT_MODELS) / scn_name / scheme / f"s{s}.pt"
+
+
+def c_digest(C: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
+
+
+def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float) -> dict[str, Any]:
+    sen = scn.sensors[s]
+    return {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
+            "n_y": sen.n_y, "n_z": sen.n_z, "C_sha256": c_digest(sen.C), "y_scale": float(y_scale)}
+
+
+def build_codec(meta: dict[str, Any]) -> LearnedCodec:
+    return LearnedCodec(meta["n_y"], meta["n_z"], size=meta["size"], recurrent=ARCHS[meta["arch"]],
+                        y_scale=meta["y_scale"], learned_w=meta["level"] != "L1")
+
+
+def save(path: Path, codec: LearnedCodec, meta: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"meta": meta, "state_dict": codec.state_dict()}, tmp)
+    tmp.replace(path)  # never a half-written checkpoint
+
+
+def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple[LearnedCodec, dict[str, Any]]:
+    """The codec in `path`; with (scn, s), refuse it unless it was trained for that sensor."""
+    if not path.is_file():
+        raise ValueError(f"{path}: no such checkpoint (train one with `scc-net train codec`, or pass --models DIR)")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    meta = blob.get("meta", {})
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: not an scc-net codec checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
+    if scn is not None and s is not None:
+        sen = scn.sensors[s]
+        for key, want in (("n_y", sen.n_y), ("n_z", sen.n_z), ("C_sha256", c_digest(sen.C))):
+            if meta[key] != want:
+                raise ValueError(f"{path}: trained for sensor {meta['sensor']} of {meta['scenario']!r} with "
+                                 f"{key} = {meta[key]}, but sensor {s} of scenario {scn.name!r} has {key} = {want}")
+    codec = build_codec(meta)
+    codec.load_state_dict(blob["state_dict"])
+    codec.eval()
+    return codec, meta
+
+
+def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[LearnedCodec]:
+    """One trained codec per sensor for a learned scheme such as `gru-l3`."""
+    return [load(model_path(models, scn.name, scheme, s), scn, s)[0] for s in range(scn.S)]
+
+
+def write_card(path: Path, card: dict[str, Any]) -> None:
+    path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")

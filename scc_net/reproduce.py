@@ -1,0 +1,205 @@
+"""`scc-net reproduce compression`: the paper's single-sensor result, next to the classical codecs and the bound.
+
+Every scheme runs on the same noise realizations (seed streams keyed by seed and
+episode), so `lqr_cost_excess` (cost minus the uncompressed cost of the same
+episode) has a far smaller standard error than the cost itself. Writes, into --out:
+
+    compression.json / compression.md   every point: cost, paired excess, est/rec error, bits to the bound
+    claims.md                           the paper's claims and this issue's targets, each held or not
+    compression.png                     reconstruction error, estimation error, LQR cost vs bits per slot
+    trajectories.png                    one episode's paths: uc, no control, each learned codec at 6 bits/slot
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .bound import lower_bound, steady_state
+from .models import LEARNED_SCHEMES
+from .rng import draw_tapes
+from .scenario import MAX_BITS, Scenario, load
+from .schemes import build
+from .sim import rollout
+
+SCENARIO = "paper-single"
+RATED = ("pca", "dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
+COMPRESSED = RATED
+LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
+TRAJ_BITS = 6
+
+
+def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None,
+             uc_cost: np.ndarray | None) -> dict:
+    """One point: means, SEMs and (given uc's per-episode cost on the same noise) the paired excess."""
+    sys_, pol = build(scn, scheme, rate=r, models=models)
+    ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
+    cost = ro.cost.numpy()
+    sem = lambda a: float(a.std(ddof=1) / math.sqrt(len(a)))
+    out = {"scheme": scheme, "r": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
+           "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
+           "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
+    if uc_cost is not None:
+        ex = cost - uc_cost
+        out |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": sem(ex)}
+    return out
+
+
+def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray, R: float) -> float | None:
+    """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
+    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc. None if below grid."""
+    ex = J - J_uc_sim
+    if ex <= bound_excess[-1]:
+        return None  # within the bound's excess at the grid's top rate: closer than we resolve
+    if ex >= bound_excess[0]:
+        return float(R - bound_R[0])  # needs at most the grid's least rate
+    R_lb = float(np.interp(-ex, -bound_excess, bound_R))  # excess falls with R
+    return float(R - R_lb)
+
+
+def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
+                progress: bool = True) -> dict:
+    scn = load(SCENARIO)
+    t0 = time.perf_counter()
+    jobs = [("uc", 0), ("none", 0)] + [(s, r) for s in RATED for r in range(1, MAX_BITS + 1)]
+    rows: list[dict] = []
+    uc_cost = None
+    for scheme, r in tqdm(jobs, desc="reproduce compression", unit="point", file=sys.stderr, disable=not progress):
+        row = evaluate(scn, scheme, r, episodes, seed, models, uc_cost)
+        if scheme == "uc":
+            uc_cost = row["_cost"]
+            row |= {"lqr_cost_excess": 0.0, "lqr_cost_excess_sem": 0.0}
+        rows.append(row)
+    grid = np.geomspace(0.25, 64, 49)
+    bound = []
+    for regime in ("good", "bad"):
+        ss = steady_state(scn, regime)
+        J = np.array(lower_bound(ss, grid))
+        bound.append({"regime": regime, "J_uc": ss["J_uc"], "rates": grid.tolist(), "J_lb": J.tolist()})
+    good = bound[0]
+    J_uc_sim = rows[0]["lqr_cost"]
+    for row in rows:
+        row.pop("_cost")
+        if row["scheme"] in RATED:
+            row["bits_to_bound"] = bits_to_bound(row["lqr_cost"], J_uc_sim, grid,
+                                                 np.array(good["J_lb"]) - good["J_uc"], row["bits_per_slot"])
+    res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
+           "models": str(models) if models else "models/", "rows": rows, "bound": bound,
+           "wall_s": time.perf_counter() - t0}
+    res["claims"] = claims(res)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compression.json").write_text(json.dumps(res, indent=1) + "\n")
+    (out / "compression.md").write_text(table_md(res))
+    (out / "claims.md").write_text(claims_md(res["claims"]))
+    from .plots_repro import compression_figure, trajectory_panels
+    compression_figure(res, out / "compression.png")
+    trajectory_panels(scn, models, seed, TRAJ_BITS, out / "trajectories.png")
+    res["wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def _at(res: dict, scheme: str, bits: float) -> dict:
+    return next(r for r in res["rows"] if r["scheme"] == scheme and abs(r["bits_per_slot"] - bits) < 1e-6)
+
+
+def claims(res: dict) -> list[dict]:
+    """Each paper claim and issue target, checked against the measured rows."""
+    rated = [r for r in res["rows"] if r["scheme"] == "gru-l1"]
+    bits = [r["bits_per_slot"] for r in rated]
+    uc = next(r for r in res["rows"] if r["scheme"] == "uc")["lqr_cost"]
+    out = []
+
+    def add(claim: str, per_bits: list[bool], detail: str) -> None:
+        out.append({"claim": claim, "holds": all(per_bits), "holds_at": f"{sum(per_bits)}/{len(per_bits)} rates",
+                    "detail": detail})
+
+    for lv, m in LEVEL_METRIC.items():
+        ok = [_at(res, f"gru-{lv}", b)[m] < _at(res, f"ae-{lv}", b)[m] for b in bits]
+        add(f"GRU-AE beats AE at {lv.upper()} ({m})", ok, ", ".join(
+            f"{b:.0f}b: {_at(res, f'gru-{lv}', b)[m]:.4g} vs {_at(res, f'ae-{lv}', b)[m]:.4g}" for b in bits))
+    for lv, m in LEVEL_METRIC.items():
+        ok, det = [], []
+        for b in bits:
+            best = min(COMPRESSED, key=lambda s: _at(res, s, b)[m])
+            ok.append(best == f"gru-{lv}")
+            det.append(f"{b:.0f}b: best {best} {_at(res, best, b)[m]:.4g}, gru-{lv} {_at(res, f'gru-{lv}', b)[m]:.4g}")
+        add(f"{lv.upper()} GRU-AE has the lowest {m} among compressed schemes", ok, "; ".join(det))
+    gap = [(_at(res, "gru-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
+    add("L3 GRU-AE LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
+        f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
+        ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap)))
+    add("Target: L3 GRU-AE within 5% of uncompressed at 18 bits/slot", [gap[-1] <= 5.0], f"{gap[-1]:.1f}%")
+    ok = [_at(res, "gru-l3", b)["lqr_cost_excess"] < _at(res, "dpcm", b)["lqr_cost_excess"] for b in bits]
+    add("Target: L3 GRU-AE ahead of dpcm on LQR cost at every rate", ok, ", ".join(
+        f"{b:.0f}b: {_at(res, 'gru-l3', b)['lqr_cost']:.2f} vs {_at(res, 'dpcm', b)['lqr_cost']:.2f}" for b in bits))
+    return out
+
+
+def _pm(v: float | None, s: float | None, nd: int = 2) -> str:
+    return "-" if v is None else (f"{v:.{nd}f}" if s is None else f"{v:.{nd}f} ± {s:.{nd}f}")
+
+
+def table_md(res: dict) -> str:
+    g, b = res["bound"]
+    lines = [f"# Compression on {res['scenario']}: {res['episodes']} episodes x {res['slots']} slots, seed {res['seed']}",
+             "", "lqr_cost_excess = cost minus the uncompressed cost on the same noise (paired). bits_to_bound = "
+             "bits per slot beyond the SDP bound (good regime) for the same excess over uncompressed.", "",
+             "| scheme | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | bits to bound |",
+             "|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        btb = r.get("bits_to_bound")
+        lines.append(f"| {r['scheme']} | {r['bits_per_slot']:.0f} | {_pm(r['lqr_cost'], r['lqr_cost_sem'])} | "
+                     f"{_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])} | {r['est_mse']:.3f} | "
+                     f"{r['rec_mse']:.3f} | {'-' if btb is None else f'{btb:.1f}'} |")
+    at = lambda bd, R: float(np.interp(R, bd["rates"], bd["J_lb"]))
+    lines += ["", f"Bound (steady state, every observation at one encoder): good regime J_uc = {g['J_uc']:.2f}, "
+              + ", ".join(f"J_lb({R}) = {at(g, R):.2f}" for R in (3, 6, 18)) + f"; bad regime J_uc = {b['J_uc']:.2f}, "
+              + ", ".join(f"J_lb({R}) = {at(b, R):.2f}" for R in (3, 6, 18)) + ".", ""]
+    return "\n".join(lines)
+
+
+def claims_md(cl: list[dict]) -> str:
+    lines = ["| claim | holds | where | numbers |", "|---|---|---|---|"]
+    lines += [f"| {c['claim']} | {'yes' if c['holds'] else '**no**'} | {c['holds_at']} | {c['detail']} |" for c in cl]
+    return "\n".join(lines) + "\n"
+
+
+def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression)", description=(
+        "compression: evaluate uc, none, pca, dpcm and AE / GRU-AE at L1-L3 at 3..18 bits per slot on "
+        "paper-single, every scheme on the same noise, and write the table, the claims check and the figures. "
+        "--retrain first retrains every shipped codec (the commands in scc_net/shipped.py) into <out>/models."))
+    p.add_argument("what", choices=("compression",))
+    p.add_argument("--out", type=Path, default=Path("recordings/reproduce"), metavar="DIR",
+                   help="output folder (default: %(default)s)")
+    p.add_argument("--models", type=Path, default=None, metavar="DIR", help="checkpoints (default: the shipped models/)")
+    p.add_argument("--retrain", action="store_true", help="retrain every codec first (into <out>/models)")
+    p.add_argument("--jobs", type=int, default=2, metavar="N", help="parallel training chains with --retrain")
+    p.add_argument("--episodes", type=int, default=200, metavar="E", help="episodes per point (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    if args.episodes < 2:
+        raise ValueError("--episodes: expected at least 2 (standard errors need two)")
+    models = args.models
+    if args.retrain:
+        from .shipped import run_chains
+        models = args.out / "models"
+        wall = run_chains(models, "paper-single", jobs=args.jobs)
+        print(f"reproduce: retrained the paper-single codecs into {models} in {wall:.0f} s", file=sys.stderr)
+    torch.set_num_threads(2)
+    res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress)
+    sys.stdout.write(claims_md(res["claims"]))
+    print(f"reproduce: wrote {args.out}/compression.{{json,md,png}}, claims.md, trajectories.png "
+          f"in {res['wall_s']:.0f} s", file=sys.stderr)
+    return 0

@@ -1,0 +1,54 @@
+"""The training commands behind every checkpoint in models/, and a runner that replays them.
+
+`scc-net reproduce compression --retrain` (and `scc-net train shipped`) run exactly these,
+so a shipped model's card and this list say the same thing. Chains run in order within a
+job (L2 starts from L1's weights, L3 from L2's); independent chains run in parallel.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+SINGLE_STEPS = {"L1": 300, "L2": 200, "L3": 150}
+MULTI_STEPS = {"L1": 150, "L2": 100, "L3": 100}
+L3_BATCH = 32  # online rollouts cost more per episode than the offline levels
+
+
+def chain(scenario: str, sensor: int, arch: str, steps: dict[str, int]) -> list[list[str]]:
+    cmds = []
+    for level in ("L1", "L2", "L3"):
+        cmd = ["train", "codec", "--scenario", scenario, "--sensor", str(sensor), "--arch", arch,
+               "--level", level, "--steps", str(steps[level]), "--seed", "1"]
+        if level == "L3":
+            cmd += ["--batch", str(L3_BATCH)]
+        cmds.append(cmd)
+    return cmds
+
+
+def chains(which: str = "all") -> list[list[list[str]]]:
+    """Independent chains of `scc-net` argument lists: paper-single (GRU, AE), paper-multi (GRU, 4 sensors)."""
+    single = [chain("paper-single", 0, a, SINGLE_STEPS) for a in ("gru", "ae")]
+    multi = [chain("paper-multi", s, "gru", MULTI_STEPS) for s in range(4)]
+    return {"all": single + multi, "paper-single": single, "paper-multi": multi}[which]
+
+
+def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | None = None) -> float:
+    """Run the chains with `jobs` workers, writing into `out`; returns the wall time in seconds."""
+    log_dir = log_dir or out / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    def run(ch: list[list[str]]) -> None:
+        for cmd in ch:
+            name = "-".join(cmd[3:10:2])  # scenario-sensor-arch-level
+            with open(log_dir / f"{name}.log", "w") as log:
+                full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
+                print(" ".join(full[2:]), file=sys.stderr, flush=True)
+                subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True)
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(jobs) as ex:
+        list(ex.map(run, chains(which)))
+    return time.perf_counter() - t0
