@@ -135,7 +135,7 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--level", choices=("L1", "L2", "L3"), default="L1", help="semantic level (default: %(default)s)")
     tc.add_argument("--size", choices=("small", "paper"), default="small",
                     help="widths: small 64/128/64 GRU 64, or the paper's 512/2048/512 GRU 512 (default: %(default)s)")
-    tc.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (default: L1 300, L2 200, L3 150)")
+    tc.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (default: L1 300, L2 200, L3 300)")
     tc.add_argument("--batch", type=int, default=64, metavar="B", help="episodes per step (default: %(default)s)")
     tc.add_argument("--slots", type=int, default=100, metavar="T", help="slots per training rollout (default: %(default)s)")
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")

@@ -39,9 +39,7 @@ def compression_figure(res: dict, path: Path) -> None:
                 ax.plot(R[keep], np.array(bd["J_lb"])[keep], color="tab:purple", ls=ls, lw=1.5,
                         label=f"J_lb(R), {bd['regime']} regime" + (" (lower bound)" if bd["regime"] == "good" else
                                                                     " (not a bound)"))
-            ax.set_ylim(min(res["bound"][0]["J_lb"][-1], uc[m]) * 0.95, uc[m] * 1.6)
-        else:
-            ax.set_yscale("log")
+        ax.set_yscale("log")
         ax.set(xlabel="bits per slot  R = N_z r", title=label, xticks=[3, 6, 9, 12, 15, 18])
         ax.grid(alpha=0.3)
         ax.text(0.02, 0.02, f"none: {none[m]:.3g}", transform=ax.transAxes, fontsize=8, color="0.3")

@@ -6,14 +6,15 @@ job (L2 starts from L1's weights, L3 from L2's); independent chains run in paral
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-SINGLE_STEPS = {"L1": 300, "L2": 200, "L3": 150}
-MULTI_STEPS = {"L1": 150, "L2": 100, "L3": 100}
+SINGLE_STEPS = {"L1": 300, "L2": 200, "L3": 300}
+MULTI_STEPS = {"L1": 150, "L2": 100, "L3": 200}
 L3_BATCH = 32  # online rollouts cost more per episode than the offline levels
 
 
@@ -43,6 +44,10 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
     def run(ch: list[list[str]]) -> None:
         for cmd in ch:
             name = "-".join(cmd[3:10:2])  # scenario-sensor-arch-level
+            scn, k, arch, level = cmd[3:10:2]
+            card = out / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
+            if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
+                continue  # already trained with exactly this command
             with open(log_dir / f"{name}.log", "w") as log:
                 full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
                 print(" ".join(full[2:]), file=sys.stderr, flush=True)

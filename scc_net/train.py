@@ -153,7 +153,7 @@ def y_scale(data: Trajectories) -> float:
 # ---------------------------------------------------------------- the training loop behind `scc-net train codec`
 
 HELDOUT_SEED = 2**31 - 2  # held-out episodes, disjoint from every run seed's streams
-DEFAULT_STEPS = {"L1": 300, "L2": 200, "L3": 150}
+DEFAULT_STEPS = {"L1": 300, "L2": 200, "L3": 300}
 DEFAULT_LR = {"L1": 1e-3, "L2": 3e-4, "L3": 3e-4}
 
 

@@ -38,9 +38,13 @@ def _leftovers(run_id: str) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("preset,rate", [("paper-single", ["--rate", "2"]), ("paper-multi", ["--budget", "4"])])
-def test_lockstep_equals_simulator(capsys, tmp_path, preset, rate):
-    args = ["--scenario", preset, "--scheme", "dpcm", *rate, "--slots", SLOTS, "--seed", "7"]
+@pytest.mark.parametrize("preset,scheme,rate", [
+    ("paper-single", "dpcm", ["--rate", "2"]),
+    ("paper-multi", "dpcm", ["--budget", "4"]),
+    ("paper-multi", "gru-l3", ["--budget", "4"]),  # a shipped learned codec: same codewords over Zenoh
+])
+def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
+    args = ["--scenario", preset, "--scheme", scheme, *rate, "--slots", SLOTS, "--seed", "7"]
     emu = _cli(capsys, "run", *args, "--mode", "lockstep", "--out", str(tmp_path))
     ref = _cli(capsys, "sim", *args, "--episodes", "1")
     assert emu["codewords_sha256"] == ref["codewords_sha256"]
