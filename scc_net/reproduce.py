@@ -36,20 +36,19 @@ LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
 
 
-def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None,
-             uc_cost: np.ndarray | None) -> dict:
-    """One point: means, SEMs and (given uc's per-episode cost on the same noise) the paired excess."""
+def _sem(a: np.ndarray) -> float:
+    return float(a.std(ddof=1) / math.sqrt(len(a)))
+
+
+def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None) -> dict:
+    """One point: means, SEMs and the per-episode cost (`_cost`, for pairing with uc)."""
+    torch.set_num_threads(1)  # points run in parallel processes
     sys_, pol = build(scn, scheme, rate=r, models=models)
     ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
     cost = ro.cost.numpy()
-    sem = lambda a: float(a.std(ddof=1) / math.sqrt(len(a)))
-    out = {"scheme": scheme, "r": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
-           "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
-           "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
-    if uc_cost is not None:
-        ex = cost - uc_cost
-        out |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": sem(ex)}
-    return out
+    return {"scheme": scheme, "r": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
+            "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
+            "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
 
 def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray, R: float) -> float | None:
@@ -65,18 +64,24 @@ def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: 
 
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
-                progress: bool = True) -> dict:
+                progress: bool = True, jobs: int = 2) -> dict:
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+
     scn = load(SCENARIO)
     t0 = time.perf_counter()
-    jobs = [("uc", 0), ("none", 0)] + [(s, r) for s in RATED for r in range(1, MAX_BITS + 1)]
-    rows: list[dict] = []
-    uc_cost = None
-    for scheme, r in tqdm(jobs, desc="reproduce compression", unit="point", file=sys.stderr, disable=not progress):
-        row = evaluate(scn, scheme, r, episodes, seed, models, uc_cost)
-        if scheme == "uc":
-            uc_cost = row["_cost"]
-            row |= {"lqr_cost_excess": 0.0, "lqr_cost_excess_sem": 0.0}
-        rows.append(row)
+    points = [("uc", 0), ("none", 0)] + [(s, r) for s in RATED for r in range(1, MAX_BITS + 1)]
+    order = {p: i for i, p in enumerate(points)}
+    todo = sorted(points, key=lambda p: p[0] not in ("dpcm", "pca"))  # the slow ones first: the pool stays busy
+    with ProcessPoolExecutor(jobs) as ex:
+        run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
+        rows = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",
+                         file=sys.stderr, disable=not progress))
+    rows.sort(key=lambda row: order[(row["scheme"], row["r"])])
+    uc_cost = rows[0]["_cost"]
+    for row in rows:
+        ex_cost = row["_cost"] - uc_cost
+        row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
     grid = np.geomspace(0.25, 64, 49)
     bound = []
     for regime in ("good", "bad"):
@@ -103,6 +108,10 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     trajectory_panels(scn, models, seed, TRAJ_BITS, out / "trajectories.png")
     res["wall_s"] = time.perf_counter() - t0
     return res
+
+
+def _point(p: tuple[str, int], scn: Scenario, episodes: int, seed: int, models: Path | None) -> dict:
+    return evaluate(scn, p[0], p[1], episodes, seed, models)
 
 
 def _at(res: dict, scheme: str, bits: float) -> dict:
@@ -136,6 +145,11 @@ def claims(res: dict) -> list[dict]:
         f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
         ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap)))
     add("Target: L3 GRU-AE within 5% of uncompressed at 18 bits/slot", [gap[-1] <= 5.0], f"{gap[-1]:.1f}%")
+    good = res["bound"][0]
+    lb = [float(np.interp(b, good["rates"], good["J_lb"])) for b in bits]
+    worst = [min(_at(res, s, b)["lqr_cost"] for s in COMPRESSED) for b in bits]
+    add("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
+        ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))
     ok = [_at(res, "gru-l3", b)["lqr_cost_excess"] < _at(res, "dpcm", b)["lqr_cost_excess"] for b in bits]
     add("Target: L3 GRU-AE ahead of dpcm on LQR cost at every rate", ok, ", ".join(
         f"{b:.0f}b: {_at(res, 'gru-l3', b)['lqr_cost']:.2f} vs {_at(res, 'dpcm', b)['lqr_cost']:.2f}" for b in bits))
@@ -149,8 +163,8 @@ def _pm(v: float | None, s: float | None, nd: int = 2) -> str:
 def table_md(res: dict) -> str:
     g, b = res["bound"]
     lines = [f"# Compression on {res['scenario']}: {res['episodes']} episodes x {res['slots']} slots, seed {res['seed']}",
-             "", "lqr_cost_excess = cost minus the uncompressed cost on the same noise (paired). bits_to_bound = "
-             "bits per slot beyond the SDP bound (good regime) for the same excess over uncompressed.", "",
+             "", ("lqr_cost_excess = cost minus the uncompressed cost on the same noise (paired). bits_to_bound = "
+                  "bits per slot beyond the SDP bound (good regime) for the same excess over uncompressed."), "",
              "| scheme | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | bits to bound |",
              "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
@@ -181,7 +195,8 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
                    help="output folder (default: %(default)s)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR", help="checkpoints (default: the shipped models/)")
     p.add_argument("--retrain", action="store_true", help="retrain every codec first (into <out>/models)")
-    p.add_argument("--jobs", type=int, default=2, metavar="N", help="parallel training chains with --retrain")
+    p.add_argument("--jobs", type=int, default=2, metavar="N",
+                   help="parallel processes for evaluation points and --retrain chains (default: %(default)s)")
     p.add_argument("--episodes", type=int, default=200, metavar="E", help="episodes per point (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true")
@@ -197,8 +212,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         models = args.out / "models"
         wall = run_chains(models, "paper-single", jobs=args.jobs)
         print(f"reproduce: retrained the paper-single codecs into {models} in {wall:.0f} s", file=sys.stderr)
-    torch.set_num_threads(2)
-    res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress)
+    res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs)
     sys.stdout.write(claims_md(res["claims"]))
     print(f"reproduce: wrote {args.out}/compression.{{json,md,png}}, claims.md, trajectories.png "
           f"in {res['wall_s']:.0f} s", file=sys.stderr)

@@ -5,11 +5,12 @@ scheme means the same thing in-process and over Zenoh.
 """
 from __future__ import annotations
 
-import numpy as np
-
 from pathlib import Path
 
-from .codecs import SCHEMES as CLASSICAL, Codec, Uncompressed, make_codec
+import numpy as np
+
+from .codecs import SCHEMES as CLASSICAL
+from .codecs import Codec, Uncompressed, make_codec
 from .models import LEARNED_SCHEMES, load_scheme
 from .policies import Fixed, RatePolicy, make_policy
 from .rng import draw_tapes
