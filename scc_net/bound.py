@@ -233,6 +233,24 @@ def rate_cost(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rates: Sequence[f
     return out
 
 
+def optimal_sensor(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """The SDP's optimum at `rate` bits per slot, in the original coordinates: (P, P_prior), the steady-state
+    posterior and prior (A P Aᵀ + W) error covariances of the optimal virtual sensor (Tanaka et al. 2017).
+    Its measurement directions are the eigenvectors of P_prior^{-1/2} P P_prior^{-1/2} below 1."""
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    prob = cp.Problem(cp.Minimize(cp.trace(T1 @ P)), _lmis(cp, A1, P, Pi) + [-0.5 * cp.log_det(Pi) <= rate * LN2])
+    if _solve(prob, f" at R = {rate:g} bits per slot") is None:
+        raise ValueError(f"rate {rate:g}: infeasible (below the data-rate minimum)")
+    w, V = np.linalg.eigh(0.5 * (W + W.T))
+    Wh = (V * np.sqrt(w)) @ V.T
+    P0 = Wh @ (0.5 * (P.value + P.value.T)) @ Wh
+    return P0, A @ P0 @ A.T + W
+
+
 def min_rate(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, D: float) -> float:
     """The dual form: least directed information (bits per slot) with tr(Θ P) ≤ D (inf if infeasible)."""
     import cvxpy as cp

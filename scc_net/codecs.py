@@ -239,7 +239,10 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
+    if scheme == "sdp-dpcm":
+        from .sdp_dpcm import SDPDPCM
+        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad)
     raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
 
 
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm")
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "sdp-dpcm")

@@ -25,6 +25,10 @@ class Decoded(NamedTuple):
     y_hat: torch.Tensor  # (B, n_y)
     w_hat: torch.Tensor  # (B, n_y) diag Ŵ: the variance the decoder attaches to y_hat
     precision: torch.Tensor | None = None  # (B, n_y, n_y): overrides diag(1/w_hat) when given
+    # (M (B, 8, 8), b (B, 8)): the slot's information about x in state space, for decoders that track an
+    # estimate rather than reconstruct y (sdp-dpcm): the update adds M to Σ⁻¹ and b − M x̂_t|t-1 to the
+    # information vector; y_hat and precision are then not used by the filter.
+    state_info: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 def kf_predict(
@@ -48,11 +52,16 @@ def kf_update(
     info = torch.linalg.inv(P_pred)
     grad = torch.zeros_like(x_pred)
     for C_s, d, m_s in zip(C, meas, sent):
+        w = m_s.to(x_pred.dtype)
+        if d.state_info is not None:
+            M, b = d.state_info
+            info = info + w[:, None, None] * M
+            grad = grad + w[:, None] * (b - mv(M, x_pred))
+            continue
         if d.precision is None:
             CtL = C_s.T * (1.0 / d.w_hat).unsqueeze(-2)  # (B, 8, n_y)
         else:
             CtL = C_s.T @ d.precision
-        w = m_s.to(x_pred.dtype)
         innov = d.y_hat - mv(C_s, x_pred)
         info = info + w[:, None, None] * (CtL @ C_s)
         grad = grad + w[:, None] * (CtL @ innov.unsqueeze(-1)).squeeze(-1)

@@ -30,7 +30,7 @@ from .schemes import build
 from .sim import rollout
 
 SCENARIO = "paper-single"
-RATED = ("pca", "dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
+RATED = ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
 COMPRESSED = RATED
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
@@ -72,7 +72,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     t0 = time.perf_counter()
     points = [("uc", 0), ("none", 0)] + [(s, r) for s in RATED for r in range(1, MAX_BITS + 1)]
     order = {p: i for i, p in enumerate(points)}
-    todo = sorted(points, key=lambda p: p[0] not in ("dpcm", "pca"))  # the slow ones first: the pool stays busy
+    todo = sorted(points, key=lambda p: p[0] not in ("dpcm", "sdp-dpcm", "pca"))  # the slow ones first: the pool stays busy
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
         rows = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",

@@ -42,6 +42,7 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-single", "dpcm", ["--rate", "2"]),
     ("paper-multi", "dpcm", ["--budget", "4"]),
     ("paper-multi", "gru-l3", ["--budget", "4"]),  # a shipped learned codec: same codewords over Zenoh
+    ("paper-single", "sdp-dpcm", ["--rate", "2"]),
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
     args = ["--scenario", preset, "--scheme", scheme, *rate, "--slots", SLOTS, "--seed", "7"]

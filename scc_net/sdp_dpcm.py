@@ -1,0 +1,214 @@
+"""`sdp-dpcm`: code the sensor's own Kalman estimate along the rate-cost SDP's optimal virtual sensor.
+
+The encoder runs the full Kalman filter on its raw observations, x̂_t, a sufficient
+statistic of everything it has seen (dpcm, by contrast, throws away whatever part of each
+slot's innovation it does not send). Both ends track the controller's copy of x̂,
+x̌_t = E[x̂_t | codewords], which for one sensor is exactly the fusion's estimate. Each slot
+the encoder sends the whitened prediction error c_j = h_j (x̂_t − x̌_t|t-1) / s_j along the
+directions h_j of the SDP's optimal virtual sensor (`bound.optimal_sensor`: the eigenvectors
+of the prior-whitened optimal posterior covariance), with the R = N_z r bits split across
+them greedily by the steady-state Θ-weighted error they remove. The fixed-length codeword is
+those N_z indices, MSB first, exactly R bits, so it crosses the link shim like every codec.
+
+Both ends know W_t (side information, as for every codec) and the plant model; the control
+u_t = −K(x̌_ctl − x_des) is recomputed from x̌ at each end, so no downlink is needed: for one
+sensor it *is* the applied control. The decoder hands the fusion the information the codeword
+carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b = Σ̌⁻¹x̌ − Σ⁻⁻¹x̌_t|t-1 + ...
+(see `Decoded.state_info`), so that the fusion's update reproduces x̌ and its covariance
+(Σ = Cov(x̂ | codewords) + the sensor filter's own error). With several sensors each decoder
+reports its own increment and the fusion adds them: exact for one sensor, an approximation
+(correlated increments counted as independent) for several.
+
+Which block is coded: the controlled vehicle's (weighted by Θ) for a sensor that sees it,
+else the autonomous vehicle's (weighted by I); the other block is only predicted.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.linalg as sla
+import torch
+
+from .codecs import Codec
+from .kalman import Decoded
+from .plant import Plant, lqr_control, mv
+from .quantize import gauss_tables, unpack
+from .scenario import MAX_BITS
+
+MAX_DIR_BITS = 12  # most bits one direction may get
+NOT_INFORMED = 1e30  # measurement variance of a direction with no bits
+
+
+def _steady_filter(plant: Plant, C: np.ndarray, sigma2: float, seen: np.ndarray) -> np.ndarray:
+    """W̃ = P⁻ − P on the `seen` states: the covariance of the sensor filter's update x̂ − x̂⁻ in steady
+    state (a vehicle the sensor does not see gets no update, and its marginal dynamics no steady state)."""
+    Cs, F = C[:, seen], plant.F[np.ix_(seen, seen)]
+    W = sigma2 * np.eye(C.shape[0])
+    P_pred = sla.solve_discrete_are(F.T, Cs.T, plant.Q[np.ix_(seen, seen)], W)
+    S = Cs @ P_pred @ Cs.T + W
+    K = np.linalg.solve(S, Cs @ P_pred).T
+    Wt = K @ S @ K.T
+    return 0.5 * (Wt + Wt.T)
+
+
+def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.ndarray) -> np.ndarray:
+    """Integer bits per direction (sum R), one bit at a time to the direction that most lowers tr(Θ P)."""
+    bits = np.zeros(len(H), dtype=np.int64)
+    info0 = np.linalg.inv(Pp)
+
+    def cost(b: np.ndarray) -> float:
+        info = info0 + sum(np.outer(h, h) / mse[k] for h, k in zip(H, b) if k > 0)
+        return float(np.trace(theta @ np.linalg.inv(info)))
+
+    for _ in range(R):
+        trials = [cost(bits + np.eye(len(H), dtype=np.int64)[j]) if bits[j] < MAX_DIR_BITS else np.inf
+                  for j in range(len(H))]
+        bits[int(np.argmin(trials))] += 1
+    return bits
+
+
+@functools.lru_cache(maxsize=32)
+def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
+            regimes: tuple[float, ...]) -> tuple[slice, np.ndarray, np.ndarray]:
+    """(coded block, H (regime, r, n_z, 4), bits (regime, r, n_z)) for r = 0..6 (r = 0: nothing)."""
+    from .bound import optimal_sensor
+
+    C = np.frombuffer(C_bytes).reshape(n_y, 8)
+    plant = Plant(dt, q, q_goal, r_goal)
+    _, mse = gauss_tables(MAX_DIR_BITS)
+    sees = [bool(np.any(C[:, v] != 0)) for v in (slice(0, 4), slice(4, 8))]
+    seen = np.concatenate([np.arange(4 * v, 4 * v + 4) for v in (0, 1) if sees[v]])
+    blk = slice(0, 4) if sees[0] else slice(4, 8)
+    A = plant.F[blk, blk]
+    theta = plant.theta if blk.start == 0 else np.eye(4)
+    H = np.zeros((len(regimes), MAX_BITS + 1, n_z, 4))
+    bits = np.zeros((len(regimes), MAX_BITS + 1, n_z), dtype=np.int64)
+    for i, s2 in enumerate(regimes):
+        Wt = _steady_filter(plant, C, s2, seen)[:4, :4]  # the coded block comes first in `seen`
+        for r in range(1, MAX_BITS + 1):
+            P, Pp = optimal_sensor(A, Wt, theta, n_z * r)
+            L = np.linalg.cholesky(Pp)
+            Li = np.linalg.inv(L)
+            _, U = np.linalg.eigh(Li @ P @ Li.T)  # ascending: the best-informed directions first
+            U = U[:, :n_z] * np.sign(U[np.abs(U[:, :n_z]).argmax(0), np.arange(n_z)])  # canonical sign
+            H[i, r] = U.T @ Li  # c = h x̂ has unit prior variance in steady state
+            bits[i, r] = _allocate(Pp, H[i, r], theta, n_z * r, mse.numpy())
+    return blk, H, bits
+
+
+class SDPDPCM(Codec):
+    """Fixed-length R = N_z r bits per slot; q holds the codeword's bits (B, N_z·6), zero-padded."""
+
+    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, good: float, bad: float):
+        super().__init__(C.shape[0], n_z)
+        self.C = torch.as_tensor(C)
+        self.m = plant.t
+        self.sigma0, self.good, self.bad = sigma0, good, bad
+        blk, H, bits = _tables(np.ascontiguousarray(C, dtype=np.float64).tobytes(), C.shape[0], n_z, plant.dt,
+                               plant.q, plant.q_goal, plant.r_goal, (good, bad))
+        H8 = np.zeros(H.shape[:-1] + (8,))
+        H8[..., blk] = H
+        self.H, self.dir_bits = torch.as_tensor(H8), torch.as_tensor(bits)
+        self.steps, self.mse = gauss_tables(MAX_DIR_BITS)
+        self.width = n_z * MAX_BITS
+
+    # ---- state: (x̌ prior, Cov(x̂ | codewords) posterior, sensor filter prior cov, x_des); encoder adds x̂ prior
+    def init_state(self, x0):
+        B = x0.shape[0]
+        P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(B, 8, 8).clone()
+        shared = (x0, x0.new_zeros(B, 8, 8), P0, x0)
+        return (x0, shared), shared
+
+    def _slot(self, w, r, shared):
+        """Everything both ends compute before the codeword: filter gain, priors, directions, bits."""
+        x_p, Pc, Pf_pred, _ = shared
+        C = self.C
+        PC = Pf_pred @ C.T
+        S = C @ PC + torch.diag_embed(w)
+        K = torch.linalg.solve(S, PC.transpose(-1, -2)).transpose(-1, -2)  # (B, 8, n_y)
+        Pf_post = Pf_pred - K @ PC.transpose(-1, -2)
+        Pf_post = 0.5 * (Pf_post + Pf_post.transpose(-1, -2))
+        F = self.m["F"]
+        Ppx = F @ Pc @ F.T + (Pf_pred - Pf_post)  # Cov(x̂_t | codewords before t)
+        regime = (w[:, 0] > 0.5 * (self.good + self.bad)).long()
+        H = self.H[regime, r]  # (B, n_z, 8)
+        bits = self.dir_bits[regime, r]  # (B, n_z)
+        s = torch.sqrt(((H @ Ppx) * H).sum(-1).clamp(min=1e-300))  # row-wise: the same bits at any batch size
+        return K, Pf_post, Ppx, H, bits, s
+
+    def _update(self, idx, r, shared, slot):
+        K, Pf_post, Ppx, H, bits, s = slot
+        x_p, _, _, x_des = shared
+        half = torch.pow(2.0, bits.to(idx.dtype) - 1.0)
+        c_hat = torch.where(bits > 0, (idx - half + 0.5) * self.steps[bits], torch.zeros_like(idx))
+        var = torch.where(bits > 0, self.mse[bits] * s**2, torch.full_like(s, NOT_INFORMED))
+        Sz = H @ Ppx @ H.transpose(-1, -2) + torch.diag_embed(var)
+        Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_z)
+        x_c = x_p + (Kz @ (s * c_hat).unsqueeze(-1)).squeeze(-1)
+        Pc = Ppx - Kz @ H @ Ppx
+        Pc = 0.5 * (Pc + Pc.transpose(-1, -2))
+        # What this codeword tells the fusion about x, in information form (see the module docstring).
+        info_post = torch.linalg.inv(Pc + Pf_post)
+        info_prior = torch.linalg.inv(Ppx + Pf_post)
+        M = info_post - info_prior
+        M = 0.5 * (M + M.transpose(-1, -2))
+        b = mv(info_post, x_c) - mv(info_prior, x_p)
+        w_hat = ((self.C @ (Pc + Pf_post)) * self.C).sum(-1)  # diag C Σ̌ Cᵀ, for the record
+        out = Decoded(mv(self.C, x_c), w_hat, state_info=(M, b))
+        u = lqr_control(x_c, x_des, self.m["K"])
+        m = self.m
+        x_next = mv(m["F"], x_c) + mv(m["G"], u) + mv(m["H"], x_des)
+        Pf_next = m["F"] @ Pf_post @ m["F"].T + m["Q"]
+        return out, (x_next, Pc, Pf_next, mv(m["A"], x_des)), u
+
+    def encode(self, y, w, r, state):
+        xf_pred, shared = state
+        slot = self._slot(w, r, shared)
+        K, _, _, H, bits, s = slot
+        xf = xf_pred + (K @ (y - mv(self.C, xf_pred)).unsqueeze(-1)).squeeze(-1)
+        c = (H @ (xf - shared[0]).unsqueeze(-1)).squeeze(-1) / s
+        half = torch.pow(2.0, bits.to(c.dtype) - 1.0)
+        idx = torch.floor(c / self.steps[bits].clamp(min=1e-300)) + half
+        idx = torch.where(bits > 0, torch.minimum(torch.maximum(idx, torch.zeros_like(idx)), 2.0 * half - 1.0),
+                          torch.zeros_like(idx))
+        _, shared_next, u = self._update(idx, r, shared, slot)
+        m = self.m
+        xf_next = mv(m["F"], xf) + mv(m["G"], u) + mv(m["H"], shared[3])
+        return self._to_bits(idx, bits), (xf_next, shared_next)
+
+    def decode(self, q, w, r, state):
+        slot = self._slot(w, r, state)
+        out, state, _ = self._update(self._from_bits(q, slot[4]), r, state, slot)
+        return out, state
+
+    # ---- the codeword: per-direction indices <-> a zero-padded bit row of width N_z·6, MSB first
+    def _positions(self, bits: torch.Tensor):
+        """(direction j, bit k, position in the row, valid) for every bit slot; `valid` where k < bits_j."""
+        offset = torch.cumsum(bits, -1) - bits
+        for j in range(self.n_z):
+            for k in range(MAX_DIR_BITS):
+                yield j, k, (offset[:, j] + k).clamp(max=self.width - 1), k < bits[:, j]
+
+    def _to_bits(self, idx: torch.Tensor, bits: torch.Tensor) -> torch.Tensor:
+        row = torch.zeros(idx.shape[0], self.width, dtype=torch.int64)
+        ii = idx.long()
+        for j, k, pos, valid in self._positions(bits):
+            bit = (ii[:, j] >> (bits[:, j] - 1 - k).clamp(min=0)) & 1
+            row.scatter_add_(1, pos.unsqueeze(-1), torch.where(valid, bit, 0).unsqueeze(-1))
+        return row.to(torch.float64)
+
+    def _from_bits(self, q: torch.Tensor, bits: torch.Tensor) -> torch.Tensor:
+        qi, out = q.long(), torch.zeros(bits.shape, dtype=torch.int64)
+        for j, k, pos, valid in self._positions(bits):
+            bit = qi.gather(1, pos.unsqueeze(-1)).squeeze(-1)
+            out[:, j] += torch.where(valid, bit << (bits[:, j] - 1 - k).clamp(min=0), 0)
+        return out.to(torch.float64)
+
+    def pack(self, q, r):
+        rows = np.rint(q).astype(np.uint8)
+        return [np.packbits(row[: self.n_z * k]).tobytes() for row, k in zip(rows, np.asarray(r))]
+
+    def unpack(self, data, r):
+        bits = unpack(data, self.n_z * r, 1).astype(np.float64)  # checks the length and zero padding
+        return np.concatenate([bits[: self.n_z * r], np.zeros(self.width - self.n_z * r)])

@@ -1,0 +1,79 @@
+"""sdp-dpcm: exact bit budget, codeword round trips, the fusion reproduces the decoder's estimate,
+and at 6 bits per slot it comes within 1 % of uncompressed control on paper-single."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from scc_net.codecs import make_codec
+from scc_net.policies import Fixed
+from scc_net.rng import draw_tapes
+from scc_net.scenario import MAX_BITS, load
+from scc_net.schemes import build
+from scc_net.sim import System, reset, rollout, slot_noise, step
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def single():
+    scn = load("paper-single")
+    return scn, make_codec("sdp-dpcm", scn, 0)
+
+
+def test_bits_split_across_directions_sum_to_the_budget(single):
+    _, codec = single
+    for regime in (0, 1):
+        for r in range(MAX_BITS + 1):
+            assert int(codec.dir_bits[regime, r].sum()) == codec.n_z * r
+
+
+@pytest.mark.parametrize("r", range(1, MAX_BITS + 1))
+def test_codeword_round_trip(single, r):
+    _, codec = single
+    gen = torch.Generator().manual_seed(r)
+    bits = codec.dir_bits[torch.randint(0, 2, (16,), generator=gen), r]
+    idx = torch.floor(torch.rand(16, codec.n_z, generator=gen) * torch.pow(2.0, bits.double())) * (bits > 0)
+    row = codec._to_bits(idx, bits)
+    words = codec.pack(row.numpy(), np.full(16, r))
+    assert all(len(w) == (codec.n_z * r + 7) // 8 for w in words)
+    back = torch.stack([torch.as_tensor(codec.unpack(w, r)) for w in words])
+    assert torch.equal(codec._from_bits(back, bits), idx)
+    with pytest.raises(ValueError):
+        codec.unpack(words[0] + b"\0", r)
+
+
+def test_fusion_estimate_is_the_decoders_copy(single):
+    """One sensor: the fusion's Kalman update from (M, b) lands exactly on the decoder's x̌."""
+    scn, codec = single
+    sys_ = System(scn, [codec], budget=6.0)
+    tapes = draw_tapes(scn, 3, 2, 30)
+    st = reset(sys_, torch.as_tensor(tapes.x0))
+    r = torch.full((2, 1), 2)
+    for t in range(30):
+        st, out = step(sys_, st, r, slot_noise(tapes, t))
+        x_pred_dec = st.dec[0][0]  # the decoder's next prior: F x̌ + G u + H x_des
+        fusion_pred = (sys_.m["F"] @ out.x_hat.unsqueeze(-1)).squeeze(-1) + (sys_.m["G"] @ out.u.unsqueeze(-1)).squeeze(
+            -1) + (sys_.m["H"] @ out.x_des.unsqueeze(-1)).squeeze(-1)
+        assert torch.allclose(x_pred_dec, fusion_pred, atol=1e-8)
+
+
+def test_within_one_percent_of_uncompressed_at_6_bits(single):
+    scn, _ = single
+    tapes = draw_tapes(scn, 0, 6, scn.slots)
+    cost = {}
+    for scheme in ("uc", "sdp-dpcm"):
+        sys_, pol = build(scn, scheme, rate=2)
+        cost[scheme] = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False).cost
+    excess = float((cost["sdp-dpcm"] - cost["uc"]).mean())
+    assert excess < 0.01 * float(cost["uc"].mean()), (excess, float(cost["uc"].mean()))
+
+
+def test_same_codewords_at_any_batch_size(single):
+    scn, codec = single
+    sys_ = System(scn, [codec], budget=9.0)
+    tapes = draw_tapes(scn, 1, 3, 15)
+    together = rollout(sys_, Fixed(3, 1), tapes, 15).codewords
+    alone = [rollout(sys_, Fixed(3, 1), draw_tapes(scn, 1, 1, 15, first_episode=e), 15).codewords[0] for e in range(3)]
+    assert together == alone
