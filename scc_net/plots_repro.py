@@ -53,12 +53,13 @@ def compression_figure(res: dict, path: Path) -> None:
 
 def trajectory_panels(scn: Scenario, models: Path | None, seed: int, bits: int, path: Path) -> None:
     """Episode 0 of `seed`: true (solid) and estimated (dotted) paths of both vehicles, desired path grey."""
-    from .models import LEARNED_SCHEMES
-    panels = [("uc", None), ("no-control", None)] + [(s, bits // scn.sensors[0].n_z) for s in LEARNED_SCHEMES]
-    fig, axes = plt.subplots(2, 4, figsize=(16, 8))
+    r = bits // scn.sensors[0].n_z
+    rows = (["uc", "gru-l1", "gru-l2", "gru-l3", "dpcm"], ["no-control", "ae-l1", "ae-l2", "ae-l3", "sdp-dpcm"])
+    panels = [(s, None if s in ("uc", "no-control") else r) for row in rows for s in row]
+    fig, axes = plt.subplots(2, 5, figsize=(20, 8))
     tapes = draw_tapes(scn, seed, 1, scn.slots)
-    for ax, (scheme, r) in zip(axes.flat, panels):
-        sys_, pol = build(scn, scheme, rate=r or 0, models=models)
+    for ax, (scheme, rr) in zip(axes.flat, panels):
+        sys_, pol = build(scn, scheme, rate=rr or 0, models=models)
         tr = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False, record=True).traj
         x, xh, xd = tr["x"][0], tr["x_hat"][0], tr["x_des"][0]
         ax.plot(xd[:, 0], xd[:, 1], color="0.6", lw=3, alpha=0.5, label="desired (ctl)")
@@ -66,7 +67,7 @@ def trajectory_panels(scn: Scenario, models: Path | None, seed: int, bits: int, 
             ax.plot(x[:, o], x[:, o + 1], color=c, lw=1.2, label=f"{name} true")
             ax.plot(xh[:, o], xh[:, o + 1], color=c, lw=1, ls=":", label=f"{name} estimate")
         cost = float(tr["cost"][0].mean())
-        ax.set_title(f"{scheme}" + (f" @ {bits} bits/slot" if r else "") + f"   J = {cost:.1f}", fontsize=10)
+        ax.set_title(f"{scheme}" + (f" @ {bits} bits/slot" if rr else "") + f"   J = {cost:.1f}", fontsize=10)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes.flat[0].legend(fontsize=7)

@@ -51,16 +51,19 @@ def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, model
             "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
 
-def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray, R: float) -> float | None:
+def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray,
+                  R: float) -> tuple[float | None, bool]:
     """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
-    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc. None if below grid."""
+    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc; and whether that is
+    only a lower limit (the bound reaches the excess below the grid's least rate). None: indistinguishable
+    from uncompressed (excess at or below the bound's at the grid's top rate)."""
     ex = J - J_uc_sim
     if ex <= bound_excess[-1]:
-        return None  # within the bound's excess at the grid's top rate: closer than we resolve
+        return None, False
     if ex >= bound_excess[0]:
-        return float(R - bound_R[0])  # needs at most the grid's least rate
+        return float(R - bound_R[0]), True
     R_lb = float(np.interp(-ex, -bound_excess, bound_R))  # excess falls with R
-    return float(R - R_lb)
+    return float(R - R_lb), False
 
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
@@ -93,8 +96,8 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     for row in rows:
         row.pop("_cost")
         if row["scheme"] in RATED:
-            row["bits_to_bound"] = bits_to_bound(row["lqr_cost"], J_uc_sim, grid,
-                                                 np.array(good["J_lb"]) - good["J_uc"], row["bits_per_slot"])
+            row["bits_to_bound"], row["bits_to_bound_at_least"] = bits_to_bound(
+                row["lqr_cost"], J_uc_sim, grid, np.array(good["J_lb"]) - good["J_uc"], row["bits_per_slot"])
     res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
            "models": str(models) if models else "models/", "rows": rows, "bound": bound,
            "wall_s": time.perf_counter() - t0}
@@ -169,9 +172,11 @@ def table_md(res: dict) -> str:
              "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         btb = r.get("bits_to_bound")
+        btb_s = ("-" if "bits_to_bound" not in r else "≈ 0 (= uc)") if btb is None else (
+            f"> {btb:.1f}" if r["bits_to_bound_at_least"] else f"{btb:.1f}")
         lines.append(f"| {r['scheme']} | {r['bits_per_slot']:.0f} | {_pm(r['lqr_cost'], r['lqr_cost_sem'])} | "
                      f"{_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])} | {r['est_mse']:.3f} | "
-                     f"{r['rec_mse']:.3f} | {'-' if btb is None else f'{btb:.1f}'} |")
+                     f"{r['rec_mse']:.3f} | {btb_s} |")
     at = lambda bd, R: float(np.interp(R, bd["rates"], bd["J_lb"]))
     lines += ["", f"Bound (steady state, every observation at one encoder): good regime J_uc = {g['J_uc']:.2f}, "
               + ", ".join(f"J_lb({R}) = {at(g, R):.2f}" for R in (3, 6, 18)) + f"; bad regime J_uc = {b['J_uc']:.2f}, "

@@ -318,13 +318,16 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     codec.eval()
     models.save(path, codec, meta)
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent, check=True).stdout.strip()
+        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
+                                        check=True).stdout.strip()
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", "scc_net"))
     except (OSError, subprocess.CalledProcessError):
-        commit = None
+        commit, dirty = None, None
     card = {
         "scheme": scheme, **{k: meta[k] for k in ("scenario", "sensor", "arch", "size", "level", "n_y", "n_z")},
         "command": "scc-net " + " ".join(argv) if argv else None, "seed": cfg.seed, "git_commit": commit,
+        "git_dirty": dirty,  # scc_net/ had uncommitted changes when this was trained
         "config": dataclasses.asdict(cfg), "init_from": str(init_from) if init_from else None,
         "steps": steps, "wall_time_s": round(wall, 1),
         "parameters": sum(p.numel() for p in codec.parameters()),
