@@ -71,7 +71,7 @@ def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple
                                  f"{key} = {meta[key]}, but sensor {s} of scenario {scn.name!r} has {key} = {want}")
     codec = build_codec(meta)
     codec.load_state_dict(blob["state_dict"])
-    codec.eval()
+    codec.eval().requires_grad_(False)  # frozen: training re-enables gradients on what it loads
     return codec, meta
 
 

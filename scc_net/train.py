@@ -254,7 +254,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         if (init_meta["arch"], init_meta["size"]) != (cfg.arch, cfg.size):
             raise ValueError(f"--init {init_from}: a {init_meta['arch']}/{init_meta['size']} codec, "
                              f"expected {cfg.arch}/{cfg.size}")
-        codec.train()
+        codec.train().requires_grad_(True)
         codec.learned_w = cfg.level != "L1"
         scale = init_meta["y_scale"]
     else:
