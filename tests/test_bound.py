@@ -123,3 +123,26 @@ def test_cli_json_orders_regimes(capsys):
 def test_cli_bad_rates(capsys, rates):
     rc, out, err = _cli(capsys, "--scenario", "paper-single", f"--rates={rates}")
     assert rc == 2 and err.startswith("scc-net: error: --rates") and out == ""
+
+
+@pytest.mark.parametrize("r", [1, 2, 6])  # 3, 6 and 18 bits per slot on paper-single (N_z = 3)
+def test_bound_lies_below_every_codec(r):
+    """J_lb(R) of the good regime (the valid lower bound for the switching preset) is below the simulated
+    cost of every compressed scheme, classical and shipped learned, at R = 3 r bits per slot."""
+    import torch
+
+    from scc_net.models import LEARNED_SCHEMES
+    from scc_net.rng import draw_tapes
+    from scc_net.schemes import build
+    from scc_net.sim import rollout
+
+    torch.set_num_threads(1)
+    scn = scenario.load("paper-single")
+    R = scn.sensors[0].n_z * r
+    J_lb = bound.lower_bound(scn, [R], "good")[0]
+    tapes = draw_tapes(scn, 11, 2, scn.slots)
+    for scheme in ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES:
+        sys_, pol = build(scn, scheme, rate=r)
+        ro = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False)
+        assert float(ro.bits.sum(-1).mean()) == R
+        assert float(ro.cost.mean()) > J_lb, scheme
