@@ -265,7 +265,8 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
 
     if args.train_cmd != "codec":
         raise ValueError("train: expected `scc-net train codec ...` (see --help)")
-    torch.set_num_threads(1) if args.size == "small" else None  # small nets: threads cost more than they give
+    if args.size == "small":
+        torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
                       eval_every=args.eval_every, init=args.init)

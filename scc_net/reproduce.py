@@ -42,7 +42,6 @@ def _sem(a: np.ndarray) -> float:
 
 def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None) -> dict:
     """One point: means, SEMs and the per-episode cost (`_cost`, for pairing with uc)."""
-    torch.set_num_threads(1)  # points run in parallel processes
     sys_, pol = build(scn, scheme, rate=r, models=models)
     ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
     cost = ro.cost.numpy()
@@ -114,6 +113,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
 
 
 def _point(p: tuple[str, int], scn: Scenario, episodes: int, seed: int, models: Path | None) -> dict:
+    torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
     return evaluate(scn, p[0], p[1], episodes, seed, models)
 
 

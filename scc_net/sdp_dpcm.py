@@ -13,7 +13,7 @@ those N_z indices, MSB first, exactly R bits, so it crosses the link shim like e
 Both ends know W_t (side information, as for every codec) and the plant model; the control
 u_t = −K(x̌_ctl − x_des) is recomputed from x̌ at each end, so no downlink is needed: for one
 sensor it *is* the applied control. The decoder hands the fusion the information the codeword
-carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b = Σ̌⁻¹x̌ − Σ⁻⁻¹x̌_t|t-1 + ...
+carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b = Σ̌⁻¹x̌ − Σ⁻⁻¹x̌_t|t-1
 (see `Decoded.state_info`), so that the fusion's update reproduces x̌ and its covariance
 (Σ = Cov(x̂ | codewords) + the sensor filter's own error). With several sensors each decoder
 reports its own increment and the fusion adds them: exact for one sensor, an approximation

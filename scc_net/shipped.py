@@ -43,12 +43,11 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
 
     def run(ch: list[list[str]]) -> None:
         for cmd in ch:
-            name = "-".join(cmd[3:10:2])  # scenario-sensor-arch-level
             scn, k, arch, level = cmd[3:10:2]
             card = out / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
             if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
                 continue  # already trained with exactly this command
-            with open(log_dir / f"{name}.log", "w") as log:
+            with open(log_dir / f"{scn}-{k}-{arch}-{level}.log", "w") as log:
                 full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
                 print(" ".join(full[2:]), file=sys.stderr, flush=True)
                 subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True)

@@ -241,7 +241,6 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     if cfg.level in ("L1", "L2"):
         data = collect(scn, cfg.seed, cfg.pool, scn.slots)
         held = collect(scn, HELDOUT_SEED, cfg.heldout, scn.slots)
-    scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
     window = min(cfg.slots, scn.slots)
     init_from = None
     if cfg.init == "auto" and cfg.level != "L1":
@@ -257,7 +256,8 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         codec.train().requires_grad_(True)
         codec.learned_w = cfg.level != "L1"
         scale = init_meta["y_scale"]
-    else:
+    else:  # a fresh codec's input scale: from the training pool, or (L3) a small uncompressed sample
+        scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
         codec = models.LearnedCodec(scn.sensors[0].n_y, scn.sensors[0].n_z, size=cfg.size,
                                     recurrent=models.ARCHS[cfg.arch], y_scale=scale, learned_w=cfg.level != "L1")
     meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale)
@@ -331,7 +331,8 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         "config": dataclasses.asdict(cfg), "init_from": str(init_from) if init_from else None,
         "steps": steps, "wall_time_s": round(wall, 1),
         "parameters": sum(p.numel() for p in codec.parameters()),
-        "final_heldout_loss": heldout_loss() if cfg.level != "L3" or steps else None,
+        # the last evaluation already measured the final weights; only an untrained L1/L2 codec needs one
+        "final_heldout_loss": curve[-1]["heldout_loss"] if curve else (heldout_loss() if cfg.level != "L3" else None),
         "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
                          "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
         "note": note,
