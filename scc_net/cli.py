@@ -31,11 +31,13 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     """Arguments shared by `sim` and (later) `run`."""
     p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
-    p.add_argument("--scheme", default="dpcm", choices=SCHEMES, help="codec scheme (default: %(default)s)")
+    p.add_argument("--scheme", default=None, choices=SCHEMES,
+                   help="codec scheme (default: dpcm, or with --policy ppo-l* the codecs its agent was trained with)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR",
                    help="trained checkpoints for the learned schemes ae-l1 ... gru-l3 (default: the shipped models/)")
     p.add_argument("--policy", choices=POLICIES, default=None,
-                   help="rate policy (default: fixed with --rate, equal with --budget)")
+                   help="rate policy: fixed, equal, greedy-l1..3 (drift-plus-penalty on a Kalman model) or "
+                        "ppo-l1..3 (trained agents in --models) (default: fixed with --rate, equal with --budget)")
     p.add_argument("--rate", type=int, default=None, metavar="r",
                    help="bits per latent element for every sensor, 0..6 (policy fixed; default 2)")
     p.add_argument("--budget", type=float, default=None, metavar="R",
@@ -119,7 +121,7 @@ def _parser() -> argparse.ArgumentParser:
     show = scn_sub.add_parser("show", help="print a preset or file as TOML that --scenario accepts back")
     show.add_argument("name", metavar="NAME|FILE")
 
-    tr = sub.add_parser("train", help="train codecs (and, later, rate agents)")
+    tr = sub.add_parser("train", help="train codecs and rate agents")
     tr_sub = tr.add_subparsers(dest="train_cmd", metavar="WHAT")
     tc = tr_sub.add_parser("codec", help="train one sensor's AE or GRU-AE codec at one semantic level", description=(
         "Train sensor k's codec alone (as in the paper) at level L1 (reconstruction of y, offline on uncompressed "
@@ -146,6 +148,8 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
     tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
     tc.add_argument("--no-progress", action="store_true")
+    from .ppo import add_train_rate_parser
+    add_train_rate_parser(tr_sub)
 
     from .bound import add_bound_parser
     from .plots import add_plot_parser
@@ -158,12 +162,30 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def default_scheme(args: argparse.Namespace, scn) -> str:
+    """--scheme as given; else a ppo-l* agent's training codecs; else dpcm."""
+    if args.scheme is not None:
+        return args.scheme
+    if args.policy and args.policy.startswith("ppo-l"):
+        from .envs import level_scheme
+        from .ppo import agent_path, load_agent
+
+        meta = load_agent(agent_path(args.models, scn.name, args.policy), scn)[1]
+        return level_scheme(meta["level"], meta["codecs"])
+    return "dpcm"
+
+
+def policy_name(args: argparse.Namespace) -> str:
+    return args.policy or ("equal" if args.budget is not None and args.rate is None else "fixed")
+
+
 def run_sim(args: argparse.Namespace) -> dict:
     scn = load(args.scenario)
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1 or args.episodes < 1 or args.batch < 1:
         raise ValueError("--slots, --episodes and --batch: expected positive integers")
-    system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models)
+    args.scheme = default_scheme(args, scn)
+    system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models, slots)
     paired = None if args.scheme == "uc" or args.no_paired else build(scn, "uc", rate=0)
     parts: list[Rollout] = []
     uc_cost: list[torch.Tensor] = []
@@ -178,7 +200,8 @@ def run_sim(args: argparse.Namespace) -> dict:
         rec=torch.cat([p.rec for p in parts]), bits=torch.cat([p.bits for p in parts]),
         codewords=[w for p in parts for w in p.codewords], traj=None,
     )
-    out = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **metrics(ro, args.seed, slots)}
+    out = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget,
+           **metrics(ro, args.seed, slots)}
     if args.scheme == "uc":
         out |= {"lqr_cost_excess": 0.0, "lqr_cost_excess_sem": 0.0 if args.episodes > 1 else None}
     elif paired is not None:
@@ -199,7 +222,8 @@ def run_emulation(args: argparse.Namespace) -> dict:
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1:
         raise ValueError("--slots: expected a positive integer")
-    system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models)  # validates it all
+    args.scheme = default_scheme(args, scn)
+    system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models, slots)  # validates it all
     faults = {}
     for f in args.fault:
         s, _, kind = f.partition("=")
@@ -224,7 +248,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
             print(f"rerun: {live.url}", file=sys.stderr)
     try:
         out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live)
-        m = {"scenario": scn.name, "scheme": args.scheme, "budget": system.budget, **out}
+        m = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget, **out}
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
         if args.rerun == "web":  # show the result, then keep serving the view until Ctrl-C
             _emit(m, args.json)
@@ -263,8 +287,11 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     from .models import DEFAULT_MODELS
     from .train import TrainConfig, train_codec
 
+    if args.train_cmd == "rate":
+        from .ppo import cmd_train_rate
+        return cmd_train_rate(args, argv)
     if args.train_cmd != "codec":
-        raise ValueError("train: expected `scc-net train codec ...` (see --help)")
+        raise ValueError("train: expected `scc-net train codec ...` or `scc-net train rate ...` (see --help)")
     if args.size == "small":
         torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,

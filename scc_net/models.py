@@ -55,14 +55,20 @@ def save(path: Path, codec: LearnedCodec, meta: dict[str, Any]) -> None:
     tmp.replace(path)  # never a half-written checkpoint
 
 
-def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple[LearnedCodec, dict[str, Any]]:
-    """The codec in `path`; with (scn, s), refuse it unless it was trained for that sensor."""
+def read(path: Path, fmt: str, what: str, trainer: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(blob, meta) of a torch file of format `fmt`; a missing or foreign file is refused by name."""
     if not path.is_file():
-        raise ValueError(f"{path}: no such checkpoint (train one with `scc-net train codec`, or pass --models DIR)")
+        raise ValueError(f"{path}: no such {what} (train one with `{trainer}`, or pass --models DIR)")
     blob = torch.load(path, map_location="cpu", weights_only=True)
     meta = blob.get("meta", {})
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an scc-net codec checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path}: not an scc-net {what} (format {meta.get('format')!r}, expected {fmt!r})")
+    return blob, meta
+
+
+def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple[LearnedCodec, dict[str, Any]]:
+    """The codec in `path`; with (scn, s), refuse it unless it was trained for that sensor."""
+    blob, meta = read(path, FORMAT, "codec checkpoint", "scc-net train codec")
     if scn is not None and s is not None:
         sen = scn.sensors[s]
         for key, want in (("n_y", sen.n_y), ("n_z", sen.n_z), ("C_sha256", c_digest(sen.C))):

@@ -11,7 +11,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from .scenario import MAX_BITS
+from .kalman import kf_predict
+from .plant import lqr_control, mv
+from .scenario import MAX_BITS, Scenario
+
+# β per level, the weight of the drift term V_t Σ_s R_t^s against the level's loss (paper).
+BETA = {"L1": 0.05, "L2": 0.01, "L3": 0.03}
 
 
 class PolicyObs(NamedTuple):
@@ -72,16 +77,148 @@ class Equal(RatePolicy):
         return r, nxt
 
 
-POLICIES = ("fixed", "equal")
+class BudgetGuard:
+    """Hard long-term budget: no grant may push V_t+1 above a slack of `slack`·R·T bits.
+
+    Since the episode's average is R + V_T/T, this keeps it within R·(1 + slack)
+    whatever the policy proposes. It trims the largest grants first.
+    """
+
+    SLACK = 0.01
+
+    @staticmethod
+    def cap(r: torch.Tensor, V: torch.Tensor, budget: torch.Tensor | float, horizon: int,
+            n_z: torch.Tensor, slack: float = SLACK) -> torch.Tensor:
+        R = torch.as_tensor(budget, dtype=torch.float64)
+        allowed = slack * R * horizon + R - V  # bits this slot may spend, (B,)
+        r = r.clone()
+        for _ in range(r.shape[-1] * MAX_BITS):
+            spent = (r * n_z).sum(-1)
+            over = (spent > allowed + 1e-9) & (spent > 0)  # an overdrawn queue leaves everyone silent
+            if not over.any():
+                break
+            s = (r * n_z).argmax(-1)
+            r[over, s[over]] -= 1
+        return r
 
 
-def make_policy(name: str, n_z: list[int], rate: int | None, budget: float | None) -> RatePolicy:
+class Greedy(RatePolicy):
+    """`greedy-l<l>`: drift-plus-penalty with a Kalman model, no learning.
+
+    Each slot it adds N_z bits at a time where the model predicts the largest drop in
+    the level's loss per bit, while that drop exceeds the penalty β V_t per bit and
+    the budget guard allows. The model is the DPCM one: r bits on sensor s convey its
+    whitened innovation along the best N_z directions with the Gaussian quantizer's
+    relative error δ_r, i.e. Fisher information Hᵀ(I − M + δ_r I)⁻¹H about x.
+    Losses: L1 Σ_s E‖y − ŷ‖²/n_y / S (ŷ = 0 when silent), L2 tr Σ_t|t / 8,
+    L3 tr(Θ Σ_t|t,ctl) (the LQR cost's share of the estimation error).
+    """
+
+    def __init__(self, level: str, scn: Scenario, budget: float, beta: float, horizon: int):
+        from .quantize import gauss_tables
+
+        self.level, self.budget, self.beta, self.T = level, float(budget), beta, horizon
+        plant = scn.plant()
+        self.m = plant.t
+        self.C = [torch.as_tensor(s.C, dtype=torch.float64) for s in scn.sensors]
+        self.n_z = torch.tensor([s.n_z for s in scn.sensors])
+        self.good, self.bad = scn.noise.good, scn.noise.bad
+        self.delta = gauss_tables(MAX_BITS)[1]  # δ_r, relative MSE of the r-bit Gaussian quantizer
+        omega = np.eye(8) / 8 if level == "L2" else np.zeros((8, 8))
+        if level == "L3":
+            omega[:4, :4] = plant.theta
+        self.omega = torch.as_tensor(omega)
+        self.A_inv = torch.linalg.inv(self.m["A"])
+        # Directions: the level's weight plus a little MSE, as the DPCM codec picks them.
+        self.weight = self.omega / max(float(torch.trace(self.omega)), 1e-12) + 0.1 * torch.eye(8, dtype=torch.float64) / 8
+
+    def _prior(self, obs: PolicyObs) -> tuple[torch.Tensor, torch.Tensor]:
+        if obs.t == 0:
+            return obs.x_post, obs.P_post
+        x_des_prev = mv(self.A_inv, obs.x_des)
+        u = lqr_control(obs.x_post, x_des_prev, self.m["K"])
+        return kf_predict(obs.x_post, obs.P_post, u, x_des_prev, self.m)
+
+    def _sensor_model(self, s: int, w: torch.Tensor, x: torch.Tensor, P: torch.Tensor):
+        """(H (B, n_z, 8), M (B, n_z, n_z), E‖y‖² = ‖C x̂⁻‖² + tr S, tr S, top-n_z eigenvalues of S summed)."""
+        C = self.C[s]
+        S_cov = C @ P @ C.T + torch.diag_embed(w.unsqueeze(-1).expand(-1, C.shape[0]))
+        L = torch.linalg.cholesky(S_cov)
+        G = torch.linalg.solve_triangular(L, C @ P, upper=False)  # whitened innovation vs state error
+        _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
+        D = U[:, :, -int(self.n_z[s]):]
+        H = D.transpose(-1, -2) @ torch.linalg.solve_triangular(L, C.expand(L.shape[0], -1, -1), upper=False)
+        M = H @ P @ H.transpose(-1, -2)
+        lam = torch.linalg.eigvalsh(S_cov)[:, -int(self.n_z[s]):].sum(-1)
+        tr_S = torch.diagonal(S_cov, dim1=-2, dim2=-1).sum(-1)
+        return H, M, (mv(C, x) ** 2).sum(-1) + tr_S, tr_S, lam
+
+    def _loss(self, r: torch.Tensor, info0: torch.Tensor, models) -> torch.Tensor:
+        if self.level == "L1":  # the innovation's top directions, quantized: tr S − (1 − δ_r) Σλ
+            rec = [torch.where(r[:, s] > 0, tr_S - (1 - self.delta[r[:, s]]) * lam, silent) / self.C[s].shape[0]
+                   for s, (_, _, silent, tr_S, lam) in enumerate(models)]
+            return torch.stack(rec, -1).mean(-1)
+        info = info0 + sum(J[r[:, s], torch.arange(r.shape[0])] for s, J in enumerate(models))
+        return (self.omega * torch.linalg.inv(info)).sum((-1, -2))
+
+    def _information(self, H: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+        """(MAX_BITS + 1, B, 8, 8): the Fisher information about x of r = 0..6 bits on one sensor."""
+        eye = torch.eye(H.shape[1], dtype=H.dtype)
+        J = [torch.zeros(H.shape[0], 8, 8, dtype=H.dtype)]
+        J += [H.transpose(-1, -2) @ torch.linalg.solve(eye - M + self.delta[r] * eye, H) for r in range(1, MAX_BITS + 1)]
+        return torch.stack(J)
+
+    def act(self, obs, state):
+        x, P = self._prior(obs)
+        w = torch.where(obs.bad, torch.tensor(self.bad, dtype=torch.float64), torch.tensor(self.good, dtype=torch.float64))
+        models = [self._sensor_model(s, w[:, s], x, P) for s in range(len(self.C))]
+        if self.level != "L1":
+            models = [self._information(H, M) for H, M, *_ in models]
+        info0 = torch.linalg.inv(P)
+        B, S = obs.V.shape[0], len(self.C)
+        r = torch.zeros(B, S, dtype=torch.int64)
+        allowed = BudgetGuard.SLACK * self.budget * self.T + self.budget - obs.V
+        loss = self._loss(r, info0, models)
+        active = torch.ones(B, dtype=torch.bool)
+        for _ in range(S * MAX_BITS):
+            gains, trials = [], []
+            for s in range(S):
+                trial = r.clone()
+                trial[:, s] = (trial[:, s] + 1).clamp(max=MAX_BITS)
+                new = self._loss(trial, info0, models)
+                per_bit = (loss - new) / self.n_z[s]
+                ok = (r[:, s] < MAX_BITS) & ((trial * self.n_z).sum(-1) <= allowed + 1e-9)
+                gains.append(torch.where(ok, per_bit, torch.full_like(per_bit, -torch.inf)))
+                trials.append(new)
+            gain = torch.stack(gains, -1)
+            best = gain.argmax(-1)
+            take = active & (gain.max(-1).values > self.beta * obs.V)
+            if not take.any():
+                break
+            idx = torch.nonzero(take).squeeze(-1)
+            r[idx, best[idx]] += 1
+            loss = torch.where(take, torch.stack(trials, -1).gather(-1, best[:, None]).squeeze(-1), loss)
+            active = take
+        return r, state
+
+
+LEVEL_POLICIES = tuple(f"{k}-l{i}" for k in ("greedy", "ppo") for i in (1, 2, 3))
+POLICIES = ("fixed", "equal", *LEVEL_POLICIES)
+
+
+def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None,
+                horizon: int | None = None) -> RatePolicy:
+    """fixed, equal and greedy-l*; ppo-l* agents are loaded by `schemes.resolve_policy`."""
+    n_z = [s.n_z for s in scn.sensors]
     if name == "fixed":
         if rate is None:
             raise ValueError("policy fixed: needs --rate r (bits per element)")
         return Fixed(rate, len(n_z))
+    if name in ("equal", *LEVEL_POLICIES) and budget is None:
+        raise ValueError(f"policy {name}: needs --budget R (bits per slot, all sensors)")
     if name == "equal":
-        if budget is None:
-            raise ValueError("policy equal: needs --budget R (bits per slot, all sensors)")
         return Equal(budget, n_z)
+    if name.startswith("greedy-l"):
+        level = "L" + name[-1]
+        return Greedy(level, scn, budget, BETA[level], horizon or scn.slots)
     raise ValueError(f"policy: unknown {name!r} (expected one of {', '.join(POLICIES)})")

@@ -191,32 +191,47 @@ def claims_md(cl: list[dict]) -> str:
 
 
 def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression)", description=(
+    p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression, rate)", description=(
         "compression: evaluate uc, none, pca, dpcm and AE / GRU-AE at L1-L3 at 3..18 bits per slot on "
         "paper-single, every scheme on the same noise, and write the table, the claims check and the figures. "
-        "--retrain first retrains every shipped codec (the commands in scc_net/shipped.py) into <out>/models."))
-    p.add_argument("what", choices=("compression",))
+        "rate: evaluate uc, equal, greedy-l1..3 and ppo-l1..3 on paper-multi at budgets 2..16 bits per slot, "
+        "and write the table, the allocation table at R = 4, the claims check and the figure. "
+        "--retrain first retrains every shipped model of that result (the commands in scc_net/shipped.py) "
+        "into <out>/models."))
+    p.add_argument("what", choices=("compression", "rate"))
     p.add_argument("--out", type=Path, default=Path("recordings/reproduce"), metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR", help="checkpoints (default: the shipped models/)")
     p.add_argument("--retrain", action="store_true", help="retrain every codec first (into <out>/models)")
     p.add_argument("--jobs", type=int, default=2, metavar="N",
                    help="parallel processes for evaluation points and --retrain chains (default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=200, metavar="E", help="episodes per point (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=None, metavar="E",
+                   help="episodes per point (default: compression 200, rate 32)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    if args.episodes is None:
+        args.episodes = 200 if args.what == "compression" else 32
     if args.episodes < 2:
         raise ValueError("--episodes: expected at least 2 (standard errors need two)")
     models = args.models
     if args.retrain:
-        from .shipped import run_chains
+        from .shipped import run_chains, run_rate
         models = args.out / "models"
-        wall = run_chains(models, "paper-single", jobs=args.jobs)
-        print(f"reproduce: retrained the paper-single codecs into {models} in {wall:.0f} s", file=sys.stderr)
+        wall = run_chains(models, "paper-single", jobs=args.jobs) if args.what == "compression" else \
+            run_rate(models, jobs=args.jobs)
+        print(f"reproduce: retrained the {args.what} models into {models} in {wall:.0f} s", file=sys.stderr)
+    if args.what == "rate":
+        from .reproduce_rate import claims_md as rate_claims_md
+        from .reproduce_rate import rate
+        res = rate(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs)
+        sys.stdout.write(rate_claims_md(res["claims"]))
+        print(f"reproduce: wrote {args.out}/rate.{{json,md,png}}, allocation.md, claims.md in {res['wall_s']:.0f} s",
+              file=sys.stderr)
+        return 0
     res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs)
     sys.stdout.write(claims_md(res["claims"]))
     print(f"reproduce: wrote {args.out}/compression.{{json,md,png}}, claims.md, trajectories.png "

@@ -56,7 +56,8 @@ def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> 
 
 
 def resolve_policy(
-    scn: Scenario, policy: str | None, rate: int | None, budget: float | None
+    scn: Scenario, policy: str | None, rate: int | None, budget: float | None,
+    models: Path | str | None = None, horizon: int | None = None,
 ) -> tuple[RatePolicy, float]:
     """The rate policy and the budget R its virtual queue is measured against.
 
@@ -67,16 +68,23 @@ def resolve_policy(
         policy = "equal" if budget is not None and rate is None else "fixed"
     if policy == "fixed" and rate is None:
         rate = 2
-    n_z = [s.n_z for s in scn.sensors]
-    pol = make_policy(policy, n_z, rate, budget)
+    if policy.startswith("ppo-l"):
+        if budget is None:
+            raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
+        from .ppo import load_policy
+
+        pol = load_policy(policy, scn, budget, models, horizon)
+    else:
+        pol = make_policy(policy, scn, rate, budget, horizon)
     if budget is None:
-        budget = float(sum(n_z) * rate) if rate is not None else 0.0
+        budget = float(sum(s.n_z for s in scn.sensors) * rate) if rate is not None else 0.0
     return pol, float(budget)
 
 
 def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | None = None,
-          budget: float | None = None, models: Path | str | None = None) -> tuple[System, RatePolicy]:
-    pol, R = resolve_policy(scn, policy, rate, budget)
+          budget: float | None = None, models: Path | str | None = None,
+          horizon: int | None = None) -> tuple[System, RatePolicy]:
+    pol, R = resolve_policy(scn, policy, rate, budget, models, horizon)
     return System(scn, codecs_for(scheme, scn, models), budget=R, control=scheme != "no-control"), pol
 
 

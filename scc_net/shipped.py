@@ -36,6 +36,14 @@ def chains(which: str = "all") -> list[list[list[str]]]:
     return {"all": single + multi, "paper-single": single, "paper-multi": multi}[which]
 
 
+def _run_logged(cmd: list[str], out: Path, log_path: Path) -> None:
+    """`scc-net <cmd> --out <out> --no-progress` in a subprocess, its output in `log_path`."""
+    with open(log_path, "w") as log:
+        full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
+        print(" ".join(full[2:]), file=sys.stderr, flush=True)
+        subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True)
+
+
 def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | None = None) -> float:
     """Run the chains with `jobs` workers, writing into `out`; returns the wall time in seconds."""
     log_dir = log_dir or out / "logs"
@@ -47,12 +55,35 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
             card = out / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
             if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
                 continue  # already trained with exactly this command
-            with open(log_dir / f"{scn}-{k}-{arch}-{level}.log", "w") as log:
-                full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
-                print(" ".join(full[2:]), file=sys.stderr, flush=True)
-                subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True)
+            _run_logged(cmd, out, log_dir / f"{scn}-{k}-{arch}-{level}.log")
 
     t0 = time.perf_counter()
     with ThreadPoolExecutor(jobs) as ex:
         list(ex.map(run, chains(which)))
+    return time.perf_counter() - t0
+
+
+RATE_ENV_SLOTS = 640000  # 40 episodes of 32 environments x 500 slots
+
+
+def rate_commands() -> list[list[str]]:
+    """The shipped PPO rate agents of paper-multi, one per level (dpcm codecs, budget-conditioned)."""
+    return [["train", "rate", "--scenario", "paper-multi", "--level", lv, "--codecs", "dpcm",
+             "--steps", str(RATE_ENV_SLOTS), "--seed", "1"] for lv in ("L1", "L2", "L3")]
+
+
+def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None) -> float:
+    """Train the rate agents into `out` (skipping any whose card has the same command); wall time in s."""
+    log_dir = log_dir or out / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    def run(cmd: list[str]) -> None:
+        card = out / "paper-multi" / f"ppo-{cmd[5].lower()}" / "agent.json"
+        if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
+            return
+        _run_logged(cmd, out, log_dir / f"paper-multi-ppo-{cmd[5]}.log")
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(jobs) as ex:
+        list(ex.map(run, rate_commands()))
     return time.perf_counter() - t0

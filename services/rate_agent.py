@@ -17,7 +17,7 @@ from scc_net.sim import queue_step
 
 def setup(ctx: Context):
     spec, scn = ctx.spec, ctx.scn
-    sys_, policy = build(scn, spec.scheme, spec.policy, spec.rate, spec.budget, spec.models)
+    sys_, policy = build(scn, spec.scheme, spec.policy, spec.rate, spec.budget, spec.models, spec.slots)
     noise_in, estimates = ctx.inbox("plant/noise"), ctx.inbox("fusion/estimate")
 
     async def run() -> None:

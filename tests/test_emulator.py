@@ -40,8 +40,8 @@ def _leftovers(run_id: str) -> list[str]:
 
 @pytest.mark.parametrize("preset,scheme,rate", [
     ("paper-single", "dpcm", ["--rate", "2"]),
-    ("paper-multi", "dpcm", ["--budget", "4"]),
-    ("paper-multi", "gru-l3", ["--budget", "4"]),  # a shipped learned codec: same codewords over Zenoh
+    ("paper-multi", "dpcm", ["--policy", "ppo-l3", "--budget", "4"]),  # the shipped agent grants as in sim
+    ("paper-multi", "gru-l3", ["--policy", "greedy-l3", "--budget", "4"]),  # a shipped learned codec
     ("paper-single", "sdp-dpcm", ["--rate", "2"]),
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):

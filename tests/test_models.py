@@ -44,7 +44,7 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
     models.save(tmp_path / "m0.pt", LearnedCodec(20, 1), models.meta_for(multi, 0, "gru", "small", "L1", 1.0))
     with pytest.raises(ValueError, match="C_sha256"):  # same shapes, another sensor's C
         models.load(tmp_path / "m0.pt", multi, 1)
-    with pytest.raises(ValueError, match="no such checkpoint"):
+    with pytest.raises(ValueError, match="no such codec checkpoint"):
         models.load(tmp_path / "missing.pt", multi, 0)
     torch.save({"meta": {"format": "other"}}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not an scc-net codec checkpoint"):
@@ -55,7 +55,7 @@ def test_cli_names_a_missing_models_folder(capsys, tmp_path):
     rc = main(["sim", "--scenario", "paper-single", "--scheme", "gru-l3", "--models", str(tmp_path), "--episodes", "1",
                "--slots", "3", "--no-progress"])
     assert rc == 2
-    assert "no such checkpoint" in capsys.readouterr().err
+    assert "no such codec checkpoint" in capsys.readouterr().err
 
 
 def _tiny_scenario(tmp_path):

@@ -1,0 +1,386 @@
+"""Recurrent PPO rate agent (paper Sec. III-D), CleanRL-style: read it top to bottom.
+
+One agent per semantic level, conditioned on the budget R so that it serves every
+budget. Actor and critic share a GRU (256); the actor's head is a factorized
+categorical over sensors (7 rates each), the critic's a scalar. Rollouts of
+`num_steps` slots from `num_envs` episodes of `RateVectorEnv`; GAE(γ, λ); clipped
+surrogate; the old policy (the log-probabilities the ratio ρ_t is taken against)
+is refreshed from the current weights every `e_update` epochs.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from .envs import RateVectorEnv, features, level_scheme, n_features
+from .models import DEFAULT_MODELS, read
+from .policies import BudgetGuard, PolicyObs, RatePolicy
+from .scenario import MAX_BITS, Scenario
+from .scenario import load as load_scenario
+
+FORMAT = "scc-net-rate/1"
+BUDGETS = (2.0, 4.0, 8.0, 12.0, 16.0)
+HELDOUT_SEED = 2**31 - 3
+EVAL_BUDGET = 4.0
+
+
+@dataclass
+class PPOConfig:
+    scenario: str = "paper-multi"
+    level: str = "L3"
+    codecs: str = "dpcm"
+    budgets: tuple[float, ...] = BUDGETS
+    episodes: int = 40  # training episodes per environment (total slots = episodes · num_envs · T)
+    seed: int = 1
+    num_envs: int = 32
+    num_steps: int = 25  # slots per rollout; must divide the horizon
+    hidden: int = 256
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    update_epochs: int = 4
+    e_update: int = 2  # refresh the old policy every E_update epochs
+    num_minibatches: int = 4
+    clip_coef: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    eval_every: int = 5  # episodes
+    eval_episodes: int = 8
+    horizon: int | None = None  # slots per episode (default: the scenario's)
+
+
+class Agent(nn.Module):
+    """U_l,t → Linear-tanh → GRU(256) → (logits (S, 7), value)."""
+
+    def __init__(self, n_in: int, n_sensors: int, hidden: int = 256):
+        super().__init__()
+        self.S = n_sensors
+        self.embed = nn.Sequential(nn.Linear(n_in, 128), nn.Tanh())
+        self.gru = nn.GRU(128, hidden)
+        self.actor = nn.Linear(hidden, n_sensors * (MAX_BITS + 1))
+        self.critic = nn.Linear(hidden, 1)
+        nn.init.orthogonal_(self.actor.weight, 0.01), nn.init.zeros_(self.actor.bias)
+        nn.init.orthogonal_(self.critic.weight, 1.0), nn.init.zeros_(self.critic.bias)
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs (T, B, F), h (1, B, H) -> logits (T, B, S, 7), value (T, B), h."""
+        z, h = self.gru(self.embed(obs), h)
+        return self.actor(z).unflatten(-1, (self.S, MAX_BITS + 1)), self.critic(z).squeeze(-1), h
+
+    def init_hidden(self, batch: int) -> torch.Tensor:
+        return torch.zeros(1, batch, self.gru.hidden_size)
+
+
+def dist(logits: torch.Tensor) -> torch.distributions.Categorical:
+    return torch.distributions.Categorical(logits=logits)  # one categorical per sensor
+
+
+class RunningStd:
+    """Std of the discounted return, to scale rewards (gymnasium's NormalizeReward)."""
+
+    def __init__(self, gamma: float, n: int):
+        self.gamma, self.ret = gamma, np.zeros(n)
+        self.count, self.mean, self.m2 = 1e-4, 0.0, 0.0
+
+    def __call__(self, reward: np.ndarray) -> np.ndarray:
+        self.ret = self.ret * self.gamma + reward
+        for x in self.ret:  # Welford
+            self.count += 1
+            d = x - self.mean
+            self.mean += d / self.count
+            self.m2 += d * (x - self.mean)
+        return reward / np.sqrt(self.m2 / self.count + 1e-8)
+
+    def state(self) -> dict:
+        return {"ret": self.ret.tolist(), "count": self.count, "mean": self.mean, "m2": self.m2}
+
+    def load(self, d: dict) -> None:
+        self.ret, self.count, self.mean, self.m2 = np.array(d["ret"]), d["count"], d["mean"], d["m2"]
+
+
+class PPOPolicy(RatePolicy):
+    """A trained agent as a `RatePolicy` (sim and the rate_agent service), deterministic and guarded.
+
+    The agent's policy is stochastic; sampling it would make an episode's grants depend on what
+    else shares its batch. Instead each sensor realises the policy's *mean* rate E_π[r_t^s]
+    with an error-diffusion counter (as `equal` does with R/S), so the long-run bits per sensor
+    are the policy's own. The most likely rate (argmax) is no substitute: a spread-out policy's
+    mode is often 0 bits.
+    """
+
+    def __init__(self, agent: Agent, level: str, budget: float, horizon: int, n_z: list[int]):
+        self.agent, self.level, self.R, self.T = agent, level, torch.tensor(float(budget)), horizon
+        self.n_z = torch.tensor(n_z)
+        self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
+
+    def init_state(self, batch):
+        return self.agent.init_hidden(batch), torch.zeros(batch, len(self.n_z), dtype=torch.float64)
+
+    def act(self, obs: PolicyObs, state):
+        h, acc = state
+        with torch.no_grad():
+            logits, _, h = self.agent(features(self.level, obs, self.R, self.T).unsqueeze(0), h)
+        mean = (torch.softmax(logits[0].double(), -1) * self.levels).sum(-1)  # (B, S) E_π[r]
+        nxt = acc + mean
+        r = (torch.floor(nxt + 1e-9) - torch.floor(acc + 1e-9)).to(torch.int64)
+        return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt)
+
+
+def agent_path(models: Path | str | None, scn_name: str, policy: str) -> Path:
+    return Path(models or DEFAULT_MODELS) / scn_name / policy / "agent.pt"
+
+
+def load_agent(path: Path, scn: Scenario | None = None) -> tuple[Agent, dict]:
+    blob, meta = read(path, FORMAT, "rate agent", "scc-net train rate")
+    if scn is not None and meta["n_sensors"] != scn.S:
+        raise ValueError(f"{path}: trained for n_sensors = {meta['n_sensors']}, scenario {scn.name!r} has {scn.S}")
+    agent = Agent(meta["n_features"], meta["n_sensors"], meta["hidden"])
+    agent.load_state_dict(blob["state_dict"])
+    agent.eval().requires_grad_(False)
+    return agent, meta
+
+
+def load_policy(name: str, scn: Scenario, budget: float, models: Path | str | None = None,
+                horizon: int | None = None) -> PPOPolicy:
+    agent, meta = load_agent(agent_path(models, scn.name, name), scn)
+    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, [s.n_z for s in scn.sensors])
+
+
+def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budget: float = EVAL_BUDGET) -> dict[str, float]:
+    """Held-out episodes at one budget, through `sim.rollout` (what `scc-net sim` runs)."""
+    from .rng import draw_tapes
+    from .schemes import codecs_for
+    from .sim import System, rollout
+
+    T = cfg.horizon or scn.slots
+    pol = PPOPolicy(agent, cfg.level, budget, T, [s.n_z for s in scn.sensors])
+    sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=budget)
+    ro = rollout(sys_, pol, draw_tapes(scn, HELDOUT_SEED, cfg.eval_episodes, T), T, hash_codewords=False)
+    loss = {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[cfg.level]
+    return {"loss": float(loss.mean()), "lqr_cost": float(ro.cost.mean()), "est_mse": float(ro.est.mean()),
+            "rec_mse": float(ro.rec.mean()), "bits_per_slot": float(ro.bits.sum(-1).mean())}
+
+
+def eval_budget(cfg: PPOConfig) -> float:
+    return EVAL_BUDGET if EVAL_BUDGET in cfg.budgets else cfg.budgets[0]
+
+
+def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str] | None = None,
+               scn: Scenario | None = None) -> dict:
+    """Train one agent; resumable from <out>/<scenario>/ppo-<level>/agent.ckpt. `scn` overrides cfg.scenario."""
+    torch.manual_seed(cfg.seed)
+    scn = scn or load_scenario(cfg.scenario)
+    # No budget guard in training: the virtual-queue penalty is what teaches the agent the budget (paper);
+    # the guard is a deployment safety net (`PPOPolicy`), so its trimming never decides the allocation.
+    envs = RateVectorEnv(scn, cfg.level, cfg.num_envs, cfg.budgets, cfg.codecs, horizon=cfg.horizon, guard=False)
+    T, E, S = envs.T, cfg.num_envs, scn.S
+    if T % cfg.num_steps:
+        raise ValueError(f"num_steps: must divide the horizon T = {T}, got {cfg.num_steps}")
+    agent = Agent(n_features(cfg.level, S), S, cfg.hidden)
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    norm = RunningStd(cfg.gamma, E)
+    name = f"ppo-{cfg.level.lower()}"
+    path = Path(out) / scn.name / name / "agent.pt"
+    ckpt = path.with_suffix(".ckpt")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    curve: list[dict] = []
+    episode, wall0 = 0, 0.0
+    if ckpt.is_file():
+        blob = torch.load(ckpt, map_location="cpu", weights_only=False)
+        same = {k: v for k, v in blob["config"].items() if k != "episodes"} == \
+            {k: v for k, v in asdict(cfg).items() if k != "episodes"}  # a run may be lengthened or cut short
+        if not same:
+            raise ValueError(f"{ckpt}: a checkpoint of another configuration; delete it or use another --out")
+        agent.load_state_dict(blob["model"]), opt.load_state_dict(blob["opt"]), gen.set_state(blob["gen"])
+        norm.load(blob["norm"])
+        episode, curve, wall0 = blob["episode"], blob["curve"], blob["wall"]
+    t_start = time.monotonic()
+    bar = tqdm(total=cfg.episodes, initial=episode, desc=f"train {name}", unit="episode", file=sys.stderr,
+               disable=not progress)
+    mb_envs = E // cfg.num_minibatches
+    while episode < cfg.episodes:
+        # Training episode e draws the same noise whether the run was resumed or not.
+        obs, _ = envs.reset(seed=cfg.seed, options={"episode": episode})
+        h = agent.init_hidden(E)
+        ep_loss, ep_bits, ep_ret = [], [], 0.0
+        for _ in range(T // cfg.num_steps):
+            # ---- rollout: num_steps slots of every environment ----
+            h0 = h.clone()
+            b_obs = torch.zeros(cfg.num_steps, E, obs.shape[-1])
+            b_act = torch.zeros(cfg.num_steps, E, S, dtype=torch.int64)
+            b_logp, b_val, b_rew = (torch.zeros(cfg.num_steps, E) for _ in range(3))
+            for k in range(cfg.num_steps):
+                o = torch.as_tensor(obs)
+                with torch.no_grad():
+                    logits, value, h = agent(o.unsqueeze(0), h)
+                d = dist(logits[0])
+                a = torch.multinomial(d.probs.reshape(-1, MAX_BITS + 1), 1, generator=gen).reshape(E, S)
+                obs, rew, _, trunc, info = envs.step(a.numpy())
+                b_obs[k], b_act[k], b_val[k] = o, a, value[0]
+                b_logp[k] = d.log_prob(a).sum(-1)
+                b_rew[k] = torch.as_tensor(norm(rew), dtype=torch.float32)
+                ep_ret += float(rew.mean())
+                ep_loss.append(info["loss"].mean()), ep_bits.append((info["bits"].sum(-1) / envs.R.numpy()).mean())
+            with torch.no_grad():  # bootstrap from the next (or, at truncation, the final) observation
+                next_value = agent(torch.as_tensor(obs).unsqueeze(0), h)[1][0]
+            # ---- GAE(γ, λ): no episode ends inside a rollout, truncation bootstraps ----
+            adv = torch.zeros_like(b_rew)
+            last = torch.zeros(E)
+            for k in reversed(range(cfg.num_steps)):
+                nv = next_value if k == cfg.num_steps - 1 else b_val[k + 1]
+                delta = b_rew[k] + cfg.gamma * nv - b_val[k]
+                last = delta + cfg.gamma * cfg.gae_lambda * last
+                adv[k] = last
+            ret = adv + b_val
+            # ---- update: minibatches of whole environment sequences, GRU re-run from h0 ----
+            old_logp = b_logp.clone()
+            for epoch in range(cfg.update_epochs):
+                if epoch and epoch % cfg.e_update == 0:  # θ_old ← θ
+                    with torch.no_grad():
+                        old_logp = dist(agent(b_obs, h0)[0]).log_prob(b_act).sum(-1)
+                perm = torch.randperm(E, generator=gen)
+                for i in range(cfg.num_minibatches):
+                    idx = perm[i * mb_envs:(i + 1) * mb_envs]
+                    logits, value, _ = agent(b_obs[:, idx], h0[:, idx])
+                    d = dist(logits)
+                    logp = d.log_prob(b_act[:, idx]).sum(-1)
+                    ratio = (logp - old_logp[:, idx]).exp()
+                    mb_adv = adv[:, idx]
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+                    v_loss = 0.5 * ((value - ret[:, idx]) ** 2).mean()
+                    entropy = d.entropy().sum(-1).mean()
+                    loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+                    opt.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                    opt.step()
+            h = h.detach()
+        episode += 1
+        bar.update(1)
+        row = {"episode": episode, "env_slots": episode * E * T, "train_return": ep_ret, "train_loss": float(np.mean(ep_loss)),
+               "train_bits_over_R": float(np.mean(ep_bits)), "wall_s": wall0 + time.monotonic() - t_start}
+        bar.set_postfix(loss=f"{row['train_loss']:.3g}", bits_R=f"{row['train_bits_over_R']:.2f}")
+        if episode % cfg.eval_every == 0 or episode == cfg.episodes:
+            agent.eval()
+            row.update({f"heldout_{k}": v for k, v in evaluate(agent, cfg, scn, eval_budget(cfg)).items()})
+            agent.train()
+            curve.append(row)
+            torch.save({"config": asdict(cfg), "model": agent.state_dict(), "opt": opt.state_dict(),
+                        "gen": gen.get_state(), "norm": norm.state(), "episode": episode, "curve": curve,
+                        "wall": row["wall_s"]}, ckpt)
+    bar.close()
+    meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": S,
+            "n_features": n_features(cfg.level, S), "hidden": cfg.hidden, "codecs": cfg.codecs}
+    tmp = path.with_suffix(".tmp")
+    torch.save({"meta": meta, "state_dict": agent.state_dict()}, tmp)
+    tmp.replace(path)
+    card = {"policy": name, "scenario": scn.name, "level": cfg.level, "codecs": envs.scheme,
+            "command": "scc-net train rate " + " ".join(argv or []), "seed": cfg.seed,
+            "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
+            "config": asdict(cfg), "parameters": sum(p.numel() for p in agent.parameters()),
+            "env_slots": cfg.episodes * E * T, "wall_time_s": curve[-1]["wall_s"] if curve else None,
+            "final_heldout": {k[8:]: v for k, v in curve[-1].items() if k.startswith("heldout_")} if curve else None,
+            "heldout": {"seed": HELDOUT_SEED, "episodes": cfg.eval_episodes, "budget": eval_budget(cfg)}}
+    path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    _write_curve(path.with_suffix(".curve.csv"), curve, f"{name} on {scn.name} ({envs.scheme} codecs)",
+                 eval_budget(cfg))
+    ckpt.unlink(missing_ok=True)
+    return card
+
+
+def add_train_rate_parser(sub) -> None:
+    d = PPOConfig()
+    p = sub.add_parser("rate", help="train a PPO rate agent for one semantic level", description=(
+        "Train the recurrent PPO rate agent of one level on the batched rate-allocation environment "
+        "(scc_net.envs): reward -(L_l + beta V_t sum_s R_t^s), beta 0.05/0.01/0.03 for L1/L2/L3. One agent "
+        "serves every budget: each training episode draws R from --budget. Prints a progress bar, evaluates "
+        "on held-out episodes at R = 4 every --eval-every episodes, and writes <out>/<scenario>/ppo-<level>/"
+        "agent.pt with a JSON card and a training-curve CSV and PNG; a checkpoint (agent.ckpt) at every "
+        "evaluation makes an interrupted run resume where it stopped when started again with the same arguments."))
+    p.add_argument("--scenario", default=d.scenario, metavar="NAME|FILE", help="(default: %(default)s)")
+    p.add_argument("--level", choices=("L1", "L2", "L3"), default=d.level, help="semantic level (default: %(default)s)")
+    p.add_argument("--budget", default=",".join(f"{b:g}" for b in d.budgets), metavar="R[,R...]",
+                   help="budget(s) in bits per slot over all sensors, drawn per episode (default: %(default)s)")
+    p.add_argument("--codecs", default=d.codecs, metavar="level|SCHEME",
+                   help="frozen codecs: `level` = the level's GRU-AE from models/ (the paper's set-up), or a "
+                        "scheme such as dpcm (default: %(default)s, because the shipped paper-multi GRU-AEs "
+                        "diverge in closed loop at every rate; see the README)")
+    p.add_argument("--steps", type=int, default=d.episodes * d.num_envs * 500, metavar="N",
+                   help="environment slots in all, rounded up to whole episodes of every environment "
+                        "(default: %(default)s)")
+    p.add_argument("--envs", type=int, default=d.num_envs, help="parallel environments (default: %(default)s)")
+    p.add_argument("--eval-every", type=int, default=d.eval_every, metavar="N",
+                   help="held-out evaluation + checkpoint period, in episodes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="training seed (default: %(default)s)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def cmd_train_rate(args, argv: list[str]) -> int:
+    try:
+        budgets = tuple(float(b) for b in str(args.budget).split(","))
+    except ValueError:
+        raise ValueError(f"--budget: expected numbers separated by commas, got {args.budget!r}") from None
+    if args.steps < 1 or args.envs < cfg_min_envs():
+        raise ValueError(f"--steps and --envs: expected positive integers (--envs >= {cfg_min_envs()})")
+    torch.set_num_threads(1)  # small nets, many small ops: threads cost more than they give
+    scn = load_scenario(args.scenario)
+    per_episode = args.envs * scn.slots
+    cfg = PPOConfig(scenario=args.scenario, level=args.level, codecs=args.codecs, budgets=budgets,
+                    episodes=-(-args.steps // per_episode), seed=args.seed, num_envs=args.envs,
+                    eval_every=args.eval_every)
+    card = train_rate(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv[2:])
+    print(json.dumps({k: card[k] for k in ("policy", "scenario", "codecs", "env_slots", "wall_time_s",
+                                           "parameters", "final_heldout")}))
+    return 0
+
+
+def cfg_min_envs() -> int:
+    return PPOConfig().num_minibatches
+
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def _write_curve(path: Path, curve: list[dict], title: str, budget: float) -> None:
+    if not curve:
+        return
+    keys = list(curve[-1])
+    lines = [",".join(keys)] + [",".join(str(r.get(k, "")) for k in keys) for r in curve]
+    path.write_text("\n".join(lines) + "\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    ep = [r["episode"] for r in curve]
+    ax[0].plot(ep, [r["train_loss"] for r in curve], label="training (sampled)")
+    ax[0].plot(ep, [r["heldout_loss"] for r in curve], label=f"held-out, R = {budget:g} (mean rates)")
+    ax[0].set(xlabel="episode", ylabel="level loss per slot", yscale="log")
+    ax[0].legend()
+    ax[1].plot(ep, [r["train_bits_over_R"] for r in curve], label="training")
+    ax[1].plot(ep, [r["heldout_bits_per_slot"] / budget for r in curve], label="held-out")
+    ax[1].set(xlabel="episode", ylabel="bits per slot / R")
+    ax[1].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(str(path)[: -len(".csv")] + ".png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,241 @@
+"""`scc-net reproduce rate`: the paper's multi-sensor result (Fig. 5, Table II) against the model-based allocator.
+
+On paper-multi, for R ∈ {2, 4, 8, 12, 16} bits per slot, every policy runs on the same
+noise (seed streams keyed by seed and episode), with
+    uc                       uncompressed, no budget (the reference)
+    equal  × codecs          equal split, with dpcm and with each level's GRU-AE
+    greedy-l1..3 (dpcm)      drift-plus-penalty on a Kalman model, no learning
+    ppo-l1..3 × codecs       the trained agents, with the codecs they were trained with (dpcm) and
+                             with their level's GRU-AE (the paper's pairing)
+Writes into --out: rate.json / rate.md (every point), allocation.md (average bits per sensor
+in each of the four noise scenarios at R = 4, the paper's Table II layout), claims.md and
+rate.png (reconstruction error, estimation error, LQR cost against R).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .envs import level_scheme
+from .rng import draw_tapes
+from .scenario import Scenario, load
+from .schemes import build
+from .sim import rollout
+
+SCENARIO = "paper-multi"
+BUDGETS = (2.0, 4.0, 8.0, 12.0, 16.0)
+TABLE_BUDGET = 4.0
+LEVELS = ("L1", "L2", "L3")
+LEVEL_METRIC = {"L1": "rec_mse", "L2": "est_mse", "L3": "lqr_cost"}
+
+
+def points() -> list[tuple[str, str, float | None]]:
+    """(policy, scheme, R) of every evaluation."""
+    pts: list[tuple[str, str, float | None]] = [("uc", "uc", None)]
+    for R in BUDGETS:
+        pts += [("equal", "dpcm", R)] + [("equal", level_scheme(lv), R) for lv in LEVELS]
+        pts += [(f"greedy-{lv.lower()}", "dpcm", R) for lv in LEVELS]
+        pts += [(f"ppo-{lv.lower()}", s, R) for lv in LEVELS for s in ("dpcm", level_scheme(lv))]
+    return pts
+
+
+def evaluate(scn: Scenario, policy: str, scheme: str, R: float | None, episodes: int, seed: int,
+             models: Path | None) -> dict:
+    """One point: means, SEMs, bits per sensor in each noise segment, the per-episode cost for pairing."""
+    torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
+    if policy == "uc":
+        sys_, pol = build(scn, "uc", rate=0)
+    else:
+        sys_, pol = build(scn, scheme, policy, budget=R, models=models)
+    ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False,
+                 record=True)
+    cost = ro.cost.numpy()
+    bits = ro.traj["bits"].astype(float)  # (E, T, S)
+    edges = np.cumsum([0] + [n for n, _ in scn.noise.segments]) if scn.noise.segments else [0, scn.slots]
+    alloc = [bits[:, a:b].mean((0, 1)).tolist() for a, b in zip(edges[:-1], edges[1:])]
+    per_ep = bits.sum(-1).mean(-1)  # (E,) average bits per slot of each episode
+    row = {"policy": policy, "scheme": scheme, "budget": R, "bits_per_slot": float(per_ep.mean()),
+           "max_episode_bits_per_slot": float(per_ep.max()),
+           "budget_met": None if R is None else bool(per_ep.max() <= R * 1.01 + 1e-9),
+           "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
+           "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()),
+           "alloc": alloc, "_cost": cost}
+    return row
+
+
+def _sem(a: np.ndarray) -> float:
+    return float(a.std(ddof=1) / math.sqrt(len(a)))
+
+
+def _point(p, scn, episodes, seed, models):
+    return evaluate(scn, *p, episodes, seed, models)
+
+
+def rate(out: Path, models: Path | None = None, episodes: int = 32, seed: int = 0, progress: bool = True,
+         jobs: int = 2) -> dict:
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+
+    scn = load(SCENARIO)
+    t0 = time.perf_counter()
+    pts = points()
+    order = {p: i for i, p in enumerate(pts)}
+    todo = sorted(pts, key=lambda p: (not p[0].startswith("greedy"), -(p[2] or 0)))  # slowest first
+    with ProcessPoolExecutor(jobs) as ex:
+        run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
+        rows = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce rate", unit="point",
+                         file=sys.stderr, disable=not progress))
+    rows.sort(key=lambda r: order[(r["policy"], r["scheme"], r["budget"])])
+    uc_cost = rows[0]["_cost"]
+    for row in rows:
+        ex_cost = row.pop("_cost") - uc_cost
+        row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
+    res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
+           "models": str(models) if models else "models/", "budgets": list(BUDGETS),
+           "segments": [["bad" if b else "good" for b in bad] for _, bad in scn.noise.segments], "rows": rows}
+    res["claims"] = claims(res)
+    out.mkdir(parents=True, exist_ok=True)
+    res["wall_s"] = time.perf_counter() - t0
+    (out / "rate.json").write_text(json.dumps(res, indent=1) + "\n")
+    (out / "rate.md").write_text(table_md(res))
+    (out / "allocation.md").write_text(allocation_md(res))
+    (out / "claims.md").write_text(claims_md(res["claims"]))
+    rate_figure(res, out / "rate.png")
+    return res
+
+
+def _at(res: dict, policy: str, scheme: str, R: float | None = TABLE_BUDGET) -> dict:
+    return next(r for r in res["rows"] if r["policy"] == policy and r["scheme"] == scheme and r["budget"] == R)
+
+
+def _bad(res: dict) -> np.ndarray:
+    """(segments, S) True where sensor s is in the bad state."""
+    return np.array([[st == "bad" for st in seg] for seg in res["segments"]])
+
+
+def claims(res: dict) -> list[dict]:
+    """The paper's claims at R = 4 and this issue's targets, each held or not, with the numbers."""
+    uc = _at(res, "uc", "uc", None)["lqr_cost"]
+    out = []
+
+    def add(claim: str, holds: bool, detail: str) -> None:
+        out.append({"claim": claim, "holds": bool(holds), "detail": detail})
+
+    bad = _bad(res)
+    for scheme in ("dpcm", "level"):
+        tag = "dpcm codecs" if scheme == "dpcm" else "each level's GRU-AE"
+        ppo = {lv: _at(res, f"ppo-{lv.lower()}", scheme if scheme == "dpcm" else level_scheme(lv)) for lv in LEVELS}
+        J = {lv: ppo[lv]["lqr_cost"] for lv in LEVELS}
+        gap = (J["L3"] / uc - 1) * 100
+        add(f"[{tag}] R = 4: L3's LQR cost within 33% of uncompressed (paper 33.0%)", gap <= 33.0,
+            f"ppo-l3 {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%")
+        for lv, paper in (("L1", 71.5), ("L2", 14.1)):
+            red = (1 - J["L3"] / J[lv]) * 100
+            add(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)", red >= paper,
+                f"ppo-l3 {J['L3']:.4g} vs ppo-{lv.lower()} {J[lv]:.4g}: {red:.1f}% below")
+        share = {}
+        for lv in LEVELS:
+            a = np.array(ppo[lv]["alloc"])  # (segments, S)
+            share[lv] = a
+        ctl = share["L3"][:, :2].sum() / max(share["L3"].sum(), 1e-12) * 100
+        add(f"[{tag}] L3 gives nearly all bits (>= 90%) to sensors 1-2 (paper 97%)", ctl >= 90,
+            f"{ctl:.1f}% of ppo-l3's bits go to sensors 1-2")
+        good = share["L2"][~bad].sum() / max(share["L2"].sum(), 1e-12) * 100
+        add(f"[{tag}] L2 favours sensors in the good state (> 50% of bits; paper 76%)", good > 50,
+            f"{good:.1f}% of ppo-l2's bits go to good-state sensors")
+        spread = {lv: float(share[lv].mean(0).std()) for lv in LEVELS}
+        add(f"[{tag}] L1 spreads bits most evenly across sensors (least std of the average per sensor)",
+            spread["L1"] < min(spread["L2"], spread["L3"]),
+            ", ".join(f"{lv} {v:.2f}" for lv, v in spread.items()) + " bits")
+    p3, g3 = _at(res, "ppo-l3", "dpcm"), _at(res, "greedy-l3", "dpcm")
+    gap = (p3["lqr_cost"] / uc - 1) * 100
+    add("Target: R = 4, ppo-l3 within 25% of uncompressed LQR cost", gap <= 25, f"{gap:+.1f}% (dpcm codecs)")
+    diff = p3["lqr_cost_excess"] - g3["lqr_cost_excess"]
+    add("Target: R = 4, ppo-l3 ahead of the greedy allocator", diff < 0,
+        f"ppo-l3 {p3['lqr_cost']:.4g} ± {p3['lqr_cost_sem']:.2g} vs greedy-l3 {g3['lqr_cost']:.4g} ± "
+        f"{g3['lqr_cost_sem']:.2g} (dpcm codecs, same noise)")
+    met = [r for r in res["rows"] if r["budget"] is not None]
+    add("Every policy meets its budget in every episode (bits per slot <= 1.01 R)",
+        all(r["budget_met"] for r in met),
+        f"{sum(r['budget_met'] for r in met)}/{len(met)} points; worst episode at "
+        f"{max(r['max_episode_bits_per_slot'] / r['budget'] for r in met):.4f} R")
+    return out
+
+
+def _pm(v: float, s: float) -> str:
+    return f"{v:.4g} ± {s:.2g}"
+
+
+def table_md(res: dict) -> str:
+    lines = [f"# Rate adaptation on {res['scenario']}: {res['episodes']} episodes x {res['slots']} slots per point, "
+             f"seed {res['seed']}", "", "excess = LQR cost minus the uncompressed cost on the same noise (paired).", "",
+             "| R | policy | codecs | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | budget met |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        R = "-" if r["budget"] is None else f"{r['budget']:g}"
+        lines.append(f"| {R} | {r['policy']} | {r['scheme']} | {r['bits_per_slot']:.3f} | "
+                     f"{_pm(r['lqr_cost'], r['lqr_cost_sem'])} | {_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])}"
+                     f" | {r['est_mse']:.4g} | {r['rec_mse']:.4g} | {'-' if r['budget_met'] is None else r['budget_met']} |")
+    return "\n".join(lines) + "\n"
+
+
+def allocation_md(res: dict) -> str:
+    """Average bits per sensor per noise scenario at R = 4, one block per level (paper Table II)."""
+    segs = res["segments"]
+    head = " | ".join(f"Scen. {i + 1} [{'/'.join(st[0] for st in seg)}]" for i, seg in enumerate(segs))
+    lines = [f"# Average bits per sensor at R = {TABLE_BUDGET:g} ({res['episodes']} episodes)", ""]
+    for kind, scheme in (("ppo", "dpcm"), ("greedy", "dpcm"), ("ppo", "level")):
+        lines += [f"## {kind} ({'each level’s GRU-AE' if scheme == 'level' else 'dpcm codecs'})", "",
+                  f"| level | sensor | {head} |", "|---|---|" + "---|" * len(segs)]
+        for lv in LEVELS:
+            sch = level_scheme(lv) if scheme == "level" else scheme
+            a = np.array(_at(res, f"{kind}-{lv.lower()}", sch)["alloc"])
+            for s in range(a.shape[1]):
+                lines.append(f"| {lv if s == 0 else ''} | {s + 1} | " + " | ".join(f"{v:.2f}" for v in a[:, s]) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def claims_md(cl: list[dict]) -> str:
+    lines = ["| claim | holds | numbers |", "|---|---|---|"]
+    lines += [f"| {c['claim']} | {'yes' if c['holds'] else '**no**'} | {c['detail']} |" for c in cl]
+    return "\n".join(lines) + "\n"
+
+
+def rate_figure(res: dict, path: Path) -> None:
+    from .plots import DPI, plt
+
+    colour = {"L1": "tab:blue", "L2": "tab:orange", "L3": "tab:green"}
+    uc = _at(res, "uc", "uc", None)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
+              ("lqr_cost", "LQR cost per slot"))
+    R = res["budgets"]
+    lines = [("equal", "dpcm", "black", "s", "-", "equal (dpcm)")]
+    for lv in LEVELS:
+        c = colour[lv]
+        lines += [(f"ppo-{lv.lower()}", "dpcm", c, "^", "-", f"ppo-{lv.lower()} (dpcm)"),
+                  (f"greedy-{lv.lower()}", "dpcm", c, "x", ":", f"greedy-{lv.lower()} (dpcm)"),
+                  (f"ppo-{lv.lower()}", level_scheme(lv), c, "v", "--", f"ppo-{lv.lower()} (gru-{lv.lower()})"),
+                  ("equal", level_scheme(lv), c, "o", "-.", f"equal (gru-{lv.lower()})")]
+    for ax, (m, label) in zip(axes, panels):
+        for policy, scheme, c, mk, ls, name in lines:
+            ax.plot(R, [_at(res, policy, scheme, b)[m] for b in R], color=c, marker=mk, ls=ls, label=name, lw=1.2)
+        if m != "rec_mse":
+            ax.axhline(uc[m], color="tab:red", lw=1, ls="-.", label="uc (no budget)")
+        ax.set_yscale("log")
+        ax.set(xlabel="budget R (bits per slot, all sensors)", title=label, xticks=R)
+        ax.grid(alpha=0.3)
+    axes[2].legend(fontsize=6.5, ncol=2, loc="upper right")
+    fig.suptitle(f"{res['scenario']}: {res['episodes']} episodes x {res['slots']} slots per point, seed "
+                 f"{res['seed']}, every policy on the same noise")
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)

@@ -1,0 +1,151 @@
+"""Rate adaptation: the gymnasium environment, the budget guard, the greedy allocator and PPO."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from scc_net import ppo
+from scc_net.envs import RateEnv, RateVectorEnv, n_features
+from scc_net.policies import BudgetGuard, Fixed
+from scc_net.rng import draw_tapes
+from scc_net.scenario import load, parse
+from scc_net.schemes import build, codecs_for
+from scc_net.sim import System, rollout
+
+
+@pytest.mark.parametrize("level", ["L1", "L2", "L3"])
+def test_env_passes_gymnasium_checker(level):
+    env = RateEnv(level=level, horizon=8, codecs="dpcm")
+    check_env(env, skip_render_check=True)
+    assert env.observation_space.shape == (n_features(level, 4),)
+
+
+def test_vector_env_is_the_simulator():
+    """Constant actions at exactly the budget keep V = 0, so the L3 reward is minus the simulator's cost."""
+    scn = load("paper-multi")
+    T, E = 12, 3
+    env = RateVectorEnv(scn, "L3", E, budget=4.0, codecs="dpcm", horizon=T)
+    env.reset(seed=5)
+    total = np.zeros(E)
+    for _ in range(T):
+        _, rew, term, trunc, info = env.step(np.ones((E, 4), dtype=np.int64))
+        total += rew
+        assert (info["V"] == 0).all() and not term.any()
+    assert trunc.all()
+    ro = rollout(System(scn, codecs_for("dpcm", scn), budget=4.0), Fixed(1, 4), draw_tapes(scn, 5, E, T), T,
+                 hash_codewords=False)
+    np.testing.assert_allclose(-total / T, ro.cost.numpy(), rtol=1e-12)
+
+
+def test_vector_env_autoresets_and_rejects_bad_actions():
+    env = RateVectorEnv(num_envs=2, horizon=3, codecs="dpcm", budget=[2.0, 16.0])
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (2, n_features("L3", 4)) and obs.dtype == np.float32
+    assert set(info["budget"]) <= {2.0, 16.0}
+    for _ in range(3):
+        obs, rew, term, trunc, _ = env.step(env.action_space.sample())
+    assert trunc.all()
+    obs2, rew, term, trunc, _ = env.step(env.action_space.sample())  # next-step autoreset
+    assert not trunc.any() and (rew == 0).all()
+    assert (obs2[:, 4] == 0).all() and (obs2[:, 6] == 0).all()  # a fresh episode: V = 0, t/T = 0
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.full((2, 4), 7))
+    with pytest.raises(ValueError, match="budget"):
+        RateVectorEnv(budget=100.0, codecs="dpcm")
+    with pytest.raises(ValueError, match="level"):
+        RateVectorEnv(level="L4", codecs="dpcm")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 6), min_size=4, max_size=4), st.floats(-50, 60), st.sampled_from([2.0, 4.0, 16.0]))
+def test_budget_guard_never_lets_the_queue_pass_its_cap(r, V, R):
+    n_z = torch.tensor([1, 1, 2, 1])
+    prop = torch.tensor([r])
+    out = BudgetGuard.cap(prop, torch.tensor([V], dtype=torch.float64), R, 100, n_z)
+    spent = float((out * n_z).sum())
+    assert (out <= prop).all() and (out >= 0).all()
+    assert V + spent - R <= 0.01 * R * 100 + 1e-9 or spent == 0
+    if V + float((prop * n_z).sum()) - R <= 0.01 * R * 100:
+        assert torch.equal(out, prop)  # what fits is left alone
+
+
+def test_greedy_meets_budget_and_l3_serves_the_controlled_vehicle():
+    scn = load("paper-multi")
+    T = 60
+    sys_, pol = build(scn, "dpcm", "greedy-l3", budget=4.0, horizon=T)
+    ro = rollout(sys_, pol, draw_tapes(scn, 0, 2, T), T, hash_codewords=False)
+    per_ep = ro.bits.sum(-1)
+    assert (per_ep <= 4.0 * 1.01 + 1e-9).all()
+    share = ro.bits[:, :2].sum() / ro.bits.sum()
+    assert share > 0.9  # sensors 3-4 see only the autonomous vehicle: worthless for the LQR cost
+
+
+# Two sensors, one per vehicle, 50 slots, 1 bit per slot: the bit belongs to the controlled vehicle's sensor.
+TINY = {"name": "tiny", "slots": 50, "noise": {"model": "markov", "good": 1.0, "bad": 30.0, "stay": 0.9},
+        "sensors": [{"c_seed": 1, "n_y": 4, "sees": "ctl", "n_z": 1}, {"c_seed": 3, "n_y": 4, "sees": "unctl", "n_z": 1}]}
+
+
+def _tiny(out, **kw):
+    cfg = ppo.PPOConfig(level="L3", episodes=kw.pop("episodes", 10), num_envs=8, num_steps=10, num_minibatches=1,
+                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 10), **kw)
+    return cfg, ppo.train_rate(cfg, out, progress=False, scn=parse(TINY))
+
+
+def test_ppo_improves_on_a_tiny_problem(tmp_path):
+    """The deployed (guarded, mean-rate) policy's held-out LQR cost, before and after 10 episodes."""
+    cfg, card = _tiny(tmp_path)
+    scn = parse(TINY)
+    torch.manual_seed(cfg.seed)  # the weights training started from
+    before = ppo.evaluate(ppo.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn, budget=1.0)
+    trained, _ = ppo.load_agent(tmp_path / "tiny" / "ppo-l3" / "agent.pt", scn)
+    after = ppo.evaluate(trained, cfg, scn, budget=1.0)
+    assert after == card["final_heldout"]
+    assert after["loss"] < 0.8 * before["loss"]
+    assert after["bits_per_slot"] <= 1.0 * 1.01
+    assert (tmp_path / "tiny" / "ppo-l3" / "agent.curve.png").is_file()
+
+
+def test_ppo_resumes_bit_identically(tmp_path, monkeypatch):
+    _tiny(tmp_path / "a", episodes=2, eval_every=1, horizon=20)
+    calls = {"n": 0}
+    real = ppo.evaluate
+
+    def dies_on_second(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(ppo, "evaluate", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        _tiny(tmp_path / "b", episodes=2, eval_every=1, horizon=20)
+    monkeypatch.setattr(ppo, "evaluate", real)
+    _tiny(tmp_path / "b", episodes=2, eval_every=1, horizon=20)
+    a = torch.load(tmp_path / "a" / "tiny" / "ppo-l3" / "agent.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "b" / "tiny" / "ppo-l3" / "agent.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_agent_checkpoint_is_checked(tmp_path):
+    with pytest.raises(ValueError, match="no such rate agent"):
+        ppo.load_agent(tmp_path / "nope.pt")
+    torch.save({"meta": {"format": "other"}}, tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="not an scc-net rate agent"):
+        ppo.load_agent(tmp_path / "x.pt")
+
+
+@pytest.mark.parametrize("argv,key", [
+    (["train", "rate", "--budget", "four"], "--budget"),
+    (["train", "rate", "--budget", "100"], "budget"),
+    (["sim", "--policy", "ppo-l3", "--budget", "4", "--models", "/nonexistent"], "no such rate agent"),
+    (["sim", "--policy", "greedy-l2"], "needs --budget"),
+])
+def test_rate_cli_rejects_bad_input(capsys, argv, key):
+    from scc_net.cli import main
+
+    assert main(argv + ["--no-progress"]) == 2
+    assert key in capsys.readouterr().err
