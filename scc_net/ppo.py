@@ -55,7 +55,8 @@ class PPOConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     eval_every: int = 5  # episodes
-    eval_episodes: int = 8
+    eval_episodes: int = 16
+    anneal_lr: bool = True  # linearly to 0 over the run (CleanRL's default)
     horizon: int | None = None  # slots per episode (default: the scenario's)
 
 
@@ -196,6 +197,7 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
     path.parent.mkdir(parents=True, exist_ok=True)
     curve: list[dict] = []
     episode, wall0 = 0, 0.0
+    best: dict = {"loss": float("inf"), "episode": 0, "state_dict": None}  # the held-out best weights ship
     if ckpt.is_file():
         blob = torch.load(ckpt, map_location="cpu", weights_only=False)
         same = {k: v for k, v in blob["config"].items() if k != "episodes"} == \
@@ -204,12 +206,14 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
             raise ValueError(f"{ckpt}: a checkpoint of another configuration; delete it or use another --out")
         agent.load_state_dict(blob["model"]), opt.load_state_dict(blob["opt"]), gen.set_state(blob["gen"])
         norm.load(blob["norm"])
-        episode, curve, wall0 = blob["episode"], blob["curve"], blob["wall"]
+        episode, curve, wall0, best = blob["episode"], blob["curve"], blob["wall"], blob["best"]
     t_start = time.monotonic()
     bar = tqdm(total=cfg.episodes, initial=episode, desc=f"train {name}", unit="episode", file=sys.stderr,
                disable=not progress)
     mb_envs = E // cfg.num_minibatches
     while episode < cfg.episodes:
+        if cfg.anneal_lr:
+            opt.param_groups[0]["lr"] = cfg.lr * (1.0 - episode / cfg.episodes)
         # Training episode e draws the same noise whether the run was resumed or not.
         obs, _ = envs.reset(seed=cfg.seed, options={"episode": episode})
         h = agent.init_hidden(E)
@@ -275,23 +279,28 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
         if episode % cfg.eval_every == 0 or episode == cfg.episodes:
             agent.eval()
             row.update({f"heldout_{k}": v for k, v in evaluate(agent, cfg, scn, eval_budget(cfg)).items()})
+            if row["heldout_loss"] < best["loss"]:
+                best = {"loss": row["heldout_loss"], "episode": episode,
+                        "state_dict": {k: v.clone() for k, v in agent.state_dict().items()}}
             agent.train()
             curve.append(row)
             torch.save({"config": asdict(cfg), "model": agent.state_dict(), "opt": opt.state_dict(),
                         "gen": gen.get_state(), "norm": norm.state(), "episode": episode, "curve": curve,
-                        "wall": row["wall_s"]}, ckpt)
+                        "wall": row["wall_s"], "best": best}, ckpt)
     bar.close()
     meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": S,
             "n_features": n_features(cfg.level, S), "hidden": cfg.hidden, "codecs": cfg.codecs}
     tmp = path.with_suffix(".tmp")
-    torch.save({"meta": meta, "state_dict": agent.state_dict()}, tmp)
+    torch.save({"meta": meta, "state_dict": best["state_dict"] or agent.state_dict()}, tmp)
     tmp.replace(path)
     card = {"policy": name, "scenario": scn.name, "level": cfg.level, "codecs": envs.scheme,
             "command": "scc-net train rate " + " ".join(argv or []), "seed": cfg.seed,
             "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
             "config": asdict(cfg), "parameters": sum(p.numel() for p in agent.parameters()),
             "env_slots": cfg.episodes * E * T, "wall_time_s": curve[-1]["wall_s"] if curve else None,
-            "final_heldout": {k[8:]: v for k, v in curve[-1].items() if k.startswith("heldout_")} if curve else None,
+            "selected_episode": best["episode"],  # the shipped weights: the best held-out evaluation
+            "selected_heldout": {k[8:]: v for k, v in _row(curve, best["episode"]).items() if k.startswith("heldout_")}
+            if curve else None,
             "heldout": {"seed": HELDOUT_SEED, "episodes": cfg.eval_episodes, "budget": eval_budget(cfg)}}
     path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     _write_curve(path.with_suffix(".curve.csv"), curve, f"{name} on {scn.name} ({envs.scheme} codecs)",
@@ -343,12 +352,16 @@ def cmd_train_rate(args, argv: list[str]) -> int:
                     eval_every=args.eval_every)
     card = train_rate(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv[2:])
     print(json.dumps({k: card[k] for k in ("policy", "scenario", "codecs", "env_slots", "wall_time_s",
-                                           "parameters", "final_heldout")}))
+                                           "parameters", "selected_episode", "selected_heldout")}))
     return 0
 
 
 def cfg_min_envs() -> int:
     return PPOConfig().num_minibatches
+
+
+def _row(curve: list[dict], episode: int) -> dict:
+    return next((r for r in curve if r["episode"] == episode), curve[-1])
 
 
 def _git(*args: str) -> str:

@@ -33,7 +33,7 @@ SCENARIO = "paper-multi"
 BUDGETS = (2.0, 4.0, 8.0, 12.0, 16.0)
 TABLE_BUDGET = 4.0
 LEVELS = ("L1", "L2", "L3")
-LEVEL_METRIC = {"L1": "rec_mse", "L2": "est_mse", "L3": "lqr_cost"}
+DIVERGED = 10  # an LQR cost over 10x the uncompressed one: the loop has lost the vehicle
 
 
 def points() -> list[tuple[str, str, float | None]]:
@@ -135,11 +135,13 @@ def claims(res: dict) -> list[dict]:
         J = {lv: ppo[lv]["lqr_cost"] for lv in LEVELS}
         gap = (J["L3"] / uc - 1) * 100
         add(f"[{tag}] R = 4: L3's LQR cost within 33% of uncompressed (paper 33.0%)", gap <= 33.0,
-            f"ppo-l3 {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%")
+            f"ppo-l3 {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%" + _diverged(J["L3"], uc))
         for lv, paper in (("L1", 71.5), ("L2", 14.1)):
             red = (1 - J["L3"] / J[lv]) * 100
-            add(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)", red >= paper,
-                f"ppo-l3 {J['L3']:.4g} vs ppo-{lv.lower()} {J[lv]:.4g}: {red:.1f}% below")
+            stable = max(J["L3"], J[lv]) <= DIVERGED * uc  # comparing two diverged loops says nothing
+            add(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)",
+                stable and red >= paper, f"ppo-l3 {J['L3']:.4g} vs ppo-{lv.lower()} {J[lv]:.4g}: {red:.1f}% below"
+                + _diverged(max(J["L3"], J[lv]), uc))
         share = {}
         for lv in LEVELS:
             a = np.array(ppo[lv]["alloc"])  # (segments, S)
@@ -167,6 +169,10 @@ def claims(res: dict) -> list[dict]:
         f"{sum(r['budget_met'] for r in met)}/{len(met)} points; worst episode at "
         f"{max(r['max_episode_bits_per_slot'] / r['budget'] for r in met):.4f} R")
     return out
+
+
+def _diverged(J: float, uc: float) -> str:
+    return f" (diverged: over {DIVERGED}x uc)" if J > DIVERGED * uc else ""
 
 
 def _pm(v: float, s: float) -> str:
@@ -210,30 +216,32 @@ def claims_md(cl: list[dict]) -> str:
 
 
 def rate_figure(res: dict, path: Path) -> None:
+    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs, then each level's GRU-AE."""
     from .plots import DPI, plt
 
     colour = {"L1": "tab:blue", "L2": "tab:orange", "L3": "tab:green"}
     uc = _at(res, "uc", "uc", None)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    R = res["budgets"]
+    dpcm = [("equal", "dpcm", "black", "s", "-", "equal")]
+    gru = []
+    for lv in LEVELS:
+        c, lo = colour[lv], lv.lower()
+        dpcm += [(f"ppo-{lo}", "dpcm", c, "^", "-", f"ppo-{lo}"), (f"greedy-{lo}", "dpcm", c, "x", ":", f"greedy-{lo}")]
+        gru += [(f"ppo-{lo}", level_scheme(lv), c, "^", "-", f"ppo-{lo} + gru-{lo}"),
+                ("equal", level_scheme(lv), c, "o", ":", f"equal + gru-{lo}")]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    R = res["budgets"]
-    lines = [("equal", "dpcm", "black", "s", "-", "equal (dpcm)")]
-    for lv in LEVELS:
-        c = colour[lv]
-        lines += [(f"ppo-{lv.lower()}", "dpcm", c, "^", "-", f"ppo-{lv.lower()} (dpcm)"),
-                  (f"greedy-{lv.lower()}", "dpcm", c, "x", ":", f"greedy-{lv.lower()} (dpcm)"),
-                  (f"ppo-{lv.lower()}", level_scheme(lv), c, "v", "--", f"ppo-{lv.lower()} (gru-{lv.lower()})"),
-                  ("equal", level_scheme(lv), c, "o", "-.", f"equal (gru-{lv.lower()})")]
-    for ax, (m, label) in zip(axes, panels):
-        for policy, scheme, c, mk, ls, name in lines:
-            ax.plot(R, [_at(res, policy, scheme, b)[m] for b in R], color=c, marker=mk, ls=ls, label=name, lw=1.2)
-        if m != "rec_mse":
-            ax.axhline(uc[m], color="tab:red", lw=1, ls="-.", label="uc (no budget)")
-        ax.set_yscale("log")
-        ax.set(xlabel="budget R (bits per slot, all sensors)", title=label, xticks=R)
-        ax.grid(alpha=0.3)
-    axes[2].legend(fontsize=6.5, ncol=2, loc="upper right")
+    for row, (lines, family) in enumerate(((dpcm, "dpcm codecs"), (gru, "each level's GRU-AE (models/)"))):
+        for ax, (m, label) in zip(axes[row], panels):
+            for policy, scheme, c, mk, ls, name in lines:
+                ax.plot(R, [_at(res, policy, scheme, b)[m] for b in R], color=c, marker=mk, ls=ls, label=name, lw=1.2)
+            if m != "rec_mse":
+                ax.axhline(uc[m], color="tab:red", lw=1, ls="-.", label="uc (no budget)")
+            ax.set_yscale("log")  # some policies diverge at R = 2; log keeps the rest readable
+            ax.set(xlabel="budget R (bits per slot, all sensors)", title=f"{label}\n{family}", xticks=R)
+            ax.grid(alpha=0.3)
+        axes[row][2].legend(fontsize=7, ncol=2, loc="best")
     fig.suptitle(f"{res['scenario']}: {res['episodes']} episodes x {res['slots']} slots per point, seed "
                  f"{res['seed']}, every policy on the same noise")
     fig.tight_layout()

@@ -63,7 +63,7 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
     return time.perf_counter() - t0
 
 
-RATE_ENV_SLOTS = 640000  # 40 episodes of 32 environments x 500 slots
+RATE_ENV_SLOTS = 480000  # 30 episodes of 32 environments x 500 slots
 
 
 def rate_commands() -> list[list[str]]:

@@ -90,8 +90,8 @@ TINY = {"name": "tiny", "slots": 50, "noise": {"model": "markov", "good": 1.0, "
 
 
 def _tiny(out, **kw):
-    cfg = ppo.PPOConfig(level="L3", episodes=kw.pop("episodes", 10), num_envs=8, num_steps=10, num_minibatches=1,
-                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 10), **kw)
+    cfg = ppo.PPOConfig(level="L3", episodes=kw.pop("episodes", 10), num_envs=8, num_steps=10, num_minibatches=1, anneal_lr=False,
+                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 2), **kw)
     return cfg, ppo.train_rate(cfg, out, progress=False, scn=parse(TINY))
 
 
@@ -103,7 +103,7 @@ def test_ppo_improves_on_a_tiny_problem(tmp_path):
     before = ppo.evaluate(ppo.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn, budget=1.0)
     trained, _ = ppo.load_agent(tmp_path / "tiny" / "ppo-l3" / "agent.pt", scn)
     after = ppo.evaluate(trained, cfg, scn, budget=1.0)
-    assert after == card["final_heldout"]
+    assert after == card["selected_heldout"]
     assert after["loss"] < 0.8 * before["loss"]
     assert after["bits_per_slot"] <= 1.0 * 1.01
     assert (tmp_path / "tiny" / "ppo-l3" / "agent.curve.png").is_file()
