@@ -97,6 +97,7 @@ class RateVectorEnv(VectorEnv):
         self.T = horizon or self.scn.slots
         self.n_z = torch.tensor([s.n_z for s in self.scn.sensors])
         self.guard = guard
+        self.delays = np.array(self.sys.delays)
         S = self.scn.S
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_features(level, S),), np.float32)
         self.single_action_space = gym.spaces.MultiDiscrete(np.full(S, MAX_BITS + 1))
@@ -111,7 +112,6 @@ class RateVectorEnv(VectorEnv):
         self.R = torch.as_tensor(self.budgets[pick])
         self.sys.budget = self.R  # the virtual queue runs against each episode's own R
         self.state = sim.reset(self.sys, torch.as_tensor(self.tapes.x0, dtype=sim.DTYPE))
-        self.in_flight = np.array(self.sys.delays)
         self._done = False
         return self._obs()
 
@@ -141,7 +141,7 @@ class RateVectorEnv(VectorEnv):
         st = self.state
         if self.guard:
             r = BudgetGuard.cap(r, st.V, self.R, self.T, self.n_z)
-        noise = sim.slot_noise(self.tapes, st.t, in_flight=st.t + self.in_flight >= self.T)
+        noise = sim.slot_noise(self.tapes, st.t, in_flight=st.t + self.delays >= self.T)
         with torch.no_grad():
             self.state, out = sim.step(self.sys, st, r, noise)
         loss = level_loss(self.level, out)

@@ -72,9 +72,13 @@ class Equal(RatePolicy):
         return self.offset.expand(batch, -1).clone()
 
     def act(self, obs, acc):
-        nxt = acc + self.e
-        r = (torch.floor(nxt + 1e-9) - torch.floor(acc + 1e-9)).to(torch.int64)
-        return r, nxt
+        return diffuse(acc, self.e)
+
+
+def diffuse(acc: torch.Tensor, rate: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Error diffusion: whole bits per element this slot so that their running sum tracks Σ rate."""
+    nxt = acc + rate
+    return (torch.floor(nxt + 1e-9) - torch.floor(acc + 1e-9)).to(torch.int64), nxt
 
 
 class BudgetGuard:
@@ -87,10 +91,15 @@ class BudgetGuard:
     SLACK = 0.01
 
     @staticmethod
+    def allowed(V: torch.Tensor, budget: torch.Tensor | float, horizon: int, slack: float = SLACK) -> torch.Tensor:
+        """Bits this slot may spend, (B,): what keeps V_t+1 <= slack·R·T."""
+        R = torch.as_tensor(budget, dtype=torch.float64)
+        return slack * R * horizon + R - V
+
+    @staticmethod
     def cap(r: torch.Tensor, V: torch.Tensor, budget: torch.Tensor | float, horizon: int,
             n_z: torch.Tensor, slack: float = SLACK) -> torch.Tensor:
-        R = torch.as_tensor(budget, dtype=torch.float64)
-        allowed = slack * R * horizon + R - V  # bits this slot may spend, (B,)
+        allowed = BudgetGuard.allowed(V, budget, horizon, slack)
         r = r.clone()
         for _ in range(r.shape[-1] * MAX_BITS):
             spent = (r * n_z).sum(-1)
@@ -177,7 +186,7 @@ class Greedy(RatePolicy):
         info0 = torch.linalg.inv(P)
         B, S = obs.V.shape[0], len(self.C)
         r = torch.zeros(B, S, dtype=torch.int64)
-        allowed = BudgetGuard.SLACK * self.budget * self.T + self.budget - obs.V
+        allowed = BudgetGuard.allowed(obs.V, self.budget, self.T)
         loss = self._loss(r, info0, models)
         active = torch.ones(B, dtype=torch.bool)
         for _ in range(S * MAX_BITS):

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
 from .models import DEFAULT_MODELS, read
-from .policies import BudgetGuard, PolicyObs, RatePolicy
+from .policies import BudgetGuard, PolicyObs, RatePolicy, diffuse
 from .scenario import MAX_BITS, Scenario
 from .scenario import load as load_scenario
 
@@ -132,8 +132,7 @@ class PPOPolicy(RatePolicy):
         with torch.no_grad():
             logits, _, h = self.agent(features(self.level, obs, self.R, self.T).unsqueeze(0), h)
         mean = (torch.softmax(logits[0].double(), -1) * self.levels).sum(-1)  # (B, S) E_π[r]
-        nxt = acc + mean
-        r = (torch.floor(nxt + 1e-9) - torch.floor(acc + 1e-9)).to(torch.int64)
+        r, nxt = diffuse(acc, mean)
         return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt)
 
 
