@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.refere
 
 from scc_net.rng import draw_tapes  # noqa: E402
 from scc_net.scenario import load  # noqa: E402
-from scc_net.schemes import build  # noqa: E402
+from scc_net.assemble import build  # noqa: E402
 from scc_net.sim import rollout  # noqa: E402
 from tests.reference import equal_schedule, run_episode  # noqa: E402
 

@@ -23,7 +23,8 @@ from . import __version__
 from .policies import POLICIES
 from .rng import draw_tapes
 from .scenario import PRESETS, ScenarioError, dumps, load
-from .schemes import SCHEMES, build
+from .assemble import build
+from .schemes import SCHEMES
 from .sim import Rollout, metrics, rollout
 
 
@@ -31,10 +32,11 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     """Arguments shared by `sim` and (later) `run`."""
     p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
-    p.add_argument("--scheme", default=None, choices=SCHEMES,
-                   help="codec scheme (default: dpcm, or with --policy ppo-l* the codecs its agent was trained with)")
+    p.add_argument("--scheme", default=None, metavar="S",
+                   help=f"codec scheme: {', '.join(SCHEMES)}, or your own codec class as package.module:ClassName "
+                        "(default: dpcm, or with --policy ppo-l* the codecs its agent was trained with)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR",
-                   help="trained checkpoints for the learned schemes ae-l1 ... gru-l3 (default: the shipped models/)")
+                   help="trained checkpoints for the learned schemes (default: the shipped models/)")
     p.add_argument("--policy", choices=POLICIES, default=None,
                    help="rate policy: fixed, equal, greedy-l1..3 (drift-plus-penalty on a Kalman model) or "
                         "ppo-l1..3 (trained agents in --models) (default: fixed with --rate, equal with --budget)")
@@ -123,17 +125,24 @@ def _parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train codecs and rate agents")
     tr_sub = tr.add_subparsers(dest="train_cmd", metavar="WHAT")
-    tc = tr_sub.add_parser("codec", help="train one sensor's AE or GRU-AE codec at one semantic level", description=(
-        "Train sensor k's codec alone (as in the paper) at level L1 (reconstruction of y, offline on uncompressed "
-        "trajectories), L2 (state estimation through the differentiable Kalman filter fed the decoder's W-hat, "
-        "offline) or L3 (LQR cost of closed-loop rollouts, backpropagated through time). Bits per element are drawn "
+    tc = tr_sub.add_parser("codec", help="train one sensor's learned codec at one semantic level", description=(
+        "Train sensor k's codec alone (as in the paper) at level L1 (reconstruction of y), L2 (state estimation "
+        "through the differentiable Kalman filter) or L3 (LQR cost), the paper's GRU-AE / AE (--arch gru|ae) or the "
+        "Kalman-aided kgru / kae, a learned correction on a classical code (sdp-dpcm for one sensor, dpcm for "
+        "several) that starts equal to it bit for bit. L3 always trains on closed-loop rollouts, backpropagated "
+        "through time; at L1/L2 the paper's codecs train offline on uncompressed trajectories and the Kalman-aided "
+        "ones in closed loop, on the trajectories they produce themselves (--data). Bits per element are drawn "
         "from 1..6 per episode, so one codec serves every rate. A fixed noise schedule is replaced by the Markov "
         "chain between its two regimes for training. Writes <out>/<scenario>/<arch>-<level>/s<k>.pt with a JSON "
         "card, a training-curve CSV and PNG; a checkpoint (.ckpt) every --eval-every steps makes an interrupted "
         "run resume where it stopped when started again with the same arguments."))
     tc.add_argument("--scenario", default="paper-single", metavar="NAME|FILE", help="(default: %(default)s)")
     tc.add_argument("--sensor", type=int, default=0, metavar="k", help="sensor index (default: %(default)s)")
-    tc.add_argument("--arch", choices=("gru", "ae"), default="gru", help="GRU-AE or AE (default: %(default)s)")
+    tc.add_argument("--arch", choices=("gru", "ae", "kgru", "kae"), default="gru",
+                    help="the paper's GRU-AE or AE, or the Kalman-aided kgru / kae (default: %(default)s)")
+    tc.add_argument("--data", choices=("auto", "offline", "closed-loop"), default="auto",
+                    help="L1/L2 training data: offline uncompressed trajectories or closed-loop rollouts with the "
+                         "codec in the loop (default auto: offline for gru/ae, closed loop for kgru/kae)")
     tc.add_argument("--level", choices=("L1", "L2", "L3"), default="L1", help="semantic level (default: %(default)s)")
     tc.add_argument("--size", choices=("small", "paper"), default="small",
                     help="widths: small 64/128/64 GRU 64, or the paper's 512/2048/512 GRU 512 (default: %(default)s)")
@@ -143,8 +152,9 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
     tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
     tc.add_argument("--init", default="auto", metavar="auto|none|PATH",
-                    help="initial weights: auto = the level below's checkpoint of the same arch in --out if there "
-                         "is one (L2 from L1, L3 from L2), none = random (default: %(default)s)")
+                    help="initial weights: auto = for gru/ae the level below's checkpoint of the same arch in --out "
+                         "if there is one (L2 from L1, L3 from L2), for kgru/kae the skip path alone; none = random "
+                         "(kgru/kae: the skip path) (default: %(default)s)")
     tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
     tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
     tc.add_argument("--no-progress", action="store_true")
@@ -296,7 +306,7 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
         torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
-                      eval_every=args.eval_every, init=args.init)
+                      eval_every=args.eval_every, init=args.init, data=args.data)
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",
                                            "final_heldout_loss")}))

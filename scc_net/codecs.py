@@ -12,14 +12,14 @@ Both sides know W_t (the noise state is side information, as in the paper).
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from .kalman import Decoded, kf_predict, kf_update
 from .plant import Plant, lqr_control, mv
-from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, pack_rows, unpack
+from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_rows, unpack
 from .scenario import MAX_BITS, Scenario
 
 State = Any
@@ -147,7 +147,98 @@ class PCA(Codec):
         return Decoded(y_hat, torch.diagonal(cov, dim1=-2, dim2=-1), self.err_prec[r]), state
 
 
-class DPCM(Codec):
+class Slot(NamedTuple):
+    """What both ends of a predictive codec compute before the codeword, from their shared state alone."""
+
+    bits: torch.Tensor  # (B, n_z) bits of each coefficient (0: not sent)
+    model: tuple  # the codec's own per-slot quantities (bases, gains, covariances)
+
+
+class PredictiveCodec(Codec):
+    """A codec that sends n_z unit-variance coefficients c of an error both ends can predict.
+
+    The encoder holds a replica of the decoder, so both ends track the same shared state
+    without feedback. One slot, at both ends: `prepare` (bases and bits, from the shared
+    state and W_t only); at the encoder `coefficients` then `quantize`; at both `reconstruct`
+    and `interpret` (the decoder's exact information for the fusion and its next state).
+    The Kalman-aided learned codecs (`scc_net.kalman_aided`) wrap exactly these pieces.
+    """
+
+    steps: torch.Tensor  # quantizer step by bits, `gauss_tables`
+    mse: torch.Tensor  # its relative MSE δ_b
+
+    def shared(self, state: State) -> State:
+        """The decoder replica's state inside the encoder's."""
+        return state
+
+    def prepare(self, w: torch.Tensor, r: torch.Tensor, shared: State) -> Slot:
+        raise NotImplementedError
+
+    def coefficients(self, y: torch.Tensor, w: torch.Tensor, state: State, slot: Slot) -> tuple[torch.Tensor, Any]:
+        """(c (B, n_z), what the encoder keeps of this slot for `advance_encoder`)."""
+        raise NotImplementedError
+
+    def interpret(self, c_hat: torch.Tensor, w: torch.Tensor, r: torch.Tensor, shared: State,
+                  slot: Slot) -> tuple[Decoded, State, Any]:
+        """(what the fusion gets, the next shared state, what the encoder needs of it)."""
+        raise NotImplementedError
+
+    def advance_encoder(self, state: State, shared_next: State, local: Any, extra: Any) -> State:
+        return shared_next
+
+    def to_wire(self, idx: torch.Tensor, slot: Slot) -> torch.Tensor:
+        return idx
+
+    def from_wire(self, q: torch.Tensor, slot: Slot) -> torch.Tensor:
+        return q
+
+    def quantize(self, c: torch.Tensor, slot: Slot) -> torch.Tensor:
+        return midrise_quantize(c, slot.bits, self.steps)
+
+    def reconstruct(self, idx: torch.Tensor, slot: Slot) -> torch.Tensor:
+        return midrise_reconstruct(idx, slot.bits, self.steps)
+
+    def encode(self, y, w, r, state):
+        shared = self.shared(state)
+        slot = self.prepare(w, r, shared)
+        c, local = self.coefficients(y, w, state, slot)
+        idx = self.quantize(c, slot)
+        d, nxt, extra = self.interpret(self.reconstruct(idx, slot), w, r, shared, slot)
+        q = self.to_wire(idx, slot)
+        self.replica = Replica(shared, w, r, q, d, nxt)
+        return q, self.advance_encoder(state, nxt, local, extra)
+
+    def decode(self, q, w, r, state):
+        hit = replayed(self, q, w, r, state)
+        if hit is not None:
+            return hit
+        slot = self.prepare(w, r, state)
+        d, nxt, _ = self.interpret(self.reconstruct(self.from_wire(q, slot), slot), w, r, state, slot)
+        return d, nxt
+
+
+class Replica(NamedTuple):
+    """What the encoder's decoder replica just computed, and from what: in-process (`scc-net sim`, training)
+    the real decoder then gets the very same inputs and may take the result instead of computing it twice."""
+
+    state: Any
+    w: torch.Tensor
+    r: torch.Tensor
+    q: torch.Tensor
+    out: Decoded
+    nxt: Any
+
+
+def replayed(codec: Codec, q: torch.Tensor, w: torch.Tensor, r: torch.Tensor, state: Any) -> tuple[Decoded, Any] | None:
+    """The replica's (Decoded, next state) if decode's inputs are exactly the ones it decoded, else None.
+    Decoding is a pure function of (q, W, r, state), so this changes no bit; it only saves the work."""
+    rep = getattr(codec, "replica", None)
+    if rep is None or rep.state is not state or rep.w is not w or rep.q is not q or not torch.equal(rep.r, r):
+        return None
+    return rep.out, rep.nxt
+
+
+class DPCM(PredictiveCodec):
     """`dpcm`: predictive coding of the Kalman innovation.
 
     Encoder and decoder run the same local Kalman filter on this sensor's
@@ -181,7 +272,7 @@ class DPCM(Codec):
         s = (x0, P0, x0)  # local prior x̃_t|t-1, Σ̃_t|t-1, desired state x_des,t
         return s, s
 
-    def _basis(self, w: torch.Tensor, state: State) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def prepare(self, w, r, state):
         x, P, _ = state
         PC = P @ self.C.T  # (B, 8, n_y)
         CPC = self.C @ PC
@@ -195,54 +286,26 @@ class DPCM(Codec):
         D = D * torch.sign(torch.gather(D, -2, D.abs().argmax(dim=-2, keepdim=True)))
         H = D.transpose(-1, -2) @ (Li @ self.C)  # c = H (x − x̃) + noise
         M = H @ P @ H.transpose(-1, -2)  # signal part of c's covariance
-        return L, Li, M, D
+        return Slot(r.unsqueeze(-1).expand(-1, self.n_z), (L, Li, M, D))
 
-    def _advance(self, q, w, r, state, basis) -> tuple[Decoded, State]:
+    def coefficients(self, y, w, state, slot):
+        _, Li, _, D = slot.model
+        nu = y - mv(self.C, state[0])
+        return ((Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ D).squeeze(-2), None
+
+    def interpret(self, c_hat, w, r, state, slot):
         x, P, x_des = state
-        L, Li, M, D = basis
-        c = gauss_dequantize(q, r, self.steps)
-        y_hat = mv(self.C, x) + mv(L, mv(D, c))
-        delta = torch.diag_embed(self.mse[r].unsqueeze(-1).expand(-1, self.n_z))
+        L, Li, M, D = slot.model
+        y_hat = mv(self.C, x) + mv(L, mv(D, c_hat))
+        delta = torch.diag_embed(self.mse[slot.bits])
         R_m = torch.eye(self.n_z, dtype=w.dtype) - M + delta  # noise of c given the state: projected W plus quantization
         LiT_D = Li.transpose(-1, -2) @ D
         prec = LiT_D @ torch.linalg.solve(R_m, LiT_D.transpose(-1, -2))
         # diag Ŵ: covariance of y − ŷ, L[I − D diag(1 − δ_r) Dᵀ]Lᵀ = S − (LD) diag(1 − δ_r) (LD)ᵀ, for the record.
         LD = L @ D
-        w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[r]).unsqueeze(-1).unsqueeze(-1)).sum(-1)
+        w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[slot.bits]).unsqueeze(-2)).sum(-1)
         out = Decoded(y_hat, w_hat, prec)
         x_post, P_post = kf_update(x, P, [self.C], [out], [r > 0])
         u = lqr_control(x_post, x_des, self.m["K"])
         x_next, P_next = kf_predict(x_post, P_post, u, x_des, self.m)
-        return out, (x_next, P_next, mv(self.m["A"], x_des))
-
-    def encode(self, y, w, r, state):
-        basis = self._basis(w, state)
-        L, Li, _, D = basis
-        nu = y - mv(self.C, state[0])
-        c = ((Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ D).squeeze(-2)
-        q = gauss_quantize(c, r, self.steps)
-        _, state = self._advance(q, w, r, state, basis)
-        return q, state
-
-    def decode(self, q, w, r, state):
-        return self._advance(q, w, r, state, self._basis(w, state))
-
-
-def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
-    """The codec of sensor s for a classical scheme (learned ones plug in here later)."""
-    sen = scn.sensors[s]
-    if scheme in ("uc", "no-control"):
-        return Uncompressed(sen.n_y)
-    if scheme == "none":
-        return Silent(sen.n_y)
-    if scheme == "dpcm":
-        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
-    if scheme == "pca":
-        return PCA(kw["fit_data"][s], sen.n_z)
-    if scheme == "sdp-dpcm":
-        from .sdp_dpcm import SDPDPCM
-        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad)
-    raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
-
-
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "sdp-dpcm")
+        return out, (x_next, P_next, mv(self.m["A"], x_des)), None

@@ -14,12 +14,17 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
+from .classical import make_codec
+from .kalman_aided import KalmanAided
 from .learned import LearnedCodec
 from .scenario import Scenario
 
 FORMAT = "scc-net-codec/1"
-ARCHS = {"gru": True, "ae": False}  # arch -> recurrent
+# arch -> recurrent. gru/ae: the paper's GRU-AE and AE; kgru/kae: Kalman-aided, a correction on a classical code.
+ARCHS = {"gru": True, "ae": False, "kgru": True, "kae": False}
+KALMAN_AIDED = ("kgru", "kae")
 LEVELS = ("L1", "L2", "L3")
 LEARNED_SCHEMES = tuple(f"{a}-{lv.lower()}" for a in ARCHS for lv in LEVELS)
 DEFAULT_MODELS = Path(__file__).resolve().parent.parent / "models"
@@ -37,18 +42,34 @@ def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
 
 
-def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float) -> dict[str, Any]:
+def skip_scheme(scn: Scenario) -> str:
+    """The classical code a Kalman-aided codec starts from: sdp-dpcm for one sensor, where its decoder's
+    (M, b) is the fusion's exact update; dpcm with several, where sdp-dpcm's per-sensor increments are
+    counted as independent and it loses to dpcm (README, Learned codecs)."""
+    return "sdp-dpcm" if scn.S == 1 else "dpcm"
+
+
+def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,
+             base: str | None = None) -> dict[str, Any]:
     sen = scn.sensors[s]
-    return {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
+    meta = {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
             "n_y": sen.n_y, "n_z": sen.n_z, "C_sha256": c_digest(sen.C), "y_scale": float(y_scale)}
+    if arch in KALMAN_AIDED:
+        meta["base"] = base or skip_scheme(scn)
+    return meta
 
 
-def build_codec(meta: dict[str, Any]) -> LearnedCodec:
+def build_codec(meta: dict[str, Any], scn: Scenario | None = None, s: int | None = None) -> nn.Module:
+    """A fresh codec of the checkpoint's kind; a Kalman-aided one needs the scenario and sensor of its skip path."""
+    if meta["arch"] in KALMAN_AIDED:
+        if scn is None or s is None:
+            raise ValueError(f"a {meta['arch']} codec needs the scenario and sensor its {meta['base']} skip path codes")
+        return KalmanAided(make_codec(meta["base"], scn, s), size=meta["size"], recurrent=ARCHS[meta["arch"]])
     return LearnedCodec(meta["n_y"], meta["n_z"], size=meta["size"], recurrent=ARCHS[meta["arch"]],
                         y_scale=meta["y_scale"], learned_w=meta["level"] != "L1")
 
 
-def save(path: Path, codec: LearnedCodec, meta: dict[str, Any]) -> None:
+def save(path: Path, codec: nn.Module, meta: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"meta": meta, "state_dict": codec.state_dict()}, tmp)
@@ -66,7 +87,7 @@ def read(path: Path, fmt: str, what: str, trainer: str) -> tuple[dict[str, Any],
     return blob, meta
 
 
-def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple[LearnedCodec, dict[str, Any]]:
+def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """The codec in `path`; with (scn, s), refuse it unless it was trained for that sensor."""
     blob, meta = read(path, FORMAT, "codec checkpoint", "scc-net train codec")
     if scn is not None and s is not None:
@@ -75,13 +96,13 @@ def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple
             if meta[key] != want:
                 raise ValueError(f"{path}: trained for sensor {meta['sensor']} of {meta['scenario']!r} with "
                                  f"{key} = {meta[key]}, but sensor {s} of scenario {scn.name!r} has {key} = {want}")
-    codec = build_codec(meta)
+    codec = build_codec(meta, scn, s)
     codec.load_state_dict(blob["state_dict"])
     codec.eval().requires_grad_(False)  # frozen: training re-enables gradients on what it loads
     return codec, meta
 
 
-def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[LearnedCodec]:
+def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[nn.Module]:
     """One trained codec per sensor for a learned scheme such as `gru-l3`."""
     return [load(model_path(models, scn.name, scheme, s), scn, s)[0] for s in range(scn.S)]
 

@@ -8,7 +8,7 @@ import numpy as np
 from .plots import CTL, DPI, UNCTL, plt
 from .rng import draw_tapes
 from .scenario import Scenario
-from .schemes import build
+from .assemble import build
 from .sim import rollout
 
 STYLE = {  # scheme -> (colour, marker, linestyle)

@@ -217,7 +217,7 @@ POLICIES = ("fixed", "equal", *LEVEL_POLICIES)
 
 def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None,
                 horizon: int | None = None) -> RatePolicy:
-    """fixed, equal and greedy-l*; ppo-l* agents are loaded by `schemes.resolve_policy`."""
+    """fixed, equal and greedy-l*; ppo-l* agents are loaded by `assemble.resolve_policy`."""
     n_z = [s.n_z for s in scn.sensors]
     if name == "fixed":
         if rate is None:

@@ -73,18 +73,35 @@ def gauss_tables(max_bits: int) -> tuple[torch.Tensor, torch.Tensor]:
     return steps, torch.tensor([m for _, m in rows], dtype=torch.float64)
 
 
-def gauss_quantize(c: torch.Tensor, r: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-    """Index in 0..2^r-1 of the midrise uniform quantizer with step steps[r] (0 where r = 0)."""
-    half = torch.pow(2.0, r.to(c.dtype) - 1.0).unsqueeze(-1)
-    step = steps[r].unsqueeze(-1)
-    q = torch.floor(c / step.clamp(min=1e-300)) + half
+def midrise_quantize(c: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """Index in 0..2^b-1 of each element of c under the midrise uniform quantizer with step steps[b],
+    b = bits (same shape as c; index 0 where b = 0). No gradient: see `ste_index` for training."""
+    half = torch.pow(2.0, bits.to(c.dtype) - 1.0)
+    q = torch.floor(c / steps[bits].clamp(min=1e-300)) + half
     q = torch.minimum(torch.maximum(q, torch.zeros_like(q)), 2.0 * half - 1.0)
-    return torch.where(r.unsqueeze(-1) > 0, q, torch.zeros_like(q)).detach()
+    return torch.where(bits > 0, q, torch.zeros_like(q)).detach()
+
+
+def midrise_reconstruct(q: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """The cell midpoint of index q (0 where b = 0); q may carry a straight-through gradient."""
+    half = torch.pow(2.0, bits.to(q.dtype) - 1.0)
+    return torch.where(bits > 0, (q - half + 0.5) * steps[bits], torch.zeros_like(q))
+
+
+def ste_index(c: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """The zero-valued straight-through carrier of `midrise_quantize`: d index / d c = 1 / step (0 where b = 0).
+    Adding it to the hard index changes no bit and lets gradients reach the encoder."""
+    cont = torch.where(bits > 0, c / steps[bits].clamp(min=1e-300), torch.zeros_like(c))
+    return cont - cont.detach()
+
+
+def gauss_quantize(c: torch.Tensor, r: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """`midrise_quantize` with r (B,) bits for every element of a row."""
+    return midrise_quantize(c, r.unsqueeze(-1).expand_as(c), steps)
 
 
 def gauss_dequantize(q: torch.Tensor, r: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-    half = torch.pow(2.0, r.to(q.dtype) - 1.0).unsqueeze(-1)
-    return torch.where(r.unsqueeze(-1) > 0, (q - half + 0.5) * steps[r].unsqueeze(-1), torch.zeros_like(q))
+    return midrise_reconstruct(q, r.unsqueeze(-1).expand_as(q), steps)
 
 
 # ---------------------------------------------------------------- packing

@@ -26,7 +26,7 @@ from .bound import lower_bound, steady_state
 from .models import LEARNED_SCHEMES
 from .rng import draw_tapes
 from .scenario import MAX_BITS, Scenario, load
-from .schemes import build
+from .assemble import build
 from .sim import rollout
 
 SCENARIO = "paper-single"

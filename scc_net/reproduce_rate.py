@@ -26,7 +26,7 @@ from tqdm import tqdm
 from .envs import level_scheme
 from .rng import draw_tapes
 from .scenario import Scenario, load
-from .schemes import build
+from .assemble import build
 from .sim import rollout
 
 SCENARIO = "paper-multi"

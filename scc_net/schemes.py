@@ -1,18 +1,23 @@
-"""Schemes and policies by name -> a ready `System` and `RatePolicy`.
+"""Codec schemes by name -> one codec per sensor.
 
-Both `scc-net sim` and the emulator's services build their pieces here, so a
-scheme means the same thing in-process and over Zenoh.
+Both `scc-net sim` and the emulator's services build their codecs here, so a scheme
+means the same thing in-process and over Zenoh. A scheme is a classical name
+(`classical.SCHEMES`), a learned one (`models.LEARNED_SCHEMES`, loaded from checkpoints),
+or a user's own class, `package.module:ClassName`, constructed as `ClassName(scenario, s)`
+for each sensor s and implementing the `codecs.Codec` interface.
 """
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 import numpy as np
 
-from .codecs import SCHEMES as CLASSICAL
-from .codecs import Codec, Uncompressed, make_codec
+from .classical import SCHEMES as CLASSICAL
+from .classical import make_codec
+from .codecs import Codec, Uncompressed
 from .models import LEARNED_SCHEMES, load_scheme
-from .policies import Fixed, RatePolicy, make_policy
+from .policies import Fixed
 from .rng import draw_tapes
 from .scenario import Scenario, dumps
 from .sim import System, rollout
@@ -45,47 +50,35 @@ def _collect_uc(scn: Scenario) -> list[np.ndarray]:
     return [y[:, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
+def user_codec_class(scheme: str) -> type:
+    """The class named by `package.module:ClassName`, checked to be a `Codec`."""
+    mod_name, _, cls_name = scheme.partition(":")
+    if not mod_name or not cls_name:
+        raise ValueError(f"scheme: {scheme!r} is not `package.module:ClassName`")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise ValueError(f"scheme {scheme!r}: cannot import module {mod_name!r} ({e})") from e
+    cls = getattr(mod, cls_name, None)
+    if cls is None:
+        raise ValueError(f"scheme {scheme!r}: module {mod_name!r} has no {cls_name!r}")
+    if not (isinstance(cls, type) and issubclass(cls, Codec)):
+        raise ValueError(f"scheme {scheme!r}: {cls_name} is not a subclass of scc_net.codecs.Codec")
+    return cls
+
+
 def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[Codec]:
     """One codec per sensor; learned schemes load <models>/<scenario>/<scheme>/s<k>.pt (default: models/)."""
+    if ":" in scheme:
+        cls = user_codec_class(scheme)
+        return [cls(scn, s) for s in range(scn.S)]
     if scheme not in SCHEMES:
-        raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
+        raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)}, "
+                         "or package.module:ClassName)")
     if scheme in LEARNED_SCHEMES:
         return list(load_scheme(scheme, scn, models))
     kw = {"fit_data": pca_fit_data(scn)} if scheme == "pca" else {}
     return [make_codec(scheme, scn, s, **kw) for s in range(scn.S)]
-
-
-def resolve_policy(
-    scn: Scenario, policy: str | None, rate: int | None, budget: float | None,
-    models: Path | str | None = None, horizon: int | None = None,
-) -> tuple[RatePolicy, float]:
-    """The rate policy and the budget R its virtual queue is measured against.
-
-    --rate alone means `fixed`, --budget alone `equal`; a fixed rate without a
-    budget is its own budget (V stays 0).
-    """
-    if policy is None:
-        policy = "equal" if budget is not None and rate is None else "fixed"
-    if policy == "fixed" and rate is None:
-        rate = 2
-    if policy.startswith("ppo-l"):
-        if budget is None:
-            raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
-        from .ppo import load_policy
-
-        pol = load_policy(policy, scn, budget, models, horizon)
-    else:
-        pol = make_policy(policy, scn, rate, budget, horizon)
-    if budget is None:
-        budget = float(sum(s.n_z for s in scn.sensors) * rate) if rate is not None else 0.0
-    return pol, float(budget)
-
-
-def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | None = None,
-          budget: float | None = None, models: Path | str | None = None,
-          horizon: int | None = None) -> tuple[System, RatePolicy]:
-    pol, R = resolve_policy(scn, policy, rate, budget, models, horizon)
-    return System(scn, codecs_for(scheme, scn, models), budget=R, control=scheme != "no-control"), pol
 
 
 def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = None) -> Codec:

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg as sla
 import torch
 
-from .codecs import Codec
+from .codecs import PredictiveCodec, Slot
 from .kalman import Decoded
 from .plant import Plant, lqr_control, mv
 from .quantize import gauss_tables, unpack
@@ -97,7 +97,7 @@ def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: flo
     return blk, H, bits
 
 
-class SDPDPCM(Codec):
+class SDPDPCM(PredictiveCodec):
     """Fixed-length R = N_z r bits per slot; q holds the codeword's bits (B, N_z·6), zero-padded."""
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, good: float, bad: float):
@@ -120,7 +120,10 @@ class SDPDPCM(Codec):
         shared = (x0, x0.new_zeros(B, 8, 8), P0, x0)
         return (x0, shared), shared
 
-    def _slot(self, w, r, shared):
+    def shared(self, state):
+        return state[1]
+
+    def prepare(self, w, r, shared):
         """Everything both ends compute before the codeword: filter gain, priors, directions, bits."""
         x_p, Pc, Pf_pred, _ = shared
         C = self.C
@@ -135,13 +138,18 @@ class SDPDPCM(Codec):
         H = self.H[regime, r]  # (B, n_z, 8)
         bits = self.dir_bits[regime, r]  # (B, n_z)
         s = torch.sqrt(((H @ Ppx) * H).sum(-1).clamp(min=1e-300))  # row-wise: the same bits at any batch size
-        return K, Pf_post, Ppx, H, bits, s
+        return Slot(bits, (K, Pf_post, Ppx, H, s))
 
-    def _update(self, idx, r, shared, slot):
-        K, Pf_post, Ppx, H, bits, s = slot
+    def coefficients(self, y, w, state, slot):
+        xf_pred, shared = state
+        K, _, _, H, s = slot.model
+        xf = xf_pred + (K @ (y - mv(self.C, xf_pred)).unsqueeze(-1)).squeeze(-1)
+        return (H @ (xf - shared[0]).unsqueeze(-1)).squeeze(-1) / s, xf
+
+    def interpret(self, c_hat, w, r, shared, slot):
+        K, Pf_post, Ppx, H, s = slot.model
+        bits = slot.bits
         x_p, _, _, x_des = shared
-        half = torch.pow(2.0, bits.to(idx.dtype) - 1.0)
-        c_hat = torch.where(bits > 0, (idx - half + 0.5) * self.steps[bits], torch.zeros_like(idx))
         var = torch.where(bits > 0, self.mse[bits] * s**2, torch.full_like(s, NOT_INFORMED))
         Sz = H @ Ppx @ H.transpose(-1, -2) + torch.diag_embed(var)
         Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_z)
@@ -162,25 +170,15 @@ class SDPDPCM(Codec):
         Pf_next = m["F"] @ Pf_post @ m["F"].T + m["Q"]
         return out, (x_next, Pc, Pf_next, mv(m["A"], x_des)), u
 
-    def encode(self, y, w, r, state):
-        xf_pred, shared = state
-        slot = self._slot(w, r, shared)
-        K, _, _, H, bits, s = slot
-        xf = xf_pred + (K @ (y - mv(self.C, xf_pred)).unsqueeze(-1)).squeeze(-1)
-        c = (H @ (xf - shared[0]).unsqueeze(-1)).squeeze(-1) / s
-        half = torch.pow(2.0, bits.to(c.dtype) - 1.0)
-        idx = torch.floor(c / self.steps[bits].clamp(min=1e-300)) + half
-        idx = torch.where(bits > 0, torch.minimum(torch.maximum(idx, torch.zeros_like(idx)), 2.0 * half - 1.0),
-                          torch.zeros_like(idx))
-        _, shared_next, u = self._update(idx, r, shared, slot)
+    def advance_encoder(self, state, shared_next, xf, u):
         m = self.m
-        xf_next = mv(m["F"], xf) + mv(m["G"], u) + mv(m["H"], shared[3])
-        return self._to_bits(idx, bits), (xf_next, shared_next)
+        return mv(m["F"], xf) + mv(m["G"], u) + mv(m["H"], state[1][3]), shared_next
 
-    def decode(self, q, w, r, state):
-        slot = self._slot(w, r, state)
-        out, state, _ = self._update(self._from_bits(q, slot[4]), r, state, slot)
-        return out, state
+    def to_wire(self, idx, slot):
+        return self._to_bits(idx, slot.bits)
+
+    def from_wire(self, q, slot):
+        return self._from_bits(q, slot.bits)
 
     # ---- the codeword: per-direction indices <-> a zero-padded bit row of width N_z·6, MSB first
     def _positions(self, bits: torch.Tensor):

@@ -1,11 +1,15 @@
 """Codec training losses at the paper's three semantic levels, on batches of episodes.
 
-- L1 (offline): reconstruction, mean ‖y − ŷ‖²/N_y over uncompressed trajectories.
-- L2 (offline): estimation, one Kalman update per slot from the uncompressed run's
+Offline, as the paper prescribes (the default for its `gru`/`ae` codecs at L1 and L2):
+- L1: reconstruction, mean ‖y − ŷ‖²/N_y over uncompressed trajectories.
+- L2: estimation, one Kalman update per slot from the uncompressed run's
   own x̂_t-1, Σ_t-1|t-1 (the paper's auxiliary inputs) with the decoder's ŷ and Ŵ,
   mean ‖x − x̂‖²/8.
-- L3 (online): the LQR cost of closed-loop rollouts through encoder, quantizer,
-  decoder, Kalman filter, LQR and plant, backpropagated through time.
+Closed loop (always at L3; the default for the Kalman-aided `kgru`/`kae` at every level):
+rollouts through encoder, quantizer, decoder, Kalman filter, LQR and plant, so the codec
+trains on the trajectories it produces itself, backpropagated through time; the per-slot
+loss is the level's: ‖y − ŷ‖²/N_y with the ŷ the fusion's decoder gives (L1), the fusion's
+‖x − x̂‖²/8 (L2), or the LQR stage cost (L3).
 Bits per element are drawn from 1..6 for each episode of a batch, so one codec
 serves every rate.
 """
@@ -127,10 +131,11 @@ class PerEpisodeRate(RatePolicy):
         return self.r.unsqueeze(-1), state
 
 
-def l3_loss(codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
-            first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
-    """Mean LQR cost over slots burn_in .. burn_in+slots−1 of closed-loop rollouts with the codec in the
-    loop, backpropagated through time over those slots (the burn-in runs the same loop without gradient)."""
+def loop_loss(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
+              first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
+    """Mean of the level's per-slot loss over slots burn_in .. burn_in+slots−1 of closed-loop rollouts with the
+    codec in the loop, backpropagated through time over those slots (the burn-in runs the same loop without
+    gradient)."""
     sys_ = System(scn, [codec], budget=0.0)
     tapes = draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode)
     pol = PerEpisodeRate(r)
@@ -142,7 +147,7 @@ def l3_loss(codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r
         with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
             st, out = step(sys_, st, rr, noise)
         if t >= burn_in:
-            cost = cost + out.cost
+            cost = cost + {"L1": out.rec_err[:, 0], "L2": out.est_err, "L3": out.cost}[level]
     return (cost / slots).mean()
 
 
@@ -172,12 +177,15 @@ class TrainConfig:
     lr: float | None = None
     eval_every: int = 50
     heldout: int = 36  # held-out episodes (r = 1..6, six each)
-    init: str = "auto"  # auto | none | PATH
+    init: str = "auto"  # auto | none | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
+    data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
 
     def __post_init__(self) -> None:
         from .models import ARCHS
         if self.arch not in ARCHS:
             raise ValueError(f"--arch: expected one of {', '.join(ARCHS)}, got {self.arch!r}")
+        if self.data not in ("auto", "offline", "closed-loop"):
+            raise ValueError(f"--data: expected auto, offline or closed-loop, got {self.data!r}")
         if self.level not in LEVELS:
             raise ValueError(f"--level: expected one of {', '.join(LEVELS)}, got {self.level!r}")
         self.steps = DEFAULT_STEPS[self.level] if self.steps is None else self.steps
@@ -193,12 +201,23 @@ def heldout_rates(n: int) -> torch.Tensor:
 
 def level_loss(level: str, codec: Codec, scn: Scenario, data: Trajectories | None, r: torch.Tensor,
                seed: int, first_episode: int, t0: int, window: int) -> torch.Tensor:
-    """The level's loss over slots t0 .. t0+window−1 of full-length episodes (earlier slots: burn-in)."""
+    """The level's loss over slots t0 .. t0+window−1 of full-length episodes (earlier slots: burn-in);
+    offline on `data` where it is given, else closed loop."""
+    if data is None:
+        return loop_loss(level, codec, scn, seed, len(r), window, r, first_episode=first_episode, burn_in=t0)
     if level == "L1":
         return l1_loss(codec, data, r, t0, window)
     if level == "L2":
         return l2_loss(codec, scn, data, r, t0, window)
-    return l3_loss(codec, scn, seed, len(r), window, r, first_episode=first_episode, burn_in=t0)
+    raise ValueError("L3 trains only in closed loop")
+
+
+def closed_loop(cfg: "TrainConfig") -> bool:
+    """Whether this configuration trains on closed-loop rollouts (else on offline uncompressed data)."""
+    from .models import KALMAN_AIDED
+    if cfg.level == "L3" or cfg.data == "closed-loop":
+        return True
+    return cfg.data == "auto" and cfg.arch in KALMAN_AIDED
 
 
 def sees_controlled(scn: Scenario) -> bool:
@@ -238,12 +257,13 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     data = held = None
-    if cfg.level in ("L1", "L2"):
+    if not closed_loop(cfg):
         data = collect(scn, cfg.seed, cfg.pool, scn.slots)
         held = collect(scn, HELDOUT_SEED, cfg.heldout, scn.slots)
     window = min(cfg.slots, scn.slots)
     init_from = None
-    if cfg.init == "auto" and cfg.level != "L1":
+    kalman_aided = cfg.arch in models.KALMAN_AIDED
+    if cfg.init == "auto" and cfg.level != "L1" and not kalman_aided:
         lower = path.parent.parent / models.scheme_name(cfg.arch, LEVELS[LEVELS.index(cfg.level) - 1]) / path.name
         init_from = lower if lower.is_file() else None
     elif cfg.init not in ("auto", "none"):
@@ -254,13 +274,18 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
             raise ValueError(f"--init {init_from}: a {init_meta['arch']}/{init_meta['size']} codec, "
                              f"expected {cfg.arch}/{cfg.size}")
         codec.train().requires_grad_(True)
-        codec.learned_w = cfg.level != "L1"
+        if not kalman_aided:
+            codec.learned_w = cfg.level != "L1"
         scale = init_meta["y_scale"]
+    elif kalman_aided:  # a fresh one is its skip path, bit for bit
+        scale = 1.0
+        codec = models.build_codec(models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale), scn, 0)
     else:  # a fresh codec's input scale: from the training pool, or (L3) a small uncompressed sample
         scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
         codec = models.LearnedCodec(scn.sensors[0].n_y, scn.sensors[0].n_z, size=cfg.size,
                                     recurrent=models.ARCHS[cfg.arch], y_scale=scale, learned_w=cfg.level != "L1")
     meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale)
+    codec.train()
     note = None
     steps = cfg.steps
     if cfg.level == "L3" and not sees_controlled(scn):

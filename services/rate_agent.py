@@ -10,7 +10,7 @@ import torch
 from scc_net import wire
 from scc_net.plant import mv
 from scc_net.policies import PolicyObs
-from scc_net.schemes import build
+from scc_net.assemble import build
 from scc_net.service import Context, as_batch, serve
 from scc_net.sim import queue_step
 

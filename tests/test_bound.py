@@ -133,7 +133,7 @@ def test_bound_lies_below_every_codec(r):
 
     from scc_net.models import LEARNED_SCHEMES
     from scc_net.rng import draw_tapes
-    from scc_net.schemes import build
+    from scc_net.assemble import build
     from scc_net.sim import rollout
 
     torch.set_num_threads(1)

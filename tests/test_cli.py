@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from scc_net import codecs, scenario
+from scc_net import classical, scenario
 from scc_net.cli import main
 
 torch.set_num_threads(1)
@@ -28,7 +28,7 @@ def _sim(capsys, *extra, preset="paper-single", scheme="dpcm", slots="20", episo
 
 
 @pytest.mark.parametrize("preset", scenario.PRESETS)
-@pytest.mark.parametrize("scheme", codecs.SCHEMES)
+@pytest.mark.parametrize("scheme", classical.SCHEMES)
 def test_sim_every_scheme_json(capsys, preset, scheme):
     m = _sim(capsys, *RATE[preset], preset=preset, scheme=scheme)
     for k in KEYS:

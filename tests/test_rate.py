@@ -13,7 +13,8 @@ from scc_net.envs import RateEnv, RateVectorEnv, n_features
 from scc_net.policies import BudgetGuard, Fixed
 from scc_net.rng import draw_tapes
 from scc_net.scenario import load, parse
-from scc_net.schemes import build, codecs_for
+from scc_net.assemble import build
+from scc_net.schemes import codecs_for
 from scc_net.sim import System, rollout
 
 

@@ -27,7 +27,7 @@ from scc_net.policies import Equal
 from scc_net.quantize import n_bytes, unpack
 from scc_net.rng import draw_tapes
 from scc_net.scenario import load
-from scc_net.schemes import build
+from scc_net.assemble import build
 from scc_net.sim import rollout
 
 try:  # `python -m pytest` from the repo root, or tests/ as a package
@@ -86,15 +86,15 @@ DPCM_CASES = [
 
 
 def _record_bases(codec) -> list:
-    """Wrap one codec instance's `_basis` to keep every D it computes (encode, then decode, per slot)."""
-    seen, inner = [], codec._basis
+    """Wrap one codec instance's `prepare` to keep every D it computes (encode, then decode, per slot)."""
+    seen, inner = [], codec.prepare
 
-    def wrapped(w, state):
-        out = inner(w, state)
-        seen.append(out[3].detach().numpy().copy())
+    def wrapped(w, r, state):
+        out = inner(w, r, state)
+        seen.append(out.model[3].detach().numpy().copy())
         return out
 
-    codec._basis = wrapped
+    codec.prepare = wrapped
     return seen
 
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net.codecs import make_codec
+from scc_net.classical import make_codec
 from scc_net.policies import Fixed
 from scc_net.rng import draw_tapes
 from scc_net.scenario import MAX_BITS, load
-from scc_net.schemes import build
+from scc_net.assemble import build
 from scc_net.sim import System, reset, rollout, slot_noise, step
 
 torch.set_num_threads(1)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net import codecs, kalman, policies, quantize, rng, scenario, schemes, sim
+from scc_net import assemble, codecs, kalman, policies, quantize, rng, scenario, schemes, sim
 
 T64 = torch.float64
 # Tiny batched 8x8 algebra: one intra-op thread is much faster on a small, shared machine.
@@ -30,7 +30,7 @@ def _kw(scn):
 
 
 def _run(scn, scheme, seed, episodes, slots, first_episode=0, **kw):
-    system, pol = schemes.build(scn, scheme, **(kw or _kw(scn)))
+    system, pol = assemble.build(scn, scheme, **(kw or _kw(scn)))
     tapes = rng.draw_tapes(scn, seed, episodes, slots, first_episode=first_episode)
     return sim.rollout(system, pol, tapes, slots), system
 
@@ -189,7 +189,7 @@ def test_equal_policy_rejects_impossible_budgets(multi):
 
 def test_rollout_bits_and_virtual_queue(multi):
     R, T = 2.5, 40  # 2.5 * 40 / 4 = 25 whole: exact average
-    system, pol = schemes.build(multi, "dpcm", budget=R)
+    system, pol = assemble.build(multi, "dpcm", budget=R)
     assert system.budget == R
     ro = sim.rollout(system, pol, rng.draw_tapes(multi, 1, 2, T), T, record=True)
     m = sim.metrics(ro, 1, T)
@@ -207,7 +207,7 @@ def test_rollout_bits_and_virtual_queue(multi):
 
 
 def test_fixed_rate_queue_with_other_budget(single):
-    system, pol = schemes.build(single, "dpcm", rate=3, budget=6.0)
+    system, pol = assemble.build(single, "dpcm", rate=3, budget=6.0)
     ro = sim.rollout(system, pol, rng.draw_tapes(single, 0, 2, 10), 10, record=True)
     np.testing.assert_allclose(ro.traj["V"][0], 3.0 * np.arange(10))  # 9 bits per slot against R = 6
 
@@ -217,7 +217,7 @@ def test_fixed_rate_queue_with_other_budget(single):
 
 def test_rec_mse_counts_silent_sensors_as_zero(multi):
     T = 30
-    system, pol = schemes.build(multi, "none", budget=4.0)
+    system, pol = assemble.build(multi, "none", budget=4.0)
     ro = sim.rollout(system, pol, rng.draw_tapes(multi, 2, 2, T), T, record=True)
     m = sim.metrics(ro, 2, T)
     assert m["bits_per_slot"] == 0 and m["codewords_sha256"] == sim.sha256_codewords([bytearray(), bytearray()])
@@ -226,7 +226,7 @@ def test_rec_mse_counts_silent_sensors_as_zero(multi):
 
 
 def test_dpcm_rate_zero_is_silent(single):
-    system, pol = schemes.build(single, "dpcm", rate=0)
+    system, pol = assemble.build(single, "dpcm", rate=0)
     ro = sim.rollout(system, pol, rng.draw_tapes(single, 2, 2, 20), 20, record=True)
     m = sim.metrics(ro, 2, 20)
     assert m["bits_per_slot"] == 0 and all(len(w) == 0 for w in ro.codewords)
@@ -237,7 +237,7 @@ def test_uc_none_nocontrol(single):
     T, seed = 80, 3
     out = {}
     for scheme in ("uc", "no-control", "none", "dpcm"):
-        system, pol = schemes.build(single, scheme, rate=2)
+        system, pol = assemble.build(single, scheme, rate=2)
         ro = sim.rollout(system, pol, rng.draw_tapes(single, seed, 3, T), T)
         out[scheme] = sim.metrics(ro, seed, T)
     uc, nc, none, dpcm = out["uc"], out["no-control"], out["none"], out["dpcm"]
@@ -314,7 +314,7 @@ def test_lqg_steady_state_formula():
 def test_uc_cost_matches_lqg_theory():
     slots, E = 500, 48
     scn, C = _fixed_noise_scenario(slots)
-    system, pol = schemes.build(scn, "uc")
+    system, pol = assemble.build(scn, "uc")
     ro = sim.rollout(system, pol, rng.draw_tapes(scn, 0, E, slots), slots, hash_codewords=False, record=True)
     m = sim.metrics(ro, 0, slots)
     curve = _expected_cost_curve(scn.plant(), C, np.eye(8), scn.sigma0, slots)

@@ -9,7 +9,7 @@ from scc_net.scenario import load
 from scc_net.policies import Fixed
 from scc_net.rng import draw_tapes
 from scc_net.sim import System, rollout
-from scc_net.train import collect, l1_loss, l2_loss, l3_loss, random_rates, single_sensor, y_scale
+from scc_net.train import collect, l1_loss, l2_loss, loop_loss, random_rates, single_sensor, y_scale
 
 torch.set_num_threads(1)
 
@@ -32,7 +32,7 @@ def test_training_step_reduces_its_loss(setup, level, recurrent):
     loss = {
         "L1": lambda: l1_loss(codec, data, r),
         "L2": lambda: l2_loss(codec, scn, data, r),
-        "L3": lambda: l3_loss(codec, scn, 5, 8, 15, r),
+        "L3": lambda: loop_loss("L3", codec, scn, 5, 8, 15, r),
     }[level]
     opt = torch.optim.Adam(codec.parameters(), lr=3e-3)
     first = float(loss().detach())

@@ -1,0 +1,44 @@
+"""A scheme and a policy by name -> a ready `System` and `RatePolicy` (what `sim`, `run` and `reproduce` start from).
+
+Above both `schemes` (codecs) and `ppo` (trained agents), so neither has to import the other.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .policies import RatePolicy, make_policy
+from .ppo import load_policy
+from .scenario import Scenario
+from .schemes import codecs_for
+from .sim import System
+
+
+def resolve_policy(
+    scn: Scenario, policy: str | None, rate: int | None, budget: float | None,
+    models: Path | str | None = None, horizon: int | None = None,
+) -> tuple[RatePolicy, float]:
+    """The rate policy and the budget R its virtual queue is measured against.
+
+    --rate alone means `fixed`, --budget alone `equal`; a fixed rate without a
+    budget is its own budget (V stays 0).
+    """
+    if policy is None:
+        policy = "equal" if budget is not None and rate is None else "fixed"
+    if policy == "fixed" and rate is None:
+        rate = 2
+    if policy.startswith("ppo-l"):
+        if budget is None:
+            raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
+        pol = load_policy(policy, scn, budget, models, horizon)
+    else:
+        pol = make_policy(policy, scn, rate, budget, horizon)
+    if budget is None:
+        budget = float(sum(s.n_z for s in scn.sensors) * rate) if rate is not None else 0.0
+    return pol, float(budget)
+
+
+def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | None = None,
+          budget: float | None = None, models: Path | str | None = None,
+          horizon: int | None = None) -> tuple[System, RatePolicy]:
+    pol, R = resolve_policy(scn, policy, rate, budget, models, horizon)
+    return System(scn, codecs_for(scheme, scn, models), budget=R, control=scheme != "no-control"), pol

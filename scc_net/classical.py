@@ -1,0 +1,26 @@
+"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|sdp-dpcm` builds for one sensor."""
+from __future__ import annotations
+
+from typing import Any
+
+from .codecs import DPCM, PCA, Codec, Silent, Uncompressed
+from .scenario import Scenario
+from .sdp_dpcm import SDPDPCM
+
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "sdp-dpcm")
+
+
+def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
+    """The codec of sensor s for a classical scheme (`pca` needs fit_data=, each sensor's uc observations)."""
+    sen = scn.sensors[s]
+    if scheme in ("uc", "no-control"):
+        return Uncompressed(sen.n_y)
+    if scheme == "none":
+        return Silent(sen.n_y)
+    if scheme == "dpcm":
+        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
+    if scheme == "pca":
+        return PCA(kw["fit_data"][s], sen.n_z)
+    if scheme == "sdp-dpcm":
+        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad)
+    raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")

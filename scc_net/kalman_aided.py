@@ -1,0 +1,120 @@
+"""Kalman-aided learned codecs (`kgru-l*`, `kae-l*`): a small network that adds to a classical code.
+
+The skip path is a classical predictive codec (`codecs.PredictiveCodec`: sdp-dpcm or dpcm),
+which keeps everything that makes it stable: a local Kalman filter on the raw y at the
+sensor, a replica of the decoder at the encoder, and a decoder that hands the fusion the
+exact information of the codeword ((M, b) for sdp-dpcm, a rank-N_z precision for dpcm),
+never an N_y-dimensional ŷ with made-up diagonal noise. The network changes two numbers
+per coefficient and slot:
+
+  encoder  c' = c + step · tanh(f_enc(c, bits, W; h_enc))    which cell is sent
+  decoder  ĉ' = ĉ + step · tanh(f_dec(ĉ, bits, W; h_dec))    where in the cell the value is put
+
+(step: the coefficient's quantizer step, 0 where it gets no bits). Both heads start at zero,
+so an untrained codec is its skip path bit for bit, and a correction never moves a value by
+more than one cell. The covariances the decoder reports stay the classical ones (they depend
+on W_t and the rates only, not on data or weights): the quantizer's average error δ_b.
+`kgru` puts a GRU in both networks (memory of past codewords), `kae` does without.
+
+On the wire q = [the skip path's codeword, a zero-valued straight-through carrier]: `pack`
+drops the carrier, so the bytes are exactly the skip path's bit layout, and the carrier only
+lets training's gradient reach the encoder.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .codecs import Codec, PredictiveCodec, Replica, Slot, replayed
+from .learned import mlp
+from .quantize import ste_index
+from .scenario import MAX_BITS
+
+SIZES = {"small": 64, "paper": 512}  # hidden width
+C_CLIP = 8.0  # the networks see coefficients clipped to ±8 (unit variance when the loop holds)
+
+
+class Corrector(nn.Module):
+    """[value, bits, log W] (+ GRU memory) -> a bounded shift of each coefficient, in steps; zero at init."""
+
+    def __init__(self, n_z: int, hidden: int, recurrent: bool):
+        super().__init__()
+        self.body = mlp(2 * n_z + 1, (hidden, hidden))
+        self.gru = nn.GRUCell(hidden, hidden) if recurrent else None
+        self.head = nn.Linear(hidden, n_z)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        self.hidden = hidden if recurrent else 0
+
+    def forward(self, v: torch.Tensor, bits: torch.Tensor, w: torch.Tensor, step: torch.Tensor,
+                h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.body(torch.cat([v.clamp(-C_CLIP, C_CLIP), bits.to(v.dtype) / MAX_BITS,
+                                 torch.log(w[:, :1]) / 4.0], -1))
+        if self.gru is not None:
+            f = h = self.gru(f, h)
+        return step * torch.tanh(self.head(f)), h
+
+
+class KalmanAided(nn.Module, Codec):
+    """A learned correction on top of a classical predictive codec (`base`), for one sensor."""
+
+    def __init__(self, base: PredictiveCodec, size: str = "small", recurrent: bool = True):
+        nn.Module.__init__(self)
+        Codec.__init__(self, base.n_y, base.n_z)
+        if size not in SIZES:
+            raise ValueError(f"size: expected one of {', '.join(SIZES)}, got {size!r}")
+        self.base, self.size, self.recurrent = base, size, recurrent
+        self.enc_net = Corrector(base.n_z, SIZES[size], recurrent)
+        self.dec_net = Corrector(base.n_z, SIZES[size], recurrent)
+        self.double()
+        self.replica: Replica | None = None
+
+    def init_state(self, x0):
+        be, bd = self.base.init_state(x0)
+        h = x0.new_zeros(x0.shape[0], self.dec_net.hidden)
+        return (be, h, h), (bd, h)
+
+    def _reconstruct(self, idx: torch.Tensor, slot: Slot, w: torch.Tensor, h: torch.Tensor):
+        c_hat = self.base.reconstruct(idx, slot)
+        shift, h = self.dec_net(c_hat, slot.bits, w, self.base.steps[slot.bits], h)
+        return c_hat + shift, h
+
+    def encode(self, y, w, r, state):
+        be, h_enc, h_dec = state
+        base = self.base
+        shared = base.shared(be)
+        slot = base.prepare(w, r, shared)
+        c, local = base.coefficients(y, w, be, slot)
+        shift, h_enc = self.enc_net(c, slot.bits, w, base.steps[slot.bits], h_enc)
+        c = c + shift
+        hard = base.quantize(c, slot)
+        carrier = ste_index(c, slot.bits, base.steps)
+        c_hat, h_dec = self._reconstruct(hard + carrier, slot, w, h_dec)
+        d, nxt, extra = base.interpret(c_hat, w, r, shared, slot)
+        q = torch.cat([base.to_wire(hard, slot), carrier], -1)
+        self.replica = Replica((shared, state[2]), w, r, q, d, (nxt, h_dec))
+        return q, (base.advance_encoder(be, nxt, local, extra), h_enc, h_dec)
+
+    def decode(self, q, w, r, state):
+        bd, h = state
+        rep = self.replica
+        if rep is not None and rep.state[0] is bd and rep.state[1] is h:
+            hit = replayed(self, q, w, r, rep.state)
+            if hit is not None:
+                return hit
+        slot = self.base.prepare(w, r, bd)
+        n = q.shape[-1] - self.n_z
+        idx = self.base.from_wire(q[:, :n].detach(), slot) + q[:, n:]
+        c_hat, h = self._reconstruct(idx, slot, w, h)
+        d, nxt, _ = self.base.interpret(c_hat, w, r, bd, slot)
+        return d, (nxt, h)
+
+    def bits(self, r):
+        return self.base.bits(r)
+
+    def pack(self, q, r):
+        return self.base.pack(q[:, : -self.n_z], r)
+
+    def unpack(self, data, r):
+        return np.concatenate([self.base.unpack(data, r), np.zeros(self.n_z)])
