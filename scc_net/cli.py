@@ -149,6 +149,12 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (default: L1 300, L2 200, L3 300)")
     tc.add_argument("--batch", type=int, default=64, metavar="B", help="episodes per step (default: %(default)s)")
     tc.add_argument("--slots", type=int, default=100, metavar="T", help="slots per training rollout (default: %(default)s)")
+    tc.add_argument("--base", choices=("dpcm", "sdp-dpcm"), default=None,
+                    help="kgru/kae: the classical code they start from (default: the better one for the level, "
+                         "sdp-dpcm for L3 with one sensor, else dpcm)")
+    tc.add_argument("--burn-in", type=int, default=None, metavar="N",
+                    help="the rollout window starts after at most N slots of the episode, run without gradient "
+                         "(default: anywhere in the episode for gru/ae, 50 for kgru/kae)")
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
     tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
     tc.add_argument("--init", default="auto", metavar="auto|none|PATH",
@@ -306,7 +312,8 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
         torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
-                      eval_every=args.eval_every, init=args.init, data=args.data)
+                      eval_every=args.eval_every, init=args.init, data=args.data,
+                      burn_in=args.burn_in, base=args.base)
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",
                                            "final_heldout_loss")}))

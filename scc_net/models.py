@@ -42,11 +42,16 @@ def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
 
 
-def skip_scheme(scn: Scenario) -> str:
-    """The classical code a Kalman-aided codec starts from: sdp-dpcm for one sensor, where its decoder's
-    (M, b) is the fusion's exact update; dpcm with several, where sdp-dpcm's per-sensor increments are
-    counted as independent and it loses to dpcm (README, Learned codecs)."""
-    return "sdp-dpcm" if scn.S == 1 else "dpcm"
+SKIP_SCHEMES = ("dpcm", "sdp-dpcm")
+
+
+def skip_scheme(scn: Scenario, level: str) -> str:
+    """The classical code a Kalman-aided codec starts from: the better of dpcm and sdp-dpcm on the level's
+    own metric, as measured (README, Kalman-aided codecs). With one sensor sdp-dpcm has the lower LQR
+    cost (L3), but it codes only the controlled vehicle's block, so dpcm has the lower estimation and
+    reconstruction errors (L1, L2). With several sensors dpcm wins at every level: sdp-dpcm's per-sensor
+    increments are fused as if independent."""
+    return "sdp-dpcm" if scn.S == 1 and level == "L3" else "dpcm"
 
 
 def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,
@@ -55,7 +60,9 @@ def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: f
     meta = {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
             "n_y": sen.n_y, "n_z": sen.n_z, "C_sha256": c_digest(sen.C), "y_scale": float(y_scale)}
     if arch in KALMAN_AIDED:
-        meta["base"] = base or skip_scheme(scn)
+        meta["base"] = base or skip_scheme(scn, level)
+        if meta["base"] not in SKIP_SCHEMES:
+            raise ValueError(f"--base: expected one of {', '.join(SKIP_SCHEMES)}, got {meta['base']!r}")
     return meta
 
 

@@ -157,15 +157,15 @@ def load_policy(name: str, scn: Scenario, budget: float, models: Path | str | No
 
 
 def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budget: float = EVAL_BUDGET) -> dict[str, float]:
-    """Held-out episodes at one budget, through `sim.rollout` (what `scc-net sim` runs)."""
-    from .rng import draw_tapes
+    """Held-out episodes at one budget, through `sim.evaluate`, the harness every evaluation uses."""
     from .schemes import codecs_for
-    from .sim import System, rollout
+    from .sim import System
+    from .sim import evaluate as run_heldout
 
     T = cfg.horizon or scn.slots
     pol = PPOPolicy(agent, cfg.level, budget, T, [s.n_z for s in scn.sensors])
     sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=budget)
-    ro = rollout(sys_, pol, draw_tapes(scn, HELDOUT_SEED, cfg.eval_episodes, T), T, hash_codewords=False)
+    ro = run_heldout(sys_, pol, cfg.eval_episodes, HELDOUT_SEED, T)
     loss = {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[cfg.level]
     return {"loss": float(loss.mean()), "lqr_cost": float(ro.cost.mean()), "est_mse": float(ro.est.mean()),
             "rec_mse": float(ro.rec.mean()), "bits_per_slot": float(ro.bits.sum(-1).mean())}

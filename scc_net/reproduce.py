@@ -24,10 +24,9 @@ from tqdm import tqdm
 
 from .bound import lower_bound, steady_state
 from .models import LEARNED_SCHEMES
-from .rng import draw_tapes
 from .scenario import MAX_BITS, Scenario, load
 from .assemble import build
-from .sim import rollout
+from .sim import evaluate as run_heldout
 
 SCENARIO = "paper-single"
 RATED = ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
@@ -42,8 +41,7 @@ def _sem(a: np.ndarray) -> float:
 
 def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None) -> dict:
     """One point: means, SEMs and the per-episode cost (`_cost`, for pairing with uc)."""
-    sys_, pol = build(scn, scheme, rate=r, models=models)
-    ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
+    ro = run_heldout(*build(scn, scheme, rate=r, models=models), episodes, seed)
     cost = ro.cost.numpy()
     return {"scheme": scheme, "r": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
             "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),

@@ -24,10 +24,9 @@ import torch
 from tqdm import tqdm
 
 from .envs import level_scheme
-from .rng import draw_tapes
 from .scenario import Scenario, load
 from .assemble import build
-from .sim import rollout
+from .sim import evaluate as run_heldout
 
 SCENARIO = "paper-multi"
 BUDGETS = (2.0, 4.0, 8.0, 12.0, 16.0)
@@ -54,8 +53,7 @@ def evaluate(scn: Scenario, policy: str, scheme: str, R: float | None, episodes:
         sys_, pol = build(scn, "uc", rate=0)
     else:
         sys_, pol = build(scn, scheme, policy, budget=R, models=models)
-    ro = rollout(sys_, pol, draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False,
-                 record=True)
+    ro = run_heldout(sys_, pol, episodes, seed, record=True)
     cost = ro.cost.numpy()
     bits = ro.traj["bits"].astype(float)  # (E, T, S)
     edges = np.cumsum([0] + [n for n, _ in scn.noise.segments]) if scn.noise.segments else [0, scn.slots]

@@ -29,11 +29,26 @@ def chain(scenario: str, sensor: int, arch: str, steps: dict[str, int]) -> list[
     return cmds
 
 
+# Kalman-aided codecs: each level starts from its skip path (no chain), closed-loop training at every level.
+KA_STEPS = {"paper-single": 150, "paper-multi": 100}
+KA_BATCH = 128
+
+
+def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]:
+    return ["train", "codec", "--scenario", scenario, "--sensor", str(sensor), "--arch", arch, "--level", level,
+            "--steps", str(KA_STEPS[scenario]), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
+            "--seed", "1"]
+
+
 def chains(which: str = "all") -> list[list[list[str]]]:
-    """Independent chains of `scc-net` argument lists: paper-single (GRU, AE), paper-multi (GRU, 4 sensors)."""
+    """Independent chains of `scc-net` argument lists: paper-single (GRU, AE; kgru, kae), paper-multi (GRU, kgru;
+    4 sensors). `which`: all, paper-single, paper-multi, or kalman-aided (only the kgru/kae ones)."""
     single = [chain("paper-single", 0, a, SINGLE_STEPS) for a in ("gru", "ae")]
     multi = [chain("paper-multi", s, "gru", MULTI_STEPS) for s in range(4)]
-    return {"all": single + multi, "paper-single": single, "paper-multi": multi}[which]
+    ka_single = [[kalman_aided("paper-single", 0, a, lv)] for a in ("kgru", "kae") for lv in ("L1", "L2", "L3")]
+    ka_multi = [[kalman_aided("paper-multi", s, "kgru", lv)] for s in range(4) for lv in ("L1", "L2", "L3")]
+    return {"all": single + multi + ka_single + ka_multi, "paper-single": single + ka_single,
+            "paper-multi": multi + ka_multi, "kalman-aided": ka_multi + ka_single}[which]
 
 
 def _run_logged(cmd: list[str], out: Path, log_path: Path) -> None:

@@ -33,7 +33,7 @@ from .codecs import Codec
 from .kalman import Decoded, kf_predict, kf_update
 from .plant import N_X, Plant, lqr_control, mv, plant_step, stage_cost
 from .policies import PolicyObs, RatePolicy
-from .rng import Tapes
+from .rng import Tapes, draw_tapes
 from .scenario import Scenario
 
 DTYPE = torch.float64
@@ -286,6 +286,15 @@ def rollout(
         codewords=[b"".join(col[e] for col in per_slot) for e in range(E)] if hash_codewords else None,
         traj={k: np.stack(v, 1) for k, v in traj.items()} if record else None,
     )
+
+
+def evaluate(sys_: System, policy: RatePolicy, episodes: int, seed: int, slots: int | None = None, *,
+             record: bool = False) -> Rollout:
+    """The one evaluation harness (training's held-out checks, `reproduce`, PPO): episodes 0..E−1 of `seed`'s
+    tapes, so every scheme and policy meets the same noise and costs can be paired; no gradient."""
+    slots = slots or sys_.scn.slots
+    return rollout(sys_, policy, draw_tapes(sys_.scn, seed, episodes, slots), slots, hash_codewords=False,
+                   record=record)
 
 
 def sha256_codewords(words: list[bytes]) -> str:

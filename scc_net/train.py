@@ -179,11 +179,15 @@ class TrainConfig:
     heldout: int = 36  # held-out episodes (r = 1..6, six each)
     init: str = "auto"  # auto | none | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
+    base: str | None = None  # kgru/kae: the skip path, dpcm | sdp-dpcm (None: `models.skip_scheme`)
+    burn_in: int | None = None  # most slots before the window (None: anywhere in the episode for gru/ae, 50 for kgru/kae)
 
     def __post_init__(self) -> None:
         from .models import ARCHS
         if self.arch not in ARCHS:
             raise ValueError(f"--arch: expected one of {', '.join(ARCHS)}, got {self.arch!r}")
+        if self.burn_in is None and self.arch in ("kgru", "kae"):
+            self.burn_in = 50  # the skip path's covariances settle within tens of slots
         if self.data not in ("auto", "offline", "closed-loop"):
             raise ValueError(f"--data: expected auto, offline or closed-loop, got {self.data!r}")
         if self.level not in LEVELS:
@@ -227,11 +231,10 @@ def sees_controlled(scn: Scenario) -> bool:
 def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEED) -> dict[str, dict[str, float]]:
     """Full-length closed-loop metrics of a one-sensor codec at each r = 1..6 (no gradient)."""
     from .policies import Fixed
-    from .sim import rollout
+    from .sim import evaluate as run_heldout
     out = {}
     for r in range(1, MAX_BITS + 1):
-        sys_ = System(scn, [codec], budget=float(codec.n_z * r))
-        ro = rollout(sys_, Fixed(r, 1), draw_tapes(scn, seed, episodes, scn.slots), scn.slots, hash_codewords=False)
+        ro = run_heldout(System(scn, [codec], budget=float(codec.n_z * r)), Fixed(r, 1), episodes, seed)
         out[str(codec.n_z * r)] = {"lqr_cost": float(ro.cost.mean()), "est_mse": float(ro.est.mean()),
                                    "rec_mse": float(ro.rec.mean())}
     return out
@@ -279,12 +282,14 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         scale = init_meta["y_scale"]
     elif kalman_aided:  # a fresh one is its skip path, bit for bit
         scale = 1.0
-        codec = models.build_codec(models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale), scn, 0)
+        codec = models.build_codec(models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale,
+                                                   cfg.base), scn, 0)
     else:  # a fresh codec's input scale: from the training pool, or (L3) a small uncompressed sample
         scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
         codec = models.LearnedCodec(scn.sensors[0].n_y, scn.sensors[0].n_z, size=cfg.size,
                                     recurrent=models.ARCHS[cfg.arch], y_scale=scale, learned_w=cfg.level != "L1")
-    meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale)
+    meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale,
+                           init_meta.get("base") if init_from is not None else cfg.base)
     codec.train()
     note = None
     steps = cfg.steps
@@ -305,13 +310,23 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         opt.load_state_dict(blob["opt"])
         gen.set_state(blob["gen"])
         torch.set_rng_state(blob["torch_rng"])
-        step, curve, wall = blob["step"], blob["curve"], blob["wall"]
+        step, curve, wall, best = blob["step"], blob["curve"], blob["wall"], blob["best"]
         print(f"train: resuming {ckpt} at step {step}", file=sys.stderr)
     h_rates = heldout_rates(cfg.heldout)
 
     def heldout_loss() -> float:
         with torch.no_grad():
             return float(level_loss(cfg.level, codec, scn, held, h_rates, HELDOUT_SEED, 0, 0, scn.slots))
+
+    # A Kalman-aided codec ships its best held-out weights, and step 0 (its skip path) is a candidate:
+    # training can only improve on the classical code, as measured on the held-out episodes.
+    if kalman_aided and not curve:
+        curve.append({"step": 0, "train_loss": float("nan"), "heldout_loss": heldout_loss(), "wall_s": 0.0})
+        best = {"step": 0, "heldout_loss": curve[0]["heldout_loss"],
+                "model": {k: v.clone() for k, v in codec.state_dict().items()}}
+    elif not ckpt.is_file():
+        best = None
+    max_t0 = scn.slots - window if cfg.burn_in is None else min(cfg.burn_in, scn.slots - window)
 
     bar = tqdm(total=steps, initial=step, desc=f"train {scheme} s{cfg.sensor}", unit="step", file=sys.stderr,
                disable=not progress)
@@ -320,7 +335,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         r = random_rates(cfg.batch, gen)
         idx = torch.randint(0, cfg.pool, (cfg.batch,), generator=gen)
         batch = None if data is None else Trajectories(**{k: v[idx] for k, v in dataclasses.asdict(data).items()})
-        t0 = int(torch.randint(0, scn.slots - window + 1, (), generator=gen))
+        t0 = int(torch.randint(0, max_t0 + 1, (), generator=gen))
         loss = level_loss(cfg.level, codec, scn, batch, r, cfg.seed, step * cfg.batch, t0, window)
         opt.zero_grad()
         loss.backward()
@@ -332,14 +347,19 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         if step % cfg.eval_every == 0 or step == steps:
             curve.append({"step": step, "train_loss": loss.item(), "heldout_loss": heldout_loss(),
                           "wall_s": time.perf_counter() - start})
+            if best is not None and curve[-1]["heldout_loss"] < best["heldout_loss"]:
+                best = {"step": step, "heldout_loss": curve[-1]["heldout_loss"],
+                        "model": {k: v.clone() for k, v in codec.state_dict().items()}}
             tmp = ckpt.with_suffix(".tmp")
             ckpt.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"config": dataclasses.asdict(cfg), "model": codec.state_dict(), "opt": opt.state_dict(),
                         "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step, "curve": curve,
-                        "wall": time.perf_counter() - start}, tmp)
+                        "wall": time.perf_counter() - start, "best": best}, tmp)
             tmp.replace(ckpt)
     bar.close()
     wall = time.perf_counter() - start
+    if best is not None:
+        codec.load_state_dict(best["model"])
     codec.eval()
     models.save(path, codec, meta)
     try:
@@ -357,7 +377,9 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         "steps": steps, "wall_time_s": round(wall, 1),
         "parameters": sum(p.numel() for p in codec.parameters()),
         # the last evaluation already measured the final weights; only an untrained L1/L2 codec needs one
-        "final_heldout_loss": curve[-1]["heldout_loss"] if curve else (heldout_loss() if cfg.level != "L3" else None),
+        "final_heldout_loss": (best["heldout_loss"] if best is not None else curve[-1]["heldout_loss"] if curve
+                               else (heldout_loss() if cfg.level != "L3" else None)),
+        "shipped_step": best["step"] if best is not None else steps,  # the weights shipped: best held-out
         "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
                          "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
         "note": note,
