@@ -1,0 +1,160 @@
+"""Kalman-aided codecs (kgru/kae): an untrained one is its classical skip path bit for bit, its decoder
+is a pure function of its inputs (the in-process replica changes nothing), the same bits at any batch
+size, each level's closed-loop training step lowers its own loss, and checkpoints are refused by name."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from scc_net import models
+from scc_net.classical import make_codec
+from scc_net.kalman_aided import KalmanAided
+from scc_net.learned import LearnedCodec
+from scc_net.policies import Equal, Fixed
+from scc_net.rng import draw_tapes
+from scc_net.scenario import load
+from scc_net.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
+from scc_net.train import loop_loss, random_rates, training_scenario
+
+torch.set_num_threads(1)
+
+
+def _perturbed(codec: KalmanAided, seed: int = 0, std: float = 0.5) -> KalmanAided:
+    """Non-zero heads, as after training, so that the network actually moves values (all weights from `seed`)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in codec.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=torch.float64) * 0.3)
+    with torch.no_grad():
+        for net in (codec.enc_net, codec.dec_net):
+            net.head.weight.copy_(torch.randn(net.head.weight.shape, generator=gen, dtype=torch.float64) * std)
+    return codec
+
+
+def _run(scn, codecs, pol, tapes, T):
+    ro = rollout(System(scn, codecs, budget=6.0), pol, tapes, T)
+    return sha256_codewords(ro.codewords), ro.cost
+
+
+@pytest.mark.parametrize("preset,base,pol", [
+    ("paper-single", "sdp-dpcm", Fixed(1, 1)),
+    ("paper-single", "dpcm", Fixed(2, 1)),
+    ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
+])
+@pytest.mark.parametrize("recurrent", [True, False])
+def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, recurrent):
+    scn = load(preset)
+    tapes = draw_tapes(scn, 11, 3, 60)
+    classical = _run(scn, [make_codec(base, scn, s) for s in range(scn.S)], pol, tapes, 60)
+    aided = _run(scn, [KalmanAided(make_codec(base, scn, s), recurrent=recurrent) for s in range(scn.S)], pol, tapes, 60)
+    assert aided[0] == classical[0]
+    assert torch.equal(aided[1], classical[1])
+    # ... and a trained one is not: the test can fail.
+    moved = _run(scn, [_perturbed(KalmanAided(make_codec(base, scn, s), recurrent=recurrent)) for s in range(scn.S)],
+                 pol, tapes, 60)
+    assert moved[0] != classical[0]
+
+
+@pytest.mark.parametrize("base", ["sdp-dpcm", "dpcm"])
+def test_decoder_does_not_depend_on_the_replica(base):
+    """In-process the decoder may reuse what the encoder's replica computed; from the bytes alone, as the
+    emulator's fusion decodes, it must get exactly the same."""
+    scn = load("paper-single")
+    codec = _perturbed(KalmanAided(make_codec(base, scn, 0)))
+    tapes = draw_tapes(scn, 2, 4, 30)
+    sys_ = System(scn, [codec], budget=9.0)
+    st = reset(sys_, torch.as_tensor(tapes.x0))
+    fresh = st.dec[0]
+    r = torch.full((4, 1), 3)
+    with torch.no_grad():
+        for t in range(30):
+            noise = slot_noise(tapes, t)
+            _, ws = observe(sys_, st.x, noise)
+            st, out = step(sys_, st, r, noise)
+            words = codec.pack(out.q[0].numpy(), r[:, 0].numpy())
+            q = torch.stack([torch.as_tensor(codec.unpack(w, 3)) for w in words])
+            codec.replica = None
+            d, fresh = codec.decode(q, ws[0], r[:, 0], fresh)
+            assert torch.equal(fresh[0][0], st.dec[0][0][0])  # the decoder's next prior, bit for bit
+            assert torch.equal(fresh[1], st.dec[0][1])  # and its GRU memory
+            assert torch.equal(d.y_hat, out.y_hat[0])
+
+
+@pytest.mark.parametrize("codec_fn", [
+    lambda scn: _perturbed(KalmanAided(make_codec("sdp-dpcm", scn, 0))),
+    lambda scn: _perturbed(KalmanAided(make_codec("dpcm", scn, 0), recurrent=False)),
+    lambda scn: LearnedCodec(20, 3, recurrent=True, y_scale=4.0),
+], ids=["kgru-sdp", "kae-dpcm", "gru"])
+def test_same_bits_at_batch_1_and_64(codec_fn):
+    scn = load("paper-single")
+    torch.manual_seed(0)
+    codec = codec_fn(scn)
+    sys_ = System(scn, [codec], budget=6.0)
+    T = 40
+    together = rollout(sys_, Fixed(2, 1), draw_tapes(scn, 1, 64, T), T).codewords
+    alone = [rollout(sys_, Fixed(2, 1), draw_tapes(scn, 1, 1, T, first_episode=e), T).codewords[0] for e in range(64)]
+    assert together == alone
+
+
+@pytest.mark.parametrize("level", ["L1", "L2", "L3"])
+@pytest.mark.parametrize("arch", ["kgru", "kae"])
+def test_closed_loop_training_step_lowers_its_own_loss(level, arch):
+    """From corrections that spoil the skip path, a few closed-loop steps on the level's own loss recover:
+    the gradient through decoder, straight-through quantizer, Kalman filter and plant points the right way.
+    (From the skip path itself, gains are small and noisy: README, Kalman-aided codecs.)"""
+    scn = training_scenario(load("paper-single"), 0)
+    codec = _perturbed(KalmanAided(make_codec(models.skip_scheme(scn, level), scn, 0), recurrent=models.ARCHS[arch]))
+    r = random_rates(16, torch.Generator().manual_seed(0))
+    loss = lambda: loop_loss(level, codec, scn, 5, 16, 30, r, burn_in=10)  # noqa: E731
+    with torch.no_grad():
+        first = float(loss())
+    opt = torch.optim.Adam(codec.parameters(), lr=3e-3)
+    for _ in range(8):
+        opt.zero_grad()
+        value = loss()
+        value.backward()
+        opt.step()
+    assert codec.enc_net.head.weight.grad.abs().sum() > 0  # the gradient reaches the encoder too
+    with torch.no_grad():
+        assert float(loss()) < first
+
+
+def test_training_ships_its_best_heldout_weights(tmp_path):
+    """Step 0 (the skip path) is a candidate: training never ships weights that are worse on the held-out loss."""
+    from pathlib import Path
+
+    from scc_net.train import TrainConfig, train_codec
+    text = (Path(__file__).parents[1] / "scc_net/presets/paper-single.toml").read_text()
+    short = tmp_path / "short.toml"
+    short.write_text(text.replace("slots = 500", "slots = 60").replace('name = "paper-single"', 'name = "short"'))
+    cfg = TrainConfig(scenario=str(short), sensor=0, arch="kgru", level="L3", steps=4, batch=16, slots=30,
+                      lr=3e-2, eval_every=2, heldout=12, burn_in=10)  # a far too large step: training hurts
+    card = train_codec(cfg, tmp_path / "m", progress=False)
+    curve = [float(line.split(",")[2]) for line in
+             (tmp_path / "m/short/kgru-l3/s0.curve.csv").read_text().splitlines()[1:]]
+    assert card["final_heldout_loss"] == min(curve)
+    if card["shipped_step"] == 0:  # then the shipped codec is the skip path, bit for bit
+        scn = load(str(short))
+        codec, _ = models.load(tmp_path / "m/short/kgru-l3/s0.pt", scn, 0)
+        tapes = draw_tapes(scn, 3, 2, 40)
+        assert _run(scn, [codec], Fixed(2, 1), tapes, 40)[0] == \
+            _run(scn, [make_codec("sdp-dpcm", scn, 0)], Fixed(2, 1), tapes, 40)[0]
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    single, multi = load("paper-single"), load("paper-multi")
+    codec = _perturbed(KalmanAided(make_codec("sdp-dpcm", single, 0)))
+    meta = models.meta_for(single, 0, "kgru", "small", "L3", 1.0)
+    assert meta["base"] == "sdp-dpcm"
+    models.save(tmp_path / "k.pt", codec, meta)
+    back, _ = models.load(tmp_path / "k.pt", single, 0)
+    tapes = draw_tapes(single, 4, 3, 20)
+    assert _run(single, [back], Fixed(2, 1), tapes, 20)[0] == _run(single, [codec], Fixed(2, 1), tapes, 20)[0]
+    with pytest.raises(ValueError, match="n_z = 3.*n_z = 1"):
+        models.load(tmp_path / "k.pt", multi, 0)
+    m0 = KalmanAided(make_codec("dpcm", multi, 0))
+    models.save(tmp_path / "m0.pt", m0, models.meta_for(multi, 0, "kgru", "small", "L3", 1.0))
+    with pytest.raises(ValueError, match="C_sha256"):
+        models.load(tmp_path / "m0.pt", multi, 1)
+    with pytest.raises(ValueError, match="--base"):
+        models.meta_for(single, 0, "kgru", "small", "L3", 1.0, base="pca")
