@@ -6,26 +6,30 @@ from pathlib import Path
 import numpy as np
 
 from .plots import CTL, DPI, UNCTL, plt
-from .rng import draw_tapes
 from .scenario import Scenario
 from .assemble import build
-from .sim import rollout
+from .sim import evaluate as run_heldout
 
 STYLE = {  # scheme -> (colour, marker, linestyle)
     "pca": ("0.55", "x", ":"), "dpcm": ("black", "s", "-"), "sdp-dpcm": ("tab:brown", "D", "-"),
     "ae-l1": ("tab:blue", "o", "--"), "ae-l2": ("tab:orange", "o", "--"), "ae-l3": ("tab:green", "o", "--"),
     "gru-l1": ("tab:blue", "^", "-"), "gru-l2": ("tab:orange", "^", "-"), "gru-l3": ("tab:green", "^", "-"),
+    "kae-l1": ("tab:cyan", "P", "--"), "kae-l2": ("gold", "P", "--"), "kae-l3": ("tab:olive", "P", "--"),
+    "kgru-l1": ("navy", "*", "-"), "kgru-l2": ("darkorange", "*", "-"), "kgru-l3": ("darkgreen", "*", "-"),
 }
+CONTENDERS = ("dpcm", "sdp-dpcm", "kae-l1", "kae-l2", "kae-l3", "kgru-l1", "kgru-l2", "kgru-l3")
 
 
 def compression_figure(res: dict, path: Path) -> None:
+    """Top: every scheme (log scale, the paper's codecs far above). Bottom: the classical and Kalman-aided
+    codecs only, with the LQR cost as paired excess over uncompressed next to the bound's excess."""
     rows = res["rows"]
     uc = next(r for r in rows if r["scheme"] == "uc")
     none = next(r for r in rows if r["scheme"] == "none")
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9.5))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    for ax, (m, label) in zip(axes, panels):
+    for ax, (m, label) in zip(axes[0], panels):
         for scheme, (c, mk, ls) in STYLE.items():
             pts = [r for r in rows if r["scheme"] == scheme]
             if pts:
@@ -43,7 +47,27 @@ def compression_figure(res: dict, path: Path) -> None:
         ax.set(xlabel="bits per slot  R = N_z r", title=label, xticks=[3, 6, 9, 12, 15, 18])
         ax.grid(alpha=0.3)
         ax.text(0.02, 0.02, f"none: {none[m]:.3g}", transform=ax.transAxes, fontsize=8, color="0.3")
-    axes[2].legend(fontsize=7, ncol=2, loc="upper right")
+    axes[0, 2].legend(fontsize=6, ncol=3, loc="upper right")
+    zoom = (("rec_mse", "reconstruction error (classical and Kalman-aided)"),
+            ("est_mse", "estimation error (classical and Kalman-aided)"),
+            ("lqr_cost_excess", "LQR cost − uncompressed, same noise (paired)"))
+    for ax, (m, label) in zip(axes[1], zoom):
+        for scheme in CONTENDERS:
+            c, mk, ls = STYLE[scheme]
+            pts = [r for r in rows if r["scheme"] == scheme]
+            if pts:
+                ax.plot([p["bits_per_slot"] for p in pts], [max(p[m], 1e-3) for p in pts], color=c, marker=mk, ls=ls,
+                        label=scheme)
+        if m == "lqr_cost_excess":
+            good = res["bound"][0]
+            R = np.array(good["rates"])
+            keep = (R >= 2) & (R <= 20)
+            ax.plot(R[keep], np.maximum(np.array(good["J_lb"])[keep] - good["J_uc"], 1e-3), color="tab:purple",
+                    lw=1.5, label="bound: J_lb(R) − J_uc, good regime")
+        ax.set_yscale("log")
+        ax.set(xlabel="bits per slot  R = N_z r", title=label, xticks=[3, 6, 9, 12, 15, 18])
+        ax.grid(alpha=0.3)
+    axes[1, 2].legend(fontsize=7, ncol=2, loc="upper right")
     fig.suptitle(f"{res['scenario']}: {res['episodes']} episodes x {res['slots']} slots per point, seed {res['seed']}, "
                  f"every scheme on the same noise")
     fig.tight_layout()
@@ -54,13 +78,12 @@ def compression_figure(res: dict, path: Path) -> None:
 def trajectory_panels(scn: Scenario, models: Path | None, seed: int, bits: int, path: Path) -> None:
     """Episode 0 of `seed`: true (solid) and estimated (dotted) paths of both vehicles, desired path grey."""
     r = bits // scn.sensors[0].n_z
-    rows = (["uc", "gru-l1", "gru-l2", "gru-l3", "dpcm"], ["no-control", "ae-l1", "ae-l2", "ae-l3", "sdp-dpcm"])
+    rows = (["uc", "gru-l1", "gru-l2", "gru-l3", "dpcm"], ["no-control", "ae-l1", "ae-l2", "ae-l3", "sdp-dpcm"],
+            ["kgru-l1", "kgru-l2", "kgru-l3", "kae-l2", "kae-l3"])
     panels = [(s, None if s in ("uc", "no-control") else r) for row in rows for s in row]
-    fig, axes = plt.subplots(2, 5, figsize=(20, 8))
-    tapes = draw_tapes(scn, seed, 1, scn.slots)
+    fig, axes = plt.subplots(3, 5, figsize=(20, 12))
     for ax, (scheme, rr) in zip(axes.flat, panels):
-        sys_, pol = build(scn, scheme, rate=rr or 0, models=models)
-        tr = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False, record=True).traj
+        tr = run_heldout(*build(scn, scheme, rate=rr or 0, models=models), 1, seed, record=True).traj
         x, xh, xd = tr["x"][0], tr["x_hat"][0], tr["x_des"][0]
         ax.plot(xd[:, 0], xd[:, 1], color="0.6", lw=3, alpha=0.5, label="desired (ctl)")
         for o, c, name in ((0, CTL, "target 1 (controlled)"), (4, UNCTL, "target 2 (autonomous)")):

@@ -33,17 +33,25 @@ RATED = ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r 
 COMPRESSED = RATED
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
+# paper-multi: every sensor's codec of one scheme in the four-sensor loop, `equal` allocation.
+MULTI = "paper-multi"
+MULTI_SCHEMES = ("dpcm", "sdp-dpcm", "gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
+MULTI_BUDGETS = (2, 4, 8, 16)
+FAMILIES = {"paper": ("gru", "ae", "GRU-AE", "AE"), "kalman-aided": ("kgru", "kae", "kGRU-AE", "kAE")}
 
 
 def _sem(a: np.ndarray) -> float:
     return float(a.std(ddof=1) / math.sqrt(len(a)))
 
 
-def evaluate(scn: Scenario, scheme: str, r: int, episodes: int, seed: int, models: Path | None) -> dict:
-    """One point: means, SEMs and the per-episode cost (`_cost`, for pairing with uc)."""
-    ro = run_heldout(*build(scn, scheme, rate=r, models=models), episodes, seed)
+def evaluate(scn: Scenario, scheme: str, r: int | None, episodes: int, seed: int, models: Path | None,
+             budget: float | None = None) -> dict:
+    """One point (r bits per element, or `equal` at a budget): means, SEMs and the per-episode cost (`_cost`,
+    for pairing with uc)."""
+    policy = "equal" if budget is not None else None
+    ro = run_heldout(*build(scn, scheme, policy, rate=r, budget=budget, models=models), episodes, seed)
     cost = ro.cost.numpy()
-    return {"scheme": scheme, "r": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
+    return {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": float(ro.bits.sum(-1).mean()),
             "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
             "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
@@ -68,20 +76,25 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     from concurrent.futures import ProcessPoolExecutor
     from functools import partial
 
-    scn = load(SCENARIO)
+    scn, multi = load(SCENARIO), load(MULTI)
     t0 = time.perf_counter()
-    points = [("uc", 0), ("none", 0)] + [(s, r) for s in RATED for r in range(1, MAX_BITS + 1)]
+    points = [(SCENARIO, "uc", 0, None), (SCENARIO, "none", 0, None)] + [
+        (SCENARIO, s, r, None) for s in RATED for r in range(1, MAX_BITS + 1)]
+    points += [(MULTI, "uc", 0, None)] + [(MULTI, s, None, float(R)) for s in MULTI_SCHEMES for R in MULTI_BUDGETS]
     order = {p: i for i, p in enumerate(points)}
-    todo = sorted(points, key=lambda p: p[0] not in ("dpcm", "sdp-dpcm", "pca"))  # the slow ones first: the pool stays busy
+    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in ("dpcm", "sdp-dpcm", "pca")))  # slow ones first
     with ProcessPoolExecutor(jobs) as ex:
-        run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
-        rows = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",
+        run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
+        done = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",
                          file=sys.stderr, disable=not progress))
-    rows.sort(key=lambda row: order[(row["scheme"], row["r"])])
-    uc_cost = rows[0]["_cost"]
-    for row in rows:
-        ex_cost = row["_cost"] - uc_cost
-        row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
+    done.sort(key=lambda pr: order[pr[0]])
+    rows = [row for p, row in done if p[0] == SCENARIO]
+    multi_rows = [row for p, row in done if p[0] == MULTI]
+    for part in (rows, multi_rows):
+        uc_cost = part[0]["_cost"]
+        for row in part:
+            ex_cost = row["_cost"] - uc_cost
+            row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
     grid = np.geomspace(0.25, 64, 49)
     bound = []
     for regime in ("good", "bad"):
@@ -90,6 +103,8 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         bound.append({"regime": regime, "J_uc": ss["J_uc"], "rates": grid.tolist(), "J_lb": J.tolist()})
     good = bound[0]
     J_uc_sim = rows[0]["lqr_cost"]
+    for row in multi_rows:
+        row.pop("_cost")
     for row in rows:
         row.pop("_cost")
         if row["scheme"] in RATED:
@@ -97,7 +112,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
                 row["lqr_cost"], J_uc_sim, grid, np.array(good["J_lb"]) - good["J_uc"], row["bits_per_slot"])
     res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
            "models": str(models) if models else "models/", "rows": rows, "bound": bound,
-           "wall_s": time.perf_counter() - t0}
+           "multi": {"scenario": MULTI, "policy": "equal", "rows": multi_rows}, "wall_s": time.perf_counter() - t0}
     res["claims"] = claims(res)
     out.mkdir(parents=True, exist_ok=True)
     (out / "compression.json").write_text(json.dumps(res, indent=1) + "\n")
@@ -110,9 +125,10 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     return res
 
 
-def _point(p: tuple[str, int], scn: Scenario, episodes: int, seed: int, models: Path | None) -> dict:
+def _point(p: tuple, scns: dict[str, Scenario], episodes: int, seed: int, models: Path | None) -> tuple:
     torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
-    return evaluate(scn, p[0], p[1], episodes, seed, models)
+    name, scheme, r, budget = p
+    return p, evaluate(scns[name], scheme, r, episodes, seed, models, budget)
 
 
 def _at(res: dict, scheme: str, bits: float) -> dict:
@@ -120,9 +136,9 @@ def _at(res: dict, scheme: str, bits: float) -> dict:
 
 
 def claims(res: dict) -> list[dict]:
-    """Each paper claim and issue target, checked against the measured rows."""
-    rated = [r for r in res["rows"] if r["scheme"] == "gru-l1"]
-    bits = [r["bits_per_slot"] for r in rated]
+    """Each paper claim and issue target, checked against the measured rows: once for the paper's codecs
+    (gru/ae) and once for the Kalman-aided ones (kgru/kae)."""
+    bits = [r["bits_per_slot"] for r in res["rows"] if r["scheme"] == "gru-l1"]
     uc = next(r for r in res["rows"] if r["scheme"] == "uc")["lqr_cost"]
     out = []
 
@@ -130,30 +146,59 @@ def claims(res: dict) -> list[dict]:
         out.append({"claim": claim, "holds": all(per_bits), "holds_at": f"{sum(per_bits)}/{len(per_bits)} rates",
                     "detail": detail})
 
-    for lv, m in LEVEL_METRIC.items():
-        ok = [_at(res, f"gru-{lv}", b)[m] < _at(res, f"ae-{lv}", b)[m] for b in bits]
-        add(f"GRU-AE beats AE at {lv.upper()} ({m})", ok, ", ".join(
-            f"{b:.0f}b: {_at(res, f'gru-{lv}', b)[m]:.4g} vs {_at(res, f'ae-{lv}', b)[m]:.4g}" for b in bits))
-    for lv, m in LEVEL_METRIC.items():
-        ok, det = [], []
-        for b in bits:
-            best = min(COMPRESSED, key=lambda s: _at(res, s, b)[m])
-            ok.append(best == f"gru-{lv}")
-            det.append(f"{b:.0f}b: best {best} {_at(res, best, b)[m]:.4g}, gru-{lv} {_at(res, f'gru-{lv}', b)[m]:.4g}")
-        add(f"{lv.upper()} GRU-AE has the lowest {m} among compressed schemes", ok, "; ".join(det))
-    gap = [(_at(res, "gru-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
-    add("L3 GRU-AE LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
-        f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
-        ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap)))
-    add("Target: L3 GRU-AE within 5% of uncompressed at 18 bits/slot", [gap[-1] <= 5.0], f"{gap[-1]:.1f}%")
+    for fam, (rec, ff, REC, FF) in FAMILIES.items():
+        for lv, m in LEVEL_METRIC.items():
+            ok = [_at(res, f"{rec}-{lv}", b)[m] < _at(res, f"{ff}-{lv}", b)[m] for b in bits]
+            add(f"[{fam}] {REC} beats {FF} at {lv.upper()} ({m})", ok, ", ".join(
+                f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)[m]:.4g} vs {_at(res, f'{ff}-{lv}', b)[m]:.4g}" for b in bits))
+        for lv, m in LEVEL_METRIC.items():
+            ok, det = [], []
+            for b in bits:
+                best = min(COMPRESSED, key=lambda s: _at(res, s, b)[m])
+                mine = _at(res, f"{rec}-{lv}", b)[m]
+                ok.append(mine <= _at(res, best, b)[m])
+                det.append(f"{b:.0f}b: best {best} {_at(res, best, b)[m]:.4g}, {rec}-{lv} {mine:.4g}")
+            add(f"[{fam}] L{lv[1]} {REC} has the lowest {m} among compressed schemes", ok, "; ".join(det))
+        gap = [(_at(res, f"{rec}-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
+        add(f"[{fam}] L3 {REC} LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
+            f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
+            ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap)))
+        for lv in ("l1", "l2"):
+            ok = [_at(res, f"{rec}-{lv}", b)["lqr_cost"] <= 2 * uc for b in bits]
+            add(f"[{fam}] {REC}-{lv.upper()} stable: LQR cost within 2x of uncompressed at every rate", ok,
+                ", ".join(f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)['lqr_cost']:.4g}" for b in bits))
+    ok, det = [], []
+    for b in (3.0, 6.0, 18.0):
+        k, sdp = _at(res, "kgru-l3", b), _at(res, "sdp-dpcm", b)
+        ok.append(k["lqr_cost_excess"] <= sdp["lqr_cost_excess"])
+        det.append(f"{b:.0f}b: {_pm(k['lqr_cost_excess'], k['lqr_cost_excess_sem'])} vs "
+                   f"{_pm(sdp['lqr_cost_excess'], sdp['lqr_cost_excess_sem'])}")
+    add("Target: kgru-l3 paired excess at or below sdp-dpcm's at 3, 6, 18 bits/slot (the floor)", ok, ", ".join(det))
+    ok, det = [], []
+    for b in (3.0, 6.0):
+        btb = _at(res, "kgru-l3", b).get("bits_to_bound")
+        ok.append(btb is not None and btb <= 0.5)
+        det.append(f"{b:.0f}b: {'-' if btb is None else f'{btb:.1f}'} bits beyond the bound")
+    add("Target: kgru-l3 within 0.5 bit/slot of the bound at 3 and 6 bits/slot (the goal)", ok, ", ".join(det))
     good = res["bound"][0]
     lb = [float(np.interp(b, good["rates"], good["J_lb"])) for b in bits]
     worst = [min(_at(res, s, b)["lqr_cost"] for s in COMPRESSED) for b in bits]
     add("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
         ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))
-    ok = [_at(res, "gru-l3", b)["lqr_cost_excess"] < _at(res, "dpcm", b)["lqr_cost_excess"] for b in bits]
-    add("Target: L3 GRU-AE ahead of dpcm on LQR cost at every rate", ok, ", ".join(
-        f"{b:.0f}b: {_at(res, 'gru-l3', b)['lqr_cost']:.2f} vs {_at(res, 'dpcm', b)['lqr_cost']:.2f}" for b in bits))
+    if res.get("multi"):
+        mrows = res["multi"]["rows"]
+        m_uc = next(r for r in mrows if r["scheme"] == "uc")["lqr_cost"]
+        at = lambda s, R: next(r for r in mrows if r["scheme"] == s and r["budget"] == R)  # noqa: E731
+        for lv in ("l1", "l2", "l3"):
+            ok = [at(f"kgru-{lv}", float(R))["lqr_cost"] <= 2 * m_uc for R in MULTI_BUDGETS]
+            add(f"[paper-multi] kgru-{lv} stable under equal: LQR cost within 2x of uncompressed at budgets "
+                f"{', '.join(map(str, MULTI_BUDGETS))}", ok,
+                ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))['lqr_cost']:.4g}" for R in MULTI_BUDGETS))
+        ok = [at("kgru-l3", float(R))["lqr_cost_excess"] <= at("dpcm", float(R))["lqr_cost_excess"]
+              for R in MULTI_BUDGETS]
+        add("[paper-multi] Target: kgru-l3 paired excess at or below dpcm's (its skip path)", ok, ", ".join(
+            f"R={R}: {at('kgru-l3', float(R))['lqr_cost_excess']:.3f} vs {at('dpcm', float(R))['lqr_cost_excess']:.3f}"
+            for R in MULTI_BUDGETS))
     return out
 
 
@@ -179,6 +224,15 @@ def table_md(res: dict) -> str:
     lines += ["", f"Bound (steady state, every observation at one encoder): good regime J_uc = {g['J_uc']:.2f}, "
               + ", ".join(f"J_lb({R}) = {at(g, R):.2f}" for R in (3, 6, 18)) + f"; bad regime J_uc = {b['J_uc']:.2f}, "
               + ", ".join(f"J_lb({R}) = {at(b, R):.2f}" for R in (3, 6, 18)) + ".", ""]
+    if res.get("multi"):
+        lines += [f"## {res['multi']['scenario']}: every sensor's codec of one scheme, `equal` allocation", "",
+                  "| scheme | budget | lqr_cost ± sem | excess ± sem | est_mse | rec_mse |", "|---|---|---|---|---|---|"]
+        for r in res["multi"]["rows"]:
+            budget = "-" if r["budget"] is None else f"{r['budget']:.0f}"
+            lines.append(f"| {r['scheme']} | {budget} | {_pm(r['lqr_cost'], r['lqr_cost_sem'])} | "
+                         f"{_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])} | {r['est_mse']:.3f} | "
+                         f"{r['rec_mse']:.3f} |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -190,8 +244,10 @@ def claims_md(cl: list[dict]) -> str:
 
 def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression, rate)", description=(
-        "compression: evaluate uc, none, pca, dpcm and AE / GRU-AE at L1-L3 at 3..18 bits per slot on "
-        "paper-single, every scheme on the same noise, and write the table, the claims check and the figures. "
+        "compression: evaluate uc, none, pca, dpcm, sdp-dpcm, the paper's AE / GRU-AE and the Kalman-aided "
+        "kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, sdp-dpcm, gru-l* and kgru-l* "
+        "on paper-multi under equal allocation at budgets 2..16, every scheme on the same noise, and write the "
+        "tables, the claims check and the figures. "
         "rate: evaluate uc, equal, greedy-l1..3 and ppo-l1..3 on paper-multi at budgets 2..16 bits per slot, "
         "and write the table, the allocation table at R = 4, the claims check and the figure. "
         "--retrain first retrains every shipped model of that result (the commands in scc_net/shipped.py) "

@@ -9,6 +9,8 @@ for each sensor s and implementing the `codecs.Codec` interface.
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +57,8 @@ def user_codec_class(scheme: str) -> type:
     mod_name, _, cls_name = scheme.partition(":")
     if not mod_name or not cls_name:
         raise ValueError(f"scheme: {scheme!r} is not `package.module:ClassName`")
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())  # as `python -m` does, and as the emulator's services (run from here) do
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as e:

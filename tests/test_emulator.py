@@ -43,6 +43,8 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-multi", "dpcm", ["--policy", "ppo-l3", "--budget", "4"]),  # the shipped agent grants as in sim
     ("paper-multi", "gru-l3", ["--policy", "greedy-l3", "--budget", "4"]),  # a shipped learned codec
     ("paper-single", "sdp-dpcm", ["--rate", "2"]),
+    ("paper-single", "kgru-l3", ["--rate", "2"]),  # Kalman-aided: the fusion decodes from the bytes alone
+    ("paper-multi", "kgru-l3", ["--budget", "6"]),
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
     args = ["--scenario", preset, "--scheme", scheme, *rate, "--slots", SLOTS, "--seed", "7"]

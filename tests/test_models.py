@@ -117,8 +117,9 @@ def test_shipped_paper_single_models_load_and_run(scheme):
     assert cost > 0 and len(sha) == 64
 
 
+@pytest.mark.parametrize("arch", ["gru", "kgru"])
 @pytest.mark.parametrize("level", ["l1", "l2", "l3"])
-def test_shipped_paper_multi_models_load(level):
+def test_shipped_paper_multi_models_load(arch, level):
     scn = load("paper-multi")
-    codecs = models.load_scheme(f"gru-{level}", scn)
+    codecs = models.load_scheme(f"{arch}-{level}", scn)
     assert [c.n_z for c in codecs] == [1, 1, 1, 1]

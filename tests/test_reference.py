@@ -95,6 +95,14 @@ def _record_bases(codec) -> list:
         return out
 
     codec.prepare = wrapped
+    encode = codec.encode
+
+    def encode_alone(*a):  # no in-process replica: the decoder computes its own basis, as over the wire
+        out = encode(*a)
+        codec.replica = None
+        return out
+
+    codec.encode = encode_alone
     return seen
 
 
