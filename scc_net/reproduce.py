@@ -153,11 +153,12 @@ def claims(res: dict) -> list[dict]:
                 f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)[m]:.4g} vs {_at(res, f'{ff}-{lv}', b)[m]:.4g}" for b in bits))
         for lv, m in LEVEL_METRIC.items():
             ok, det = [], []
-            for b in bits:
-                best = min(COMPRESSED, key=lambda s: _at(res, s, b)[m])
+            for b in bits:  # strictly: a tie with its own skip path is no gain
+                others = [s for s in COMPRESSED if s != f"{rec}-{lv}"]
+                best = min(others, key=lambda s: _at(res, s, b)[m])
                 mine = _at(res, f"{rec}-{lv}", b)[m]
-                ok.append(mine <= _at(res, best, b)[m])
-                det.append(f"{b:.0f}b: best {best} {_at(res, best, b)[m]:.4g}, {rec}-{lv} {mine:.4g}")
+                ok.append(mine < _at(res, best, b)[m])
+                det.append(f"{b:.0f}b: best other {best} {_at(res, best, b)[m]:.5g}, {rec}-{lv} {mine:.5g}")
             add(f"[{fam}] L{lv[1]} {REC} has the lowest {m} among compressed schemes", ok, "; ".join(det))
         gap = [(_at(res, f"{rec}-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
         add(f"[{fam}] L3 {REC} LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
