@@ -371,6 +371,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         commit, dirty = None, None
     card = {
         "scheme": scheme, **{k: meta[k] for k in ("scenario", "sensor", "arch", "size", "level", "n_y", "n_z")},
+        **({"base": meta["base"]} if "base" in meta else {}),  # a Kalman-aided codec's skip path
         "command": "scc-net " + " ".join(argv) if argv else None, "seed": cfg.seed, "git_commit": commit,
         "git_dirty": dirty,  # scc_net/ had uncommitted changes when this was trained
         "config": dataclasses.asdict(cfg), "init_from": str(init_from) if init_from else None,
