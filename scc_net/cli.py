@@ -152,6 +152,9 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--base", choices=("dpcm", "sdp-dpcm"), default=None,
                     help="kgru/kae: the classical code they start from (default: the better one for the level, "
                          "sdp-dpcm for L3 with one sensor, else dpcm)")
+    tc.add_argument("--rates", default=None, metavar="r,r,...",
+                    help="bits per element drawn for the training episodes (default: 1..6); the held-out check "
+                         "always covers 1..6, so one codec still serves every rate")
     tc.add_argument("--burn-in", type=int, default=None, metavar="N",
                     help="the rollout window starts after at most N slots of the episode, run without gradient "
                          "(default: anywhere in the episode for gru/ae, 50 for kgru/kae)")
@@ -313,11 +316,19 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
                       eval_every=args.eval_every, init=args.init, data=args.data,
-                      burn_in=args.burn_in, base=args.base)
+                      burn_in=args.burn_in, base=args.base,
+                      rates=None if args.rates is None else _int_list(args.rates, "--rates"))
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",
                                            "final_heldout_loss")}))
     return 0
+
+
+def _int_list(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag}: expected comma-separated integers, got {text!r}") from None
 
 
 def _emit(m: dict, as_json: bool) -> None:

@@ -83,9 +83,11 @@ def collect(scn: Scenario, seed: int, episodes: int, slots: int) -> Trajectories
     return Trajectories(**{k: torch.stack(v, 1) for k, v in keep.items()})
 
 
-def random_rates(episodes: int, gen: torch.Generator) -> torch.Tensor:
-    """r in 1..6 per episode."""
-    return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
+def random_rates(episodes: int, gen: torch.Generator, rates: tuple[int, ...] | None = None) -> torch.Tensor:
+    """r per episode, uniform over `rates` (default 1..6)."""
+    if rates is None:
+        return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
+    return torch.as_tensor(rates)[torch.randint(0, len(rates), (episodes,), generator=gen)]
 
 
 def _codec_pass(codec: Codec, data: Trajectories, r: torch.Tensor, t0: int = 0, window: int | None = None):
@@ -177,6 +179,7 @@ class TrainConfig:
     lr: float | None = None
     eval_every: int = 50
     heldout: int = 36  # held-out episodes (r = 1..6, six each)
+    rates: tuple[int, ...] | None = None  # bits per element drawn for training episodes (None: 1..6)
     init: str = "auto"  # auto | none | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
     base: str | None = None  # kgru/kae: the skip path, dpcm | sdp-dpcm (None: `models.skip_scheme`)
@@ -188,6 +191,10 @@ class TrainConfig:
             raise ValueError(f"--arch: expected one of {', '.join(ARCHS)}, got {self.arch!r}")
         if self.burn_in is None and self.arch in ("kgru", "kae"):
             self.burn_in = 50  # the skip path's covariances settle within tens of slots
+        if self.rates is not None:
+            self.rates = tuple(int(r) for r in self.rates)
+            if not self.rates or any(not 1 <= r <= MAX_BITS for r in self.rates):
+                raise ValueError(f"--rates: expected bits per element in 1..{MAX_BITS}, got {list(self.rates)}")
         if self.data not in ("auto", "offline", "closed-loop"):
             raise ValueError(f"--data: expected auto, offline or closed-loop, got {self.data!r}")
         if self.level not in LEVELS:
@@ -332,7 +339,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
                disable=not progress)
     start = time.perf_counter() - wall
     while step < steps:
-        r = random_rates(cfg.batch, gen)
+        r = random_rates(cfg.batch, gen, cfg.rates)
         idx = torch.randint(0, cfg.pool, (cfg.batch,), generator=gen)
         batch = None if data is None else Trajectories(**{k: v[idx] for k, v in dataclasses.asdict(data).items()})
         t0 = int(torch.randint(0, max_t0 + 1, (), generator=gen))
