@@ -12,7 +12,9 @@ per coefficient and slot:
 
 (step: the coefficient's quantizer step, 0 where it gets no bits). Both heads start at zero,
 so an untrained codec is its skip path bit for bit, and a correction never moves a value by
-more than one cell. The covariances the decoder reports stay the classical ones (they depend
+more than one cell. A per-rate gate (`active[r]`, set by training from held-out episodes)
+switches the corrections off at the rates where they do not beat the skip path; there the
+codec is its skip path bit for bit too. The covariances the decoder reports stay the classical ones (they depend
 on W_t and the rates only, not on data or weights): the quantizer's average error δ_b.
 `kgru` puts a GRU in both networks (memory of past codewords), `kae` does without.
 
@@ -67,6 +69,7 @@ class KalmanAided(nn.Module, Codec):
         self.base, self.size, self.recurrent = base, size, recurrent
         self.enc_net = Corrector(base.n_z, SIZES[size], recurrent)
         self.dec_net = Corrector(base.n_z, SIZES[size], recurrent)
+        self.register_buffer("active", torch.ones(MAX_BITS + 1, dtype=torch.bool))  # r -> corrections on
         self.double()
         self.replica: Replica | None = None
 
@@ -75,10 +78,14 @@ class KalmanAided(nn.Module, Codec):
         h = x0.new_zeros(x0.shape[0], self.dec_net.hidden)
         return (be, h, h), (bd, h)
 
-    def _reconstruct(self, idx: torch.Tensor, slot: Slot, w: torch.Tensor, h: torch.Tensor):
+    def _reconstruct(self, idx: torch.Tensor, slot: Slot, w: torch.Tensor, r: torch.Tensor, h: torch.Tensor):
         c_hat = self.base.reconstruct(idx, slot)
         shift, h = self.dec_net(c_hat, slot.bits, w, self.base.steps[slot.bits], h)
-        return c_hat + shift, h
+        return c_hat + self._gate(shift, r), h
+
+    def _gate(self, shift: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """The correction where the rate's gate is on, exactly 0 (the skip path) where it is off."""
+        return torch.where(self.active[r].unsqueeze(-1), shift, torch.zeros_like(shift))
 
     def encode(self, y, w, r, state):
         be, h_enc, h_dec = state
@@ -87,10 +94,10 @@ class KalmanAided(nn.Module, Codec):
         slot = base.prepare(w, r, shared)
         c, local = base.coefficients(y, w, be, slot)
         shift, h_enc = self.enc_net(c, slot.bits, w, base.steps[slot.bits], h_enc)
-        c = c + shift
+        c = c + self._gate(shift, r)
         hard = base.quantize(c, slot)
         carrier = ste_index(c, slot.bits, base.steps)
-        c_hat, h_dec = self._reconstruct(hard + carrier, slot, w, h_dec)
+        c_hat, h_dec = self._reconstruct(hard + carrier, slot, w, r, h_dec)
         d, nxt, extra = base.interpret(c_hat, w, r, shared, slot)
         q = torch.cat([base.to_wire(hard, slot), carrier], -1)
         self.replica = Replica((shared, state[2]), w, r, q, d, (nxt, h_dec))
@@ -106,7 +113,7 @@ class KalmanAided(nn.Module, Codec):
         slot = self.base.prepare(w, r, bd)
         n = q.shape[-1] - self.n_z
         idx = self.base.from_wire(q[:, :n].detach(), slot) + q[:, n:]
-        c_hat, h = self._reconstruct(idx, slot, w, h)
+        c_hat, h = self._reconstruct(idx, slot, w, r, h)
         d, nxt, _ = self.base.interpret(c_hat, w, r, bd, slot)
         return d, (nxt, h)
 

@@ -104,7 +104,10 @@ def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple
                 raise ValueError(f"{path}: trained for sensor {meta['sensor']} of {meta['scenario']!r} with "
                                  f"{key} = {meta[key]}, but sensor {s} of scenario {scn.name!r} has {key} = {want}")
     codec = build_codec(meta, scn, s)
-    codec.load_state_dict(blob["state_dict"])
+    state = blob["state_dict"]
+    if meta["arch"] in KALMAN_AIDED and "active" not in state:  # trained before per-rate gates: on everywhere
+        state = {**state, "active": torch.ones_like(codec.active)}
+    codec.load_state_dict(state)
     codec.eval().requires_grad_(False)  # frozen: training re-enables gradients on what it loads
     return codec, meta
 

@@ -35,9 +35,14 @@ KA_BATCH = 128
 
 
 def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]:
-    return ["train", "codec", "--scenario", scenario, "--sensor", str(sensor), "--arch", arch, "--level", level,
-            "--steps", str(KA_STEPS[scenario]), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
-            "--seed", "1"]
+    cmd = ["train", "codec", "--scenario", scenario, "--sensor", str(sensor), "--arch", arch, "--level", level]
+    if scenario == "paper-single" and level == "L3":
+        # sdp-dpcm is within 0.5 % of uncompressed from 6 bits per slot on: the room is at r = 1..2, so
+        # train there, gently, and let the per-rate gate keep the skip path elsewhere.
+        return cmd + ["--steps", "200", "--batch", str(KA_BATCH), "--lr", "3e-4", "--rates", "1,2",
+                      "--eval-every", "25", "--seed", "1"]
+    return cmd + ["--steps", str(KA_STEPS[scenario]), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
+                  "--seed", "1"]
 
 
 def chains(which: str = "all") -> list[list[list[str]]]:

@@ -247,6 +247,23 @@ def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEE
     return out
 
 
+def gate_rates(codec, level: str, scn: Scenario, episodes: int) -> dict[str, dict]:
+    """Switch a Kalman-aided codec's corrections off at every rate where, on held-out closed-loop episodes
+    (`episodes` per rate, the same noise for both), they do not lower the level's loss below the skip path's.
+    So at each rate the shipped codec is at least as good as its classical code on those episodes."""
+    out = {}
+    with torch.no_grad():
+        for r in range(1, MAX_BITS + 1):
+            rates = torch.full((episodes,), r)
+            loss = {}
+            for on in (False, True):
+                codec.active[r] = on
+                loss[on] = float(loop_loss(level, codec, scn, HELDOUT_SEED, episodes, scn.slots, rates))
+            codec.active[r] = loss[True] < loss[False]
+            out[str(r)] = {"skip_path": loss[False], "corrected": loss[True], "on": bool(codec.active[r])}
+    return out
+
+
 def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[str] | None = None) -> dict:
     """Train one sensor's codec at one level; resumable from <out>/s<k>.ckpt, writes s<k>.pt + card + curve."""
     import subprocess
@@ -365,8 +382,11 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
             tmp.replace(ckpt)
     bar.close()
     wall = time.perf_counter() - start
+    gate = None
     if best is not None:
         codec.load_state_dict(best["model"])
+    if kalman_aided:
+        gate = gate_rates(codec, cfg.level, scn, cfg.heldout)
     codec.eval()
     models.save(path, codec, meta)
     try:
@@ -388,6 +408,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         "final_heldout_loss": (best["heldout_loss"] if best is not None else curve[-1]["heldout_loss"] if curve
                                else (heldout_loss() if cfg.level != "L3" else None)),
         "shipped_step": best["step"] if best is not None else steps,  # the weights shipped: best held-out
+        "gate": gate,  # Kalman-aided: per rate, the level's held-out loss of the skip path and of the corrections
         "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
                          "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
         "note": note,
