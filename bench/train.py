@@ -2,7 +2,8 @@
 
 Prints, for each codec family and level, episode-slots per second of gradient (batch × window ÷ step
 time, the burn-in excluded from the numerator) with the shipped settings: the paper's GRU-AE
-(`gru`, batch 64 at L1/L2 offline, 32 at L3, 100-slot window after a 200-slot burn-in) and the
+(`gru`, batch 64 at L1/L2 offline, 32 at L3 (and 256, to show what batching alone buys), 100-slot
+window after a 200-slot burn-in) and the
 Kalman-aided kGRU-AE (`kgru`, closed loop at every level, batch 128 and 256, 100-slot window after a
 50-slot burn-in), one thread; and the codec inference time per slot at B = 1 (encoder + decoder, no
 gradient), which bounds a learned-codec emulator's slot rate.
@@ -52,8 +53,9 @@ def main() -> None:
         torch.manual_seed(0)
         codec = LearnedCodec(20, 3, size=size, recurrent=True, y_scale=y_scale(data))
         gen = torch.Generator().manual_seed(0)
-        for level in ("L1", "L2", "L3"):
-            B = L3_BATCH if level == "L3" else 64
+        for level, B in (("L1", 64), ("L2", 64), ("L3", L3_BATCH), ("L3", 8 * L3_BATCH)):
+            if size == "paper" and B > 64:
+                continue  # minutes per step
             s = _time(codec, level, scn, data if level != "L3" else None, B, 200, a.steps, gen)
             print(f"| gru | {size} | {level} | {B} | {s:.2f} | {B * WINDOW / s:.0f} |", flush=True)
     gen = torch.Generator().manual_seed(0)

@@ -55,6 +55,16 @@ def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, recurre
     assert moved[0] != classical[0]
 
 
+def test_a_gate_that_is_off_is_the_skip_path_at_that_rate():
+    scn = load("paper-single")
+    tapes = draw_tapes(scn, 12, 3, 40)
+    codec = _perturbed(KalmanAided(make_codec("sdp-dpcm", scn, 0)))
+    codec.active[2] = False
+    classical = make_codec("sdp-dpcm", scn, 0)
+    assert _run(scn, [codec], Fixed(2, 1), tapes, 40)[0] == _run(scn, [classical], Fixed(2, 1), tapes, 40)[0]
+    assert _run(scn, [codec], Fixed(3, 1), tapes, 40)[0] != _run(scn, [classical], Fixed(3, 1), tapes, 40)[0]
+
+
 @pytest.mark.parametrize("base", ["sdp-dpcm", "dpcm"])
 def test_decoder_does_not_depend_on_the_replica(base):
     """In-process the decoder may reuse what the encoder's replica computed; from the bytes alone, as the
@@ -133,6 +143,8 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     curve = [float(line.split(",")[2]) for line in
              (tmp_path / "m/short/kgru-l3/s0.curve.csv").read_text().splitlines()[1:]]
     assert card["final_heldout_loss"] == min(curve)
+    for g in card["gate"].values():  # corrections stay on only where they beat the skip path
+        assert g["on"] == (g["corrected"] < g["skip_path"])
     if card["shipped_step"] == 0:  # then the shipped codec is the skip path, bit for bit
         scn = load(str(short))
         codec, _ = models.load(tmp_path / "m/short/kgru-l3/s0.pt", scn, 0)
