@@ -276,7 +276,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.retrain:
         from .shipped import run_chains, run_rate
         models = args.out / "models"
-        wall = run_chains(models, "paper-single", jobs=args.jobs) if args.what == "compression" else \
+        wall = run_chains(models, "all", jobs=args.jobs) if args.what == "compression" else \
             run_rate(models, jobs=args.jobs)
         print(f"reproduce: retrained the {args.what} models into {models} in {wall:.0f} s", file=sys.stderr)
     if args.what == "rate":
