@@ -20,7 +20,7 @@ import torch
 from .kalman import Decoded, kf_predict, kf_update
 from .plant import Plant, lqr_control, mv
 from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_rows, unpack
-from .scenario import MAX_BITS, Scenario
+from .scenario import MAX_BITS
 
 State = Any
 
@@ -233,9 +233,16 @@ def replayed(codec: Codec, q: torch.Tensor, w: torch.Tensor, r: torch.Tensor, st
     """The replica's (Decoded, next state) if decode's inputs are exactly the ones it decoded, else None.
     Decoding is a pure function of (q, W, r, state), so this changes no bit; it only saves the work."""
     rep = getattr(codec, "replica", None)
-    if rep is None or rep.state is not state or rep.w is not w or rep.q is not q or not torch.equal(rep.r, r):
+    if rep is None or not _same(rep.state, state) or rep.w is not w or rep.q is not q or not torch.equal(rep.r, r):
         return None
     return rep.out, rep.nxt
+
+
+def _same(a: Any, b: Any) -> bool:
+    """The very same objects: `a is b`, or tuples of the very same objects (a state assembled anew each slot)."""
+    if a is b:
+        return True
+    return isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b) and all(x is y for x, y in zip(a, b))
 
 
 class DPCM(PredictiveCodec):

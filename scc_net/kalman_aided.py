@@ -104,12 +104,10 @@ class KalmanAided(nn.Module, Codec):
         return q, (base.advance_encoder(be, nxt, local, extra), h_enc, h_dec)
 
     def decode(self, q, w, r, state):
+        hit = replayed(self, q, w, r, state)
+        if hit is not None:
+            return hit
         bd, h = state
-        rep = self.replica
-        if rep is not None and rep.state[0] is bd and rep.state[1] is h:
-            hit = replayed(self, q, w, r, rep.state)
-            if hit is not None:
-                return hit
         slot = self.base.prepare(w, r, bd)
         n = q.shape[-1] - self.n_z
         idx = self.base.from_wire(q[:, :n].detach(), slot) + q[:, n:]

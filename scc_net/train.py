@@ -186,10 +186,10 @@ class TrainConfig:
     burn_in: int | None = None  # most slots before the window (None: anywhere in the episode for gru/ae, 50 for kgru/kae)
 
     def __post_init__(self) -> None:
-        from .models import ARCHS
+        from .models import ARCHS, KALMAN_AIDED
         if self.arch not in ARCHS:
             raise ValueError(f"--arch: expected one of {', '.join(ARCHS)}, got {self.arch!r}")
-        if self.burn_in is None and self.arch in ("kgru", "kae"):
+        if self.burn_in is None and self.arch in KALMAN_AIDED:
             self.burn_in = 50  # the skip path's covariances settle within tens of slots
         if self.rates is not None:
             self.rates = tuple(int(r) for r in self.rates)
@@ -324,7 +324,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         steps = 0
     opt = torch.optim.Adam(codec.parameters(), lr=cfg.lr)
     curve: list[dict] = []
-    step, wall = 0, 0.0
+    step, wall, best = 0, 0.0, None
     if ckpt.is_file():
         blob = torch.load(ckpt, map_location="cpu", weights_only=False)
         if blob["config"] != dataclasses.asdict(cfg):
@@ -334,7 +334,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         opt.load_state_dict(blob["opt"])
         gen.set_state(blob["gen"])
         torch.set_rng_state(blob["torch_rng"])
-        step, curve, wall, best = blob["step"], blob["curve"], blob["wall"], blob["best"]
+        step, curve, wall, best = blob["step"], blob["curve"], blob["wall"], blob.get("best")
         print(f"train: resuming {ckpt} at step {step}", file=sys.stderr)
     h_rates = heldout_rates(cfg.heldout)
 
@@ -348,8 +348,6 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         curve.append({"step": 0, "train_loss": float("nan"), "heldout_loss": heldout_loss(), "wall_s": 0.0})
         best = {"step": 0, "heldout_loss": curve[0]["heldout_loss"],
                 "model": {k: v.clone() for k, v in codec.state_dict().items()}}
-    elif not ckpt.is_file():
-        best = None
     max_t0 = scn.slots - window if cfg.burn_in is None else min(cfg.burn_in, scn.slots - window)
 
     bar = tqdm(total=steps, initial=step, desc=f"train {scheme} s{cfg.sensor}", unit="step", file=sys.stderr,
