@@ -5,7 +5,7 @@ Prints environment slots per second of `RateVectorEnv` (all environments in one 
 (a Python loop of B = 1 simulators), on paper-multi with dpcm codecs and with the L3 GRU-AEs,
 random actions, one thread. Then PPO's wall time per level: seconds per training episode
 (32 environments x 500 slots, the shipped settings) and the shipped agents' recorded wall
-times from their cards.
+times from their cards (cloning included).
 """
 from __future__ import annotations
 
@@ -52,12 +52,13 @@ def main() -> None:
             loop = slots_per_s(sync, sync_steps)
             print(f"| {codecs} | {n} | {vec:.0f} | {loop:.0f} | {vec / loop:.1f}x |", flush=True)
     if a.ppo_episodes:
-        print("\n| level | s per training episode (32 envs x 500 slots) | shipped agent: episodes, wall s |\n"
+        print("\n| level | s per PPO training episode (32 envs x 500 slots) | shipped ppo-l*: PPO episodes, wall s |\n"
               "|---|---|---|")
         for level in ("L1", "L2", "L3"):
-            cfg = ppo.PPOConfig(level=level, episodes=a.ppo_episodes, eval_every=10**9)
+            # PPO alone (no cloning first), over dpcm
+            cfg = ppo.PPOConfig(level=level, episodes=a.ppo_episodes, eval_every=10**9, init="none", codecs="dpcm")
             out = Path(f"/tmp/scc-net-bench-rl-{level}")
-            (out / "paper-multi" / f"ppo-{level.lower()}" / "agent.ckpt").unlink(missing_ok=True)
+            (out / "paper-multi" / ppo.agent_name(level, "dpcm", "none") / "agent.ckpt").unlink(missing_ok=True)
             t0 = time.perf_counter()
             ppo.train_rate(cfg, out, progress=False)
             per = (time.perf_counter() - t0) / a.ppo_episodes  # includes one held-out evaluation

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .plugins import is_user_class, user_class
 from .policies import RatePolicy, make_policy
-from .ppo import load_policy
+from .ppo import is_agent, load_policy
 from .scenario import Scenario
 from .schemes import codecs_for
 from .sim import System
@@ -20,16 +21,20 @@ def resolve_policy(
     """The rate policy and the budget R its virtual queue is measured against.
 
     --rate alone means `fixed`, --budget alone `equal`; a fixed rate without a
-    budget is its own budget (V stays 0).
+    budget is its own budget (V stays 0). A policy `package.module:ClassName` is a
+    user's `RatePolicy`, constructed as ClassName(scenario, budget, horizon).
     """
     if policy is None:
         policy = "equal" if budget is not None and rate is None else "fixed"
     if policy == "fixed" and rate is None:
         rate = 2
-    if policy.startswith("ppo-l"):
+    if is_agent(policy) or is_user_class(policy):
         if budget is None:
             raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
-        pol = load_policy(policy, scn, budget, models, horizon)
+        if is_user_class(policy):
+            pol = user_class(policy, RatePolicy, "policy")(scn, float(budget), horizon or scn.slots)
+        else:
+            pol = load_policy(policy, scn, budget, models, horizon)
     else:
         pol = make_policy(policy, scn, rate, budget, horizon)
     if budget is None:

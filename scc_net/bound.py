@@ -290,6 +290,21 @@ def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[
     return [ss["J_uc"] + v for v in rate_cost(ss["A_ctl"], ss["W_tilde"], ss["theta"], rates)]
 
 
+def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray,
+                  R: float) -> tuple[float | None, bool]:
+    """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
+    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc; and whether that is
+    only a lower limit (the bound reaches the excess below the grid's least rate). None: indistinguishable
+    from uncompressed (excess at or below the bound's at the grid's top rate)."""
+    ex = J - J_uc_sim
+    if ex <= bound_excess[-1]:
+        return None, False
+    if ex >= bound_excess[0]:
+        return float(R - bound_R[0]), True
+    R_lb = float(np.interp(-ex, -bound_excess, bound_R))  # excess falls with R
+    return float(R - R_lb), False
+
+
 def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES) -> dict:
     """J_uc and J_lb(R) for every regime of `scn` (see `regimes`), with what each one bounds."""
     t0 = time.perf_counter()

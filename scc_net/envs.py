@@ -10,8 +10,11 @@ single `gymnasium.Env` (what gymnasium's checker and `SyncVectorEnv` take).
   action       r_t^s ∈ {0..6} per sensor, i.e. R_t^s ∈ {0, N_z, …, 6 N_z} bits
   reward       −(L_l,t + β_l V_t Σ_s R_t^s),  β = 0.05 / 0.01 / 0.03 for L1 / L2 / L3
   episodes     end by truncation at the horizon T; all environments end together.
+  teacher      (option) + a classical allocator's proposal for this slot, one-hot per sensor
+               (the level's greedy allocator, or equal): the agent then starts from it by
+               behaviour cloning and learns what to change (`ppo`, --init).
 
-The frozen codecs are the chosen level's learned ones (`gru-l1` … from `models/`)
+The frozen codecs are the chosen level's Kalman-aided ones (`kgru-l1` … from `models/`)
 unless `codecs` names another scheme, e.g. `dpcm`.
 """
 from __future__ import annotations
@@ -27,7 +30,7 @@ from gymnasium.vector.utils import batch_space
 
 from . import sim
 from .models import LEVELS
-from .policies import BETA, BudgetGuard, PolicyObs
+from .policies import BETA, BudgetGuard, PolicyObs, teacher
 from .rng import draw_tapes
 from .scenario import MAX_BITS, Scenario, load as load_scenario
 from .schemes import codecs_for
@@ -36,12 +39,12 @@ POS_SCALE = 50.0  # m: the vehicles travel about 50 m in a 500-slot paper episod
 
 
 def level_scheme(level: str, codecs: str = "level") -> str:
-    """The codec scheme an agent of `level` runs with: its level's GRU-AE by default."""
-    return f"gru-{level.lower()}" if codecs == "level" else codecs
+    """The codec scheme an agent of `level` runs with: its level's Kalman-aided GRU-AE by default."""
+    return f"kgru-{level.lower()}" if codecs == "level" else codecs
 
 
-def n_features(level: str, S: int) -> int:
-    return S + 3 + {"L1": 0, "L2": 16, "L3": 24}[check_level(level)]
+def n_features(level: str, S: int, aided: bool = False) -> int:
+    return S + 3 + {"L1": 0, "L2": 16, "L3": 24}[check_level(level)] + (S * (MAX_BITS + 1) if aided else 0)
 
 
 def check_level(level: str) -> str:
@@ -56,8 +59,9 @@ def _scale_state(x: torch.Tensor) -> torch.Tensor:
     return x / s
 
 
-def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int) -> torch.Tensor:
-    """U_l,t as one float32 vector per episode (B, n_features)."""
+def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int,
+             proposal: torch.Tensor | None = None) -> torch.Tensor:
+    """U_l,t as one float32 vector per episode (B, n_features); `proposal` (B, S): greedy's rates, one-hot last."""
     B = obs.V.shape[0]
     parts = [obs.bad.to(torch.float64), (obs.V / 16.0).clamp(-10, 10).unsqueeze(-1),
              (budget / 16.0).expand(B).unsqueeze(-1), torch.full((B, 1), obs.t / horizon, dtype=torch.float64)]
@@ -66,6 +70,8 @@ def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int) -> 
         parts += [torch.log(diag.clamp_min(1e-12)) / 10.0, _scale_state(obs.x_post)]
     if level == "L3":
         parts.append(_scale_state(obs.x_des))
+    if proposal is not None:
+        parts.append(torch.nn.functional.one_hot(proposal, MAX_BITS + 1).flatten(-2).to(torch.float64))
     return torch.cat(parts, -1).to(torch.float32)
 
 
@@ -83,7 +89,8 @@ class RateVectorEnv(VectorEnv):
 
     def __init__(self, scenario: str | Scenario = "paper-multi", level: str = "L3", num_envs: int = 64,
                  budget: float | Sequence[float] = 4.0, codecs: str = "level",
-                 models: Path | str | None = None, horizon: int | None = None, guard: bool = True):
+                 models: Path | str | None = None, horizon: int | None = None, guard: bool = True,
+                 teacher: str | None = None):
         self.scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.level = check_level(level)
         self.beta = BETA[level]
@@ -97,9 +104,12 @@ class RateVectorEnv(VectorEnv):
         self.T = horizon or self.scn.slots
         self.n_z = torch.tensor([s.n_z for s in self.scn.sensors])
         self.guard = guard
+        # The teacher's proposal (E, S): an observation feature, and the target of behaviour cloning.
+        self.teacher = teacher
+        self.proposal: torch.Tensor | None = None
         self.delays = np.array(self.sys.delays)
         S = self.scn.S
-        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_features(level, S),), np.float32)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_features(level, S, teacher is not None),), np.float32)
         self.single_action_space = gym.spaces.MultiDiscrete(np.full(S, MAX_BITS + 1))
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -111,13 +121,19 @@ class RateVectorEnv(VectorEnv):
         pick = np.random.default_rng([self._seed, self._episode]).integers(len(self.budgets), size=E)
         self.R = torch.as_tensor(self.budgets[pick])
         self.sys.budget = self.R  # the virtual queue runs against each episode's own R
+        if self.teacher is not None:
+            self._teacher = teacher(self.teacher, self.level, self.scn, self.R, self.T)
+            self._teacher_state = self._teacher.init_state(E)
         self.state = sim.reset(self.sys, torch.as_tensor(self.tapes.x0, dtype=sim.DTYPE))
         self._done = False
         return self._obs()
 
     def _obs(self) -> np.ndarray:
         bad = torch.as_tensor(self.tapes.bad[:, min(self.state.t, self.T - 1)])
-        return features(self.level, sim.observation(self.state, bad), self.R, self.T).numpy()
+        obs = sim.observation(self.state, bad)
+        if self.teacher is not None:
+            self.proposal, self._teacher_state = self._teacher.act(obs, self._teacher_state)
+        return features(self.level, obs, self.R, self.T, self.proposal).numpy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """options={"episode": e} starts at training episode e of this seed (a resumed run)."""

@@ -60,12 +60,12 @@ class Equal(RatePolicy):
     element per sensor over the episode.
     """
 
-    def __init__(self, budget: float, n_z: list[int]):
-        per_element = np.array([budget / len(n_z) / nz for nz in n_z])
-        if budget < 0 or (per_element > MAX_BITS).any():
+    def __init__(self, budget: float | torch.Tensor, n_z: list[int]):
+        R = torch.as_tensor(budget, dtype=torch.float64)  # one R, or one per episode of the batch
+        self.e = R.unsqueeze(-1) / len(n_z) / torch.tensor(n_z, dtype=torch.float64)  # (S,) or (B, S)
+        if (R < 0).any() or (self.e > MAX_BITS).any():
             limit = len(n_z) * min(n_z) * MAX_BITS
             raise ValueError(f"budget: expected 0..{limit} bits per slot for equal allocation, got {budget}")
-        self.e = torch.as_tensor(per_element)
         self.offset = torch.arange(len(n_z), dtype=torch.float64) / len(n_z)
 
     def init_state(self, batch):
@@ -121,12 +121,18 @@ class Greedy(RatePolicy):
     relative error δ_r, i.e. Fisher information Hᵀ(I − M + δ_r I)⁻¹H about x.
     Losses: L1 Σ_s E‖y − ŷ‖²/n_y / S (ŷ = 0 when silent), L2 tr Σ_t|t / 8,
     L3 tr(Θ Σ_t|t,ctl) (the LQR cost's share of the estimation error).
+    `lookahead` (L2, L3) scores the mean of this slot's loss and the next slot's, were the
+    same grants made again: the myopic loss never pays for refining a state that matters
+    only through what it does to later updates.
     """
 
-    def __init__(self, level: str, scn: Scenario, budget: float, beta: float, horizon: int):
+    def __init__(self, level: str, scn: Scenario, budget: float | torch.Tensor, beta: float, horizon: int,
+                 lookahead: bool = False):
         from .quantize import gauss_tables
 
-        self.level, self.budget, self.beta, self.T = level, float(budget), beta, horizon
+        # budget: one R, or one per episode of the batch (the rate environment draws R per episode)
+        self.level, self.budget, self.beta, self.T = level, torch.as_tensor(budget, dtype=torch.float64), beta, horizon
+        self.lookahead = lookahead and level != "L1"
         plant = scn.plant()
         self.m = plant.t
         self.C = [torch.as_tensor(s.C, dtype=torch.float64) for s in scn.sensors]
@@ -167,8 +173,15 @@ class Greedy(RatePolicy):
             rec = [torch.where(r[:, s] > 0, tr_S - (1 - self.delta[r[:, s]]) * lam, silent) / self.C[s].shape[0]
                    for s, (_, _, silent, tr_S, lam) in enumerate(models)]
             return torch.stack(rec, -1).mean(-1)
-        info = info0 + sum(J[r[:, s], torch.arange(r.shape[0])] for s, J in enumerate(models))
-        return (self.omega * torch.linalg.inv(info)).sum((-1, -2))
+        J = sum(J[r[:, s], torch.arange(r.shape[0])] for s, J in enumerate(models))
+        P = torch.linalg.inv(info0 + J)
+        loss = (self.omega * P).sum((-1, -2))
+        if not self.lookahead:
+            return loss
+        # One slot ahead, the same grants again: what these bits are worth to the next slot's update too
+        # (information about a vehicle that sensors mix with the controlled one pays off there).
+        P_next = torch.linalg.inv(torch.linalg.inv(self.m["F"] @ P @ self.m["F"].T + self.m["Q"]) + J)
+        return 0.5 * (loss + (self.omega * P_next).sum((-1, -2)))
 
     def _information(self, H: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
         """(MAX_BITS + 1, B, 8, 8): the Fisher information about x of r = 0..6 bits on one sensor."""
@@ -201,7 +214,10 @@ class Greedy(RatePolicy):
                 trials.append(new)
             gain = torch.stack(gains, -1)
             best = gain.argmax(-1)
-            take = active & (gain.max(-1).values > self.beta * obs.V)
+            # A bit must buy something, even when V_t < 0 makes spending look free (L3: sensors that
+            # see only the autonomous vehicle).
+            top = gain.max(-1).values
+            take = active & (top > self.beta * obs.V) & (top > 0)
             if not take.any():
                 break
             idx = torch.nonzero(take).squeeze(-1)
@@ -211,23 +227,35 @@ class Greedy(RatePolicy):
         return r, state
 
 
-LEVEL_POLICIES = tuple(f"{k}-l{i}" for k in ("greedy", "ppo") for i in (1, 2, 3))
-POLICIES = ("fixed", "equal", *LEVEL_POLICIES)
+TEACHERS = ("greedy", "equal")  # the classical allocators a learned agent may start from (`ppo`, --init)
+
+
+def teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int) -> RatePolicy:
+    """The level's greedy allocator, or equal allocation: what a cloned agent copies and sees as its proposal."""
+    if name == "greedy":
+        return Greedy(level, scn, budget, BETA[level], horizon)
+    if name == "equal":
+        return Equal(budget, [s.n_z for s in scn.sensors])
+    raise ValueError(f"teacher: expected one of {', '.join(TEACHERS)}, got {name!r}")
+
+
+POLICIES = ("fixed", "equal", "greedy-l1", "greedy-l2", "greedy-l3")  # trained agents and users' classes: `assemble`
 
 
 def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None,
                 horizon: int | None = None) -> RatePolicy:
-    """fixed, equal and greedy-l*; ppo-l* agents are loaded by `assemble.resolve_policy`."""
+    """fixed, equal and greedy-l*; trained agents and users' classes are loaded by `assemble.resolve_policy`."""
     n_z = [s.n_z for s in scn.sensors]
     if name == "fixed":
         if rate is None:
             raise ValueError("policy fixed: needs --rate r (bits per element)")
         return Fixed(rate, len(n_z))
-    if name in ("equal", *LEVEL_POLICIES) and budget is None:
+    if name != "fixed" and budget is None:
         raise ValueError(f"policy {name}: needs --budget R (bits per slot, all sensors)")
     if name == "equal":
         return Equal(budget, n_z)
     if name.startswith("greedy-l"):
         level = "L" + name[-1]
         return Greedy(level, scn, budget, BETA[level], horizon or scn.slots)
-    raise ValueError(f"policy: unknown {name!r} (expected one of {', '.join(POLICIES)})")
+    raise ValueError(f"policy: unknown {name!r} (expected one of {', '.join(POLICIES)}, a trained agent "
+                     "ppo-…/bc-… in --models, or package.module:ClassName)")

@@ -6,6 +6,15 @@ categorical over sensors (7 rates each), the critic's a scalar. Rollouts of
 `num_steps` slots from `num_envs` episodes of `RateVectorEnv`; GAE(γ, λ); clipped
 surrogate; the old policy (the log-probabilities the ratio ρ_t is taken against)
 is refreshed from the current weights every `e_update` epochs.
+
+`init="greedy"` (the default) starts from the level's model-based allocator instead of
+from nothing, `init="equal"` from equal allocation (the best classical answer for L1's
+reconstruction error): the agent also sees that teacher's proposal (one-hot; it adds to the
+logits with a learned gain κ), its actor is first trained by behaviour cloning on the
+teacher's actions and its critic on their returns, and only then does PPO fine-tune it.
+The clone is saved as clone.pt and is a candidate for the shipped weights like every
+evaluation after it, so training can only improve on it (on the held-out episodes).
+`init="none"` is the paper's recipe.
 """
 from __future__ import annotations
 
@@ -23,7 +32,7 @@ from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
 from .models import DEFAULT_MODELS, read
-from .policies import BudgetGuard, PolicyObs, RatePolicy, diffuse
+from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, teacher
 from .scenario import MAX_BITS, Scenario
 from .scenario import load as load_scenario
 
@@ -37,7 +46,7 @@ EVAL_BUDGET = 4.0
 class PPOConfig:
     scenario: str = "paper-multi"
     level: str = "L3"
-    codecs: str = "dpcm"
+    codecs: str = "level"  # the level's own Kalman-aided codecs (kgru-l*), or a scheme such as dpcm
     budgets: tuple[float, ...] = BUDGETS
     episodes: int = 40  # training episodes per environment (total slots = episodes · num_envs · T)
     seed: int = 1
@@ -58,14 +67,27 @@ class PPOConfig:
     eval_episodes: int = 16
     anneal_lr: bool = True  # linearly to 0 over the run (CleanRL's default)
     horizon: int | None = None  # slots per episode (default: the scenario's)
+    init: str = "greedy"  # a teacher to clone first ("greedy": the level's greedy allocator, "equal"); "none": the paper's
+    bc_episodes: int = 4  # cloning episodes of every environment, the teacher driving
+    bc_lr: float = 3e-4  # cloning's own Adam (PPO's starts fresh after it, at `lr`)
+    kappa0: float = 5.0  # initial gain on the teacher's one-hot proposal: p(its rate) ≈ 0.96 before cloning
+
+
+INITS = (*TEACHERS, "none")
 
 
 class Agent(nn.Module):
-    """U_l,t → Linear-tanh → GRU(256) → (logits (S, 7), value)."""
+    """U_l,t → Linear-tanh → GRU(256) → (logits (S, 7), value).
 
-    def __init__(self, n_in: int, n_sensors: int, hidden: int = 256):
+    `aided`: the last S·7 inputs are a teacher's proposal, one-hot, which also adds to the logits
+    with gain κ, so the agent can copy the teacher exactly and learns where to depart from it.
+    """
+
+    def __init__(self, n_in: int, n_sensors: int, hidden: int = 256, aided: bool = False, kappa0: float = 0.0):
         super().__init__()
-        self.S = n_sensors
+        self.S, self.aided = n_sensors, aided
+        if aided:
+            self.kappa = nn.Parameter(torch.tensor(float(kappa0)))
         self.embed = nn.Sequential(nn.Linear(n_in, 128), nn.Tanh())
         self.gru = nn.GRU(128, hidden)
         self.actor = nn.Linear(hidden, n_sensors * (MAX_BITS + 1))
@@ -76,7 +98,10 @@ class Agent(nn.Module):
     def forward(self, obs: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """obs (T, B, F), h (1, B, H) -> logits (T, B, S, 7), value (T, B), h."""
         z, h = self.gru(self.embed(obs), h)
-        return self.actor(z).unflatten(-1, (self.S, MAX_BITS + 1)), self.critic(z).squeeze(-1), h
+        logits = self.actor(z).unflatten(-1, (self.S, MAX_BITS + 1))
+        if self.aided:
+            logits = logits + self.kappa * obs[..., -self.S * (MAX_BITS + 1):].unflatten(-1, (self.S, MAX_BITS + 1))
+        return logits, self.critic(z).squeeze(-1), h
 
     def init_hidden(self, batch: int) -> torch.Tensor:
         return torch.zeros(1, batch, self.gru.hidden_size)
@@ -116,27 +141,47 @@ class PPOPolicy(RatePolicy):
     else shares its batch. Instead each sensor realises the policy's *mean* rate E_π[r_t^s]
     with an error-diffusion counter (as `equal` does with R/S), so the long-run bits per sensor
     are the policy's own. The most likely rate (argmax) is no substitute: a spread-out policy's
-    mode is often 0 bits.
+    mode is often 0 bits. The counters start at one half, so that a sharp policy's rate is
+    rounded, not floored.
     """
 
-    def __init__(self, agent: Agent, level: str, budget: float, horizon: int, n_z: list[int]):
-        self.agent, self.level, self.R, self.T = agent, level, torch.tensor(float(budget)), horizon
-        self.n_z = torch.tensor(n_z)
+    def __init__(self, agent: Agent, level: str, budget: float | torch.Tensor, horizon: int, scn: Scenario,
+                 teacher_name: str | None = None):
+        self.agent, self.level, self.R, self.T = agent, level, torch.as_tensor(budget, dtype=torch.float64), horizon
+        self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
+        self.teacher = teacher(teacher_name, level, scn, self.R, horizon) if teacher_name else None
 
     def init_state(self, batch):
-        return self.agent.init_hidden(batch), torch.zeros(batch, len(self.n_z), dtype=torch.float64)
+        taught = self.teacher.init_state(batch) if self.teacher is not None else None
+        return self.agent.init_hidden(batch), torch.full((batch, len(self.n_z)), 0.5, dtype=torch.float64), taught
 
     def act(self, obs: PolicyObs, state):
-        h, acc = state
+        h, acc, taught = state
+        proposal = None
+        if self.teacher is not None:
+            proposal, taught = self.teacher.act(obs, taught)
         with torch.no_grad():
-            logits, _, h = self.agent(features(self.level, obs, self.R, self.T).unsqueeze(0), h)
+            logits, _, h = self.agent(features(self.level, obs, self.R, self.T, proposal).unsqueeze(0), h)
         mean = (torch.softmax(logits[0].double(), -1) * self.levels).sum(-1)  # (B, S) E_π[r]
         r, nxt = diffuse(acc, mean)
-        return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt)
+        return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt, taught)
+
+
+def agent_name(level: str, codecs: str, init: str) -> str:
+    """ppo-l3 (over the level's own codecs), ppo-l3-dpcm (over dpcm); -scratch: the paper's init, no cloning."""
+    name = ("ppo-scratch-" if init == "none" else "ppo-") + level.lower()
+    return name if codecs == "level" else f"{name}-{codecs.replace(':', '_').replace('.', '_')}"
+
+
+def is_agent(policy: str) -> bool:
+    """A trained agent's name: ppo-… (agent.pt), or bc-… (the same run's clone of greedy, clone.pt)."""
+    return policy.startswith(("ppo-", "bc-"))
 
 
 def agent_path(models: Path | str | None, scn_name: str, policy: str) -> Path:
+    if policy.startswith("bc-"):
+        return Path(models or DEFAULT_MODELS) / scn_name / f"ppo-{policy[3:]}" / "clone.pt"
     return Path(models or DEFAULT_MODELS) / scn_name / policy / "agent.pt"
 
 
@@ -144,7 +189,7 @@ def load_agent(path: Path, scn: Scenario | None = None) -> tuple[Agent, dict]:
     blob, meta = read(path, FORMAT, "rate agent", "scc-net train rate")
     if scn is not None and meta["n_sensors"] != scn.S:
         raise ValueError(f"{path}: trained for n_sensors = {meta['n_sensors']}, scenario {scn.name!r} has {scn.S}")
-    agent = Agent(meta["n_features"], meta["n_sensors"], meta["hidden"])
+    agent = Agent(meta["n_features"], meta["n_sensors"], meta["hidden"], aided=meta.get("teacher") is not None)
     agent.load_state_dict(blob["state_dict"])
     agent.eval().requires_grad_(False)
     return agent, meta
@@ -153,22 +198,93 @@ def load_agent(path: Path, scn: Scenario | None = None) -> tuple[Agent, dict]:
 def load_policy(name: str, scn: Scenario, budget: float, models: Path | str | None = None,
                 horizon: int | None = None) -> PPOPolicy:
     agent, meta = load_agent(agent_path(models, scn.name, name), scn)
-    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, [s.n_z for s in scn.sensors])
+    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, scn, meta.get("teacher"))
 
 
-def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budget: float = EVAL_BUDGET) -> dict[str, float]:
-    """Held-out episodes at one budget, through `sim.evaluate`, the harness every evaluation uses."""
+def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, ...] | None = None
+             ) -> dict[float, dict[str, float]]:
+    """Held-out episodes, `eval_episodes` per budget and every budget in one batch, through `sim.evaluate`,
+    the harness every evaluation uses."""
     from .schemes import codecs_for
     from .sim import System
     from .sim import evaluate as run_heldout
 
-    T = cfg.horizon or scn.slots
-    pol = PPOPolicy(agent, cfg.level, budget, T, [s.n_z for s in scn.sensors])
-    sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=budget)
-    ro = run_heldout(sys_, pol, cfg.eval_episodes, HELDOUT_SEED, T)
+    budgets = tuple(budgets or cfg.budgets)
+    T, n = cfg.horizon or scn.slots, cfg.eval_episodes
+    R = torch.tensor(budgets, dtype=torch.float64).repeat_interleave(n)
+    pol = PPOPolicy(agent, cfg.level, R, T, scn, teacher_of(cfg))
+    sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=R)
+    ro = run_heldout(sys_, pol, len(R), HELDOUT_SEED, T)
     loss = {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[cfg.level]
-    return {"loss": float(loss.mean()), "lqr_cost": float(ro.cost.mean()), "est_mse": float(ro.est.mean()),
-            "rec_mse": float(ro.rec.mean()), "bits_per_slot": float(ro.bits.sum(-1).mean())}
+    bits = ro.bits.sum(-1)
+    out = {}
+    for i, b in enumerate(budgets):
+        k = slice(i * n, (i + 1) * n)
+        out[b] = {"loss": float(loss[k].mean()), "lqr_cost": float(ro.cost[k].mean()), "est_mse": float(ro.est[k].mean()),
+                  "rec_mse": float(ro.rec[k].mean()), "bits_per_slot": float(bits[k].mean())}
+    return out
+
+
+def score(heldout: dict[float, dict[str, float]]) -> float:
+    """What selects the shipped weights: the mean over budgets of log(level loss), so every budget counts alike."""
+    return float(np.mean([np.log(max(v["loss"], 1e-12)) for v in heldout.values()]))
+
+
+def gae(rew: torch.Tensor, val: torch.Tensor, next_value: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """GAE(γ, λ) advantages of one rollout (T, E): no episode ends inside it, truncation bootstraps."""
+    adv = torch.zeros_like(rew)
+    last = torch.zeros_like(next_value)
+    for k in reversed(range(rew.shape[0])):
+        nv = next_value if k == rew.shape[0] - 1 else val[k + 1]
+        last = rew[k] + gamma * nv - val[k] + gamma * lam * last
+        adv[k] = last
+    return adv
+
+
+BC_EPISODE0 = 10**6  # cloning draws its noise from episodes of its own, away from PPO's
+
+
+def teacher_of(cfg: PPOConfig) -> str | None:
+    return None if cfg.init == "none" else cfg.init
+
+
+def clone_teacher(agent: Agent, envs: RateVectorEnv, norm: RunningStd, gen: torch.Generator, cfg: PPOConfig,
+                  progress: bool) -> None:
+    """Behaviour cloning: the teacher drives every environment for `bc_episodes`; the actor learns its rates
+    (cross-entropy) and the critic the TD(λ) return of them, so PPO starts from the teacher with a critic that
+    knows it."""
+    E, T, S, ns = envs.num_envs, envs.T, envs.scn.S, cfg.num_steps
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.bc_lr, eps=1e-5)
+    for ep in tqdm(range(cfg.bc_episodes), desc=f"clone {cfg.init}", unit="episode", file=sys.stderr, disable=not progress):
+        obs, _ = envs.reset(seed=cfg.seed, options={"episode": BC_EPISODE0 + ep})
+        h = agent.init_hidden(E)
+        chunks = []
+        for _ in range(T // ns):
+            h0 = h.clone()
+            b_obs = torch.zeros(ns, E, obs.shape[-1])
+            b_act = torch.zeros(ns, E, S, dtype=torch.int64)
+            b_val, b_rew = torch.zeros(ns, E), torch.zeros(ns, E)
+            for k in range(ns):
+                o = torch.as_tensor(obs)
+                with torch.no_grad():
+                    _, value, h = agent(o.unsqueeze(0), h)
+                b_obs[k], b_act[k], b_val[k] = o, envs.proposal, value[0]
+                obs, rew, *_ = envs.step(envs.proposal.numpy())
+                b_rew[k] = torch.as_tensor(norm(rew), dtype=torch.float32)
+            with torch.no_grad():
+                next_value = agent(torch.as_tensor(obs).unsqueeze(0), h)[1][0]
+            chunks.append((h0, b_obs, b_act, gae(b_rew, b_val, next_value, cfg.gamma, cfg.gae_lambda) + b_val))
+        for _ in range(cfg.update_epochs):
+            for i in torch.randperm(len(chunks), generator=gen).tolist():
+                h0, b_obs, b_act, ret = chunks[i]
+                for idx in torch.randperm(E, generator=gen).chunk(cfg.num_minibatches):
+                    logits, value, _ = agent(b_obs[:, idx], h0[:, idx])
+                    ce = -dist(logits).log_prob(b_act[:, idx]).sum(-1).mean()
+                    loss = ce + cfg.vf_coef * 0.5 * ((value - ret[:, idx]) ** 2).mean()
+                    opt.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                    opt.step()
 
 
 def eval_budget(cfg: PPOConfig) -> float:
@@ -182,21 +298,25 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
     scn = scn or load_scenario(cfg.scenario)
     # No budget guard in training: the virtual-queue penalty is what teaches the agent the budget (paper);
     # the guard is a deployment safety net (`PPOPolicy`), so its trimming never decides the allocation.
-    envs = RateVectorEnv(scn, cfg.level, cfg.num_envs, cfg.budgets, cfg.codecs, horizon=cfg.horizon, guard=False)
+    if cfg.init not in INITS:
+        raise ValueError(f"init: expected one of {', '.join(INITS)}, got {cfg.init!r}")
+    aided = teacher_of(cfg) is not None
+    envs = RateVectorEnv(scn, cfg.level, cfg.num_envs, cfg.budgets, cfg.codecs, horizon=cfg.horizon, guard=False,
+                         teacher=teacher_of(cfg))
     T, E, S = envs.T, cfg.num_envs, scn.S
     if T % cfg.num_steps:
         raise ValueError(f"num_steps: must divide the horizon T = {T}, got {cfg.num_steps}")
-    agent = Agent(n_features(cfg.level, S), S, cfg.hidden)
+    agent = Agent(n_features(cfg.level, S, aided), S, cfg.hidden, aided, cfg.kappa0)
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(cfg.seed)
     norm = RunningStd(cfg.gamma, E)
-    name = f"ppo-{cfg.level.lower()}"
+    name = agent_name(cfg.level, cfg.codecs, cfg.init)
     path = Path(out) / scn.name / name / "agent.pt"
     ckpt = path.with_suffix(".ckpt")
     path.parent.mkdir(parents=True, exist_ok=True)
     curve: list[dict] = []
-    episode, wall0 = 0, 0.0
-    best: dict = {"loss": float("inf"), "episode": 0, "state_dict": None}  # the held-out best weights ship
+    episode, wall0, clone = 0, 0.0, None
+    best: dict = {"score": float("inf"), "episode": 0, "state_dict": None}  # the held-out best weights ship
     if ckpt.is_file():
         blob = torch.load(ckpt, map_location="cpu", weights_only=False)
         same = {k: v for k, v in blob["config"].items() if k != "episodes"} == \
@@ -205,8 +325,29 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
             raise ValueError(f"{ckpt}: a checkpoint of another configuration; delete it or use another --out")
         agent.load_state_dict(blob["model"]), opt.load_state_dict(blob["opt"]), gen.set_state(blob["gen"])
         norm.load(blob["norm"])
-        episode, curve, wall0, best = blob["episode"], blob["curve"], blob["wall"], blob["best"]
+        episode, curve, wall0, best, clone = blob["episode"], blob["curve"], blob["wall"], blob["best"], blob["clone"]
     t_start = time.monotonic()
+
+    def checkpoint(row: dict) -> None:
+        """Held-out evaluation of the current weights (a candidate for shipping), then a resumable checkpoint."""
+        nonlocal best
+        agent.eval()
+        heldout = evaluate(agent, cfg, scn)
+        row.update({f"heldout_{k}": v for k, v in heldout[eval_budget(cfg)].items()}, heldout_score=score(heldout))
+        row["heldout_by_budget"] = {f"{b:g}": v for b, v in heldout.items()}
+        if row["heldout_score"] < best["score"]:
+            best = {"score": row["heldout_score"], "episode": row["episode"],
+                    "state_dict": {k: v.clone() for k, v in agent.state_dict().items()}}
+        agent.train()
+        curve.append(row)
+        torch.save({"config": asdict(cfg), "model": agent.state_dict(), "opt": opt.state_dict(),
+                    "gen": gen.get_state(), "norm": norm.state(), "episode": episode, "curve": curve,
+                    "wall": row["wall_s"], "best": best, "clone": clone}, ckpt)
+
+    if aided and clone is None:  # a run killed while cloning clones again: the same seed gives the same clone
+        clone_teacher(agent, envs, norm, gen, cfg, progress)
+        clone = {k: v.clone() for k, v in agent.state_dict().items()}
+        checkpoint({"episode": 0, "env_slots": 0, "wall_s": wall0 + time.monotonic() - t_start})
     bar = tqdm(total=cfg.episodes, initial=episode, desc=f"train {name}", unit="episode", file=sys.stderr,
                disable=not progress)
     mb_envs = E // cfg.num_minibatches
@@ -237,14 +378,7 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
                 ep_loss.append(info["loss"].mean()), ep_bits.append((info["bits"].sum(-1) / envs.R.numpy()).mean())
             with torch.no_grad():  # bootstrap from the next (or, at truncation, the final) observation
                 next_value = agent(torch.as_tensor(obs).unsqueeze(0), h)[1][0]
-            # ---- GAE(γ, λ): no episode ends inside a rollout, truncation bootstraps ----
-            adv = torch.zeros_like(b_rew)
-            last = torch.zeros(E)
-            for k in reversed(range(cfg.num_steps)):
-                nv = next_value if k == cfg.num_steps - 1 else b_val[k + 1]
-                delta = b_rew[k] + cfg.gamma * nv - b_val[k]
-                last = delta + cfg.gamma * cfg.gae_lambda * last
-                adv[k] = last
+            adv = gae(b_rew, b_val, next_value, cfg.gamma, cfg.gae_lambda)
             ret = adv + b_val
             # ---- update: minibatches of whole environment sequences, GRU re-run from h0 ----
             old_logp = b_logp.clone()
@@ -276,31 +410,25 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
                "train_bits_over_R": float(np.mean(ep_bits)), "wall_s": wall0 + time.monotonic() - t_start}
         bar.set_postfix(loss=f"{row['train_loss']:.3g}", bits_R=f"{row['train_bits_over_R']:.2f}")
         if episode % cfg.eval_every == 0 or episode == cfg.episodes:
-            agent.eval()
-            row.update({f"heldout_{k}": v for k, v in evaluate(agent, cfg, scn, eval_budget(cfg)).items()})
-            if row["heldout_loss"] < best["loss"]:
-                best = {"loss": row["heldout_loss"], "episode": episode,
-                        "state_dict": {k: v.clone() for k, v in agent.state_dict().items()}}
-            agent.train()
-            curve.append(row)
-            torch.save({"config": asdict(cfg), "model": agent.state_dict(), "opt": opt.state_dict(),
-                        "gen": gen.get_state(), "norm": norm.state(), "episode": episode, "curve": curve,
-                        "wall": row["wall_s"], "best": best}, ckpt)
+            checkpoint(row)
     bar.close()
-    meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": S,
-            "n_features": n_features(cfg.level, S), "hidden": cfg.hidden, "codecs": cfg.codecs}
-    tmp = path.with_suffix(".tmp")
-    torch.save({"meta": meta, "state_dict": best["state_dict"] or agent.state_dict()}, tmp)
-    tmp.replace(path)
+    meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": S, "teacher": teacher_of(cfg),
+            "n_features": n_features(cfg.level, S, aided), "hidden": cfg.hidden, "codecs": cfg.codecs}
+    for file, weights in (("agent.pt", best["state_dict"] or agent.state_dict()), ("clone.pt", clone)):
+        if weights is not None:
+            tmp = path.with_name(file + ".tmp")
+            torch.save({"meta": meta, "state_dict": weights}, tmp)
+            tmp.replace(path.with_name(file))
     card = {"policy": name, "scenario": scn.name, "level": cfg.level, "codecs": envs.scheme,
             "command": "scc-net train rate " + " ".join(argv or []), "seed": cfg.seed,
             "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
             "config": asdict(cfg), "parameters": sum(p.numel() for p in agent.parameters()),
             "env_slots": cfg.episodes * E * T, "wall_time_s": curve[-1]["wall_s"] if curve else None,
-            "selected_episode": best["episode"],  # the shipped weights: the best held-out evaluation
-            "selected_heldout": {k[8:]: v for k, v in _row(curve, best["episode"]).items() if k.startswith("heldout_")}
-            if curve else None,
-            "heldout": {"seed": HELDOUT_SEED, "episodes": cfg.eval_episodes, "budget": eval_budget(cfg)}}
+            "selected_episode": best["episode"],  # the shipped weights: the best held-out evaluation (0: the clone)
+            "selected_heldout": _row(curve, best["episode"])["heldout_by_budget"] if curve else None,
+            "clone_heldout": _row(curve, 0)["heldout_by_budget"] if aided and curve else None,
+            "heldout": {"seed": HELDOUT_SEED, "episodes_per_budget": cfg.eval_episodes, "budgets": list(cfg.budgets),
+                        "selection": "least mean over budgets of log(level loss)"}}
     path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     _write_curve(path.with_suffix(".curve.csv"), curve, f"{name} on {scn.name} ({envs.scheme} codecs)",
                  eval_budget(cfg))
@@ -313,18 +441,32 @@ def add_train_rate_parser(sub) -> None:
     p = sub.add_parser("rate", help="train a PPO rate agent for one semantic level", description=(
         "Train the recurrent PPO rate agent of one level on the batched rate-allocation environment "
         "(scc_net.envs): reward -(L_l + beta V_t sum_s R_t^s), beta 0.05/0.01/0.03 for L1/L2/L3. One agent "
-        "serves every budget: each training episode draws R from --budget. Prints a progress bar, evaluates "
-        "on held-out episodes at R = 4 every --eval-every episodes, and writes <out>/<scenario>/ppo-<level>/"
-        "agent.pt with a JSON card and a training-curve CSV and PNG; a checkpoint (agent.ckpt) at every "
-        "evaluation makes an interrupted run resume where it stopped when started again with the same arguments."))
+        "serves every budget: each training episode draws R from --budget. With --init greedy (the default) "
+        "or equal the agent also sees that classical allocator's proposal and is first trained to copy it "
+        "(behaviour cloning, critic included), so PPO starts where the allocator is. Prints a progress bar, evaluates on held-out "
+        "episodes at every budget every --eval-every episodes (the clone too), ships the weights with the best "
+        "held-out score, and writes <out>/<scenario>/ppo-<level>[-<codecs>]/agent.pt (and clone.pt) with a JSON "
+        "card and a training-curve CSV and PNG; a checkpoint (agent.ckpt) at every evaluation makes an "
+        "interrupted run resume where it stopped when started again with the same arguments."))
     p.add_argument("--scenario", default=d.scenario, metavar="NAME|FILE", help="(default: %(default)s)")
     p.add_argument("--level", choices=("L1", "L2", "L3"), default=d.level, help="semantic level (default: %(default)s)")
     p.add_argument("--budget", default=",".join(f"{b:g}" for b in d.budgets), metavar="R[,R...]",
                    help="budget(s) in bits per slot over all sensors, drawn per episode (default: %(default)s)")
     p.add_argument("--codecs", default=d.codecs, metavar="level|SCHEME",
-                   help="frozen codecs: `level` = the level's GRU-AE from models/ (the paper's set-up), or a "
-                        "scheme such as dpcm (default: %(default)s, because the shipped paper-multi GRU-AEs "
-                        "diverge in closed loop at every rate; see the README)")
+                   help="frozen codecs: `level` = the level's Kalman-aided GRU-AE (kgru-l*) from models/, the "
+                        "paper's pairing with codecs that hold the loop, or a scheme such as dpcm (default: "
+                        "%(default)s; the agent is then named ppo-<level>, else ppo-<level>-<scheme>)")
+    p.add_argument("--init", choices=INITS, default=d.init,
+                   help="greedy: clone the level's greedy allocator before PPO; equal: clone equal allocation (the "
+                        "best classical answer for L1); none: the paper's random start (name gets -scratch) "
+                        "(default: %(default)s)")
+    p.add_argument("--bc-episodes", type=int, default=d.bc_episodes, metavar="N",
+                   help="cloning episodes of every environment (default: %(default)s)")
+    p.add_argument("--bc-lr", type=float, default=d.bc_lr, help="cloning's learning rate (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=d.lr, help="PPO's learning rate (default: %(default)s)")
+    p.add_argument("--ent-coef", type=float, default=d.ent_coef, help="entropy bonus (default: %(default)s)")
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, metavar="N",
+                   help="held-out episodes per budget at each evaluation (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.episodes * d.num_envs * 500, metavar="N",
                    help="environment slots in all, rounded up to whole episodes of every environment "
                         "(default: %(default)s)")
@@ -343,12 +485,16 @@ def cmd_train_rate(args, argv: list[str]) -> int:
         raise ValueError(f"--budget: expected numbers separated by commas, got {args.budget!r}") from None
     if args.steps < 1 or args.envs < cfg_min_envs():
         raise ValueError(f"--steps and --envs: expected positive integers (--envs >= {cfg_min_envs()})")
+    if args.bc_episodes < 1 or args.eval_episodes < 1 or not (args.lr > 0 and args.bc_lr > 0) or not args.ent_coef >= 0:
+        raise ValueError("--bc-episodes, --eval-episodes: expected positive integers; --lr, --bc-lr > 0; "
+                         "--ent-coef >= 0")
     torch.set_num_threads(1)  # small nets, many small ops: threads cost more than they give
     scn = load_scenario(args.scenario)
     per_episode = args.envs * scn.slots
     cfg = PPOConfig(scenario=args.scenario, level=args.level, codecs=args.codecs, budgets=budgets,
                     episodes=-(-args.steps // per_episode), seed=args.seed, num_envs=args.envs,
-                    eval_every=args.eval_every)
+                    eval_every=args.eval_every, init=args.init, bc_episodes=args.bc_episodes, bc_lr=args.bc_lr, lr=args.lr,
+                    ent_coef=args.ent_coef, eval_episodes=args.eval_episodes)
     card = train_rate(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv[2:])
     print(json.dumps({k: card[k] for k in ("policy", "scenario", "codecs", "env_slots", "wall_time_s",
                                            "parameters", "selected_episode", "selected_heldout")}))
@@ -374,7 +520,7 @@ def _git(*args: str) -> str:
 def _write_curve(path: Path, curve: list[dict], title: str, budget: float) -> None:
     if not curve:
         return
-    keys = list(curve[-1])
+    keys = [k for k in curve[-1] if k != "heldout_by_budget"]
     lines = [",".join(keys)] + [",".join(str(r.get(k, "")) for k in keys) for r in curve]
     path.write_text("\n".join(lines) + "\n")
     import matplotlib
@@ -384,11 +530,12 @@ def _write_curve(path: Path, curve: list[dict], title: str, budget: float) -> No
 
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
     ep = [r["episode"] for r in curve]
-    ax[0].plot(ep, [r["train_loss"] for r in curve], label="training (sampled)")
+    tr = [r for r in curve if "train_loss" in r]  # the clone's row (episode 0) has no training episode
+    ax[0].plot([r["episode"] for r in tr], [r["train_loss"] for r in tr], label="training (sampled)")
     ax[0].plot(ep, [r["heldout_loss"] for r in curve], label=f"held-out, R = {budget:g} (mean rates)")
     ax[0].set(xlabel="episode", ylabel="level loss per slot", yscale="log")
     ax[0].legend()
-    ax[1].plot(ep, [r["train_bits_over_R"] for r in curve], label="training")
+    ax[1].plot([r["episode"] for r in tr], [r["train_bits_over_R"] for r in tr], label="training")
     ax[1].plot(ep, [r["heldout_bits_per_slot"] / budget for r in curve], label="held-out")
     ax[1].set(xlabel="episode", ylabel="bits per slot / R")
     ax[1].legend()

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bound import lower_bound, steady_state
+from .bound import bits_to_bound, lower_bound, steady_state
 from .models import LEARNED_SCHEMES
 from .scenario import MAX_BITS, Scenario, load
 from .assemble import build
@@ -54,21 +54,6 @@ def evaluate(scn: Scenario, scheme: str, r: int | None, episodes: int, seed: int
     return {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": float(ro.bits.sum(-1).mean()),
             "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
             "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
-
-
-def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray,
-                  R: float) -> tuple[float | None, bool]:
-    """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
-    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc; and whether that is
-    only a lower limit (the bound reaches the excess below the grid's least rate). None: indistinguishable
-    from uncompressed (excess at or below the bound's at the grid's top rate)."""
-    ex = J - J_uc_sim
-    if ex <= bound_excess[-1]:
-        return None, False
-    if ex >= bound_excess[0]:
-        return float(R - bound_R[0]), True
-    R_lb = float(np.interp(-ex, -bound_excess, bound_R))  # excess falls with R
-    return float(R - R_lb), False
 
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
@@ -249,8 +234,10 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
         "kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, sdp-dpcm, gru-l* and kgru-l* "
         "on paper-multi under equal allocation at budgets 2..16, every scheme on the same noise, and write the "
         "tables, the claims check and the figures. "
-        "rate: evaluate uc, equal, greedy-l1..3 and ppo-l1..3 on paper-multi at budgets 2..16 bits per slot, "
-        "and write the table, the allocation table at R = 4, the claims check and the figure. "
+        "rate: evaluate uc, equal, greedy-l1..3, the PPO agents (over each level's kgru codecs and over dpcm), "
+        "their clones of greedy before PPO (bc-*) and the paper's recipe (ppo-scratch-*) on paper-multi at "
+        "budgets 2..16 bits per slot, and write the table (with each point's distance to the bound in bits), "
+        "the allocation table at R = 4, the claims check and the figure with the bound. "
         "--retrain first retrains every shipped model of that result (the commands in scc_net/shipped.py) "
         "into <out>/models."))
     p.add_argument("what", choices=("compression", "rate"))
@@ -261,28 +248,34 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=2, metavar="N",
                    help="parallel processes for evaluation points and --retrain chains (default: %(default)s)")
     p.add_argument("--episodes", type=int, default=None, metavar="E",
-                   help="episodes per point (default: compression 200, rate 32)")
+                   help="episodes per point (default: compression 200, rate 64)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
+    p.add_argument("--policy", action="append", default=[], metavar="P",
+                   help="rate: also evaluate this policy with dpcm at every budget, e.g. your own "
+                        "package.module:ClassName (repeatable)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.episodes is None:
-        args.episodes = 200 if args.what == "compression" else 32
+        args.episodes = 200 if args.what == "compression" else 64
     if args.episodes < 2:
         raise ValueError("--episodes: expected at least 2 (standard errors need two)")
+    if args.policy and args.what != "rate":
+        raise ValueError("--policy: only for `reproduce rate`")
     models = args.models
     if args.retrain:
         from .shipped import run_chains, run_rate
         models = args.out / "models"
         wall = run_chains(models, "all", jobs=args.jobs) if args.what == "compression" else \
-            run_rate(models, jobs=args.jobs)
+            run_rate(models, jobs=args.jobs, scratch=True)
         print(f"reproduce: retrained the {args.what} models into {models} in {wall:.0f} s", file=sys.stderr)
     if args.what == "rate":
         from .reproduce_rate import claims_md as rate_claims_md
         from .reproduce_rate import rate
-        res = rate(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs)
+        res = rate(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs,
+                   extra=tuple(args.policy))
         sys.stdout.write(rate_claims_md(res["claims"]))
         print(f"reproduce: wrote {args.out}/rate.{{json,md,png}}, allocation.md, claims.md in {res['wall_s']:.0f} s",
               file=sys.stderr)

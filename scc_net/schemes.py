@@ -8,9 +8,6 @@ for each sensor s and implementing the `codecs.Codec` interface.
 """
 from __future__ import annotations
 
-import importlib
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +16,7 @@ from .classical import SCHEMES as CLASSICAL
 from .classical import make_codec
 from .codecs import Codec, Uncompressed
 from .models import LEARNED_SCHEMES, load_scheme
+from .plugins import is_user_class, user_class
 from .policies import Fixed
 from .rng import draw_tapes
 from .scenario import Scenario, dumps
@@ -52,29 +50,10 @@ def _collect_uc(scn: Scenario) -> list[np.ndarray]:
     return [y[:, a:b] for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def user_codec_class(scheme: str) -> type:
-    """The class named by `package.module:ClassName`, checked to be a `Codec`."""
-    mod_name, _, cls_name = scheme.partition(":")
-    if not mod_name or not cls_name:
-        raise ValueError(f"scheme: {scheme!r} is not `package.module:ClassName`")
-    if "" not in sys.path and os.getcwd() not in sys.path:
-        sys.path.append(os.getcwd())  # as `python -m` does, and as the emulator's services (run from here) do
-    try:
-        mod = importlib.import_module(mod_name)
-    except ImportError as e:
-        raise ValueError(f"scheme {scheme!r}: cannot import module {mod_name!r} ({e})") from e
-    cls = getattr(mod, cls_name, None)
-    if cls is None:
-        raise ValueError(f"scheme {scheme!r}: module {mod_name!r} has no {cls_name!r}")
-    if not (isinstance(cls, type) and issubclass(cls, Codec)):
-        raise ValueError(f"scheme {scheme!r}: {cls_name} is not a subclass of scc_net.codecs.Codec")
-    return cls
-
-
 def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[Codec]:
     """One codec per sensor; learned schemes load <models>/<scenario>/<scheme>/s<k>.pt (default: models/)."""
-    if ":" in scheme:
-        cls = user_codec_class(scheme)
+    if is_user_class(scheme):
+        cls = user_class(scheme, Codec, "scheme")
         return [cls(scn, s) for s in range(scn.S)]
     if scheme not in SCHEMES:
         raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)}, "

@@ -83,27 +83,48 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
     return time.perf_counter() - t0
 
 
-RATE_ENV_SLOTS = 480000  # 30 episodes of 32 environments x 500 slots
+# The rate agents: each level cloned from its best classical allocator (equal for L1's reconstruction
+# error, greedy for L2 and L3), then fine-tuned by PPO; over each level's kgru codecs and over dpcm.
+RATE_TEACHER = {"L1": "equal", "L2": "greedy", "L3": "greedy"}
+RATE_ENV_SLOTS = 96000  # PPO fine-tuning: 6 episodes of 32 environments x 500 slots, after 4 of cloning
+RATE_TUNING = ["--bc-episodes", "4", "--lr", "3e-5", "--ent-coef", "0", "--eval-episodes", "8", "--eval-every", "2"]
+# The paper's recipe (random init, 480 000 slots), shipped as ppo-scratch-l*-dpcm for the record.
+SCRATCH_ENV_SLOTS = 480000
 
 
-def rate_commands() -> list[list[str]]:
-    """The shipped PPO rate agents of paper-multi, one per level (dpcm codecs, budget-conditioned)."""
-    return [["train", "rate", "--scenario", "paper-multi", "--level", lv, "--codecs", "dpcm",
-             "--steps", str(RATE_ENV_SLOTS), "--seed", "1"] for lv in ("L1", "L2", "L3")]
+def rate_commands(scratch: bool = False) -> list[list[str]]:
+    """The shipped PPO rate agents of paper-multi (budget-conditioned); `scratch`: the paper's-recipe ones too."""
+    base = ["train", "rate", "--scenario", "paper-multi", "--level"]
+    cmds = [base + [lv, "--codecs", codecs, "--init", RATE_TEACHER[lv], "--steps", str(RATE_ENV_SLOTS), *RATE_TUNING,
+                    "--seed", "1"] for codecs in ("level", "dpcm") for lv in ("L1", "L2", "L3")]
+    if scratch:
+        cmds += [base + [lv, "--codecs", "dpcm", "--init", "none", "--steps", str(SCRATCH_ENV_SLOTS), "--seed", "1"]
+                 for lv in ("L1", "L2", "L3")]
+    return cmds
 
 
-def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None) -> float:
+def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None, scratch: bool = False) -> float:
     """Train the rate agents into `out` (skipping any whose card has the same command); wall time in s."""
+    from .models import DEFAULT_MODELS
+    from .ppo import agent_name
+
     log_dir = log_dir or out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    # The agents train over the shipped codecs; evaluating <out> needs them there too.
+    for codec in (DEFAULT_MODELS / "paper-multi").iterdir():
+        link = out / "paper-multi" / codec.name
+        if codec.is_dir() and not codec.name.startswith("ppo-") and not link.exists():
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(codec.resolve(), target_is_directory=True)
 
     def run(cmd: list[str]) -> None:
-        card = out / "paper-multi" / f"ppo-{cmd[5].lower()}" / "agent.json"
+        name = agent_name(cmd[5], cmd[cmd.index("--codecs") + 1], cmd[cmd.index("--init") + 1])
+        card = out / "paper-multi" / name / "agent.json"
         if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
             return
-        _run_logged(cmd, out, log_dir / f"paper-multi-ppo-{cmd[5]}.log")
+        _run_logged(cmd, out, log_dir / f"paper-multi-{name}.log")
 
     t0 = time.perf_counter()
     with ThreadPoolExecutor(jobs) as ex:
-        list(ex.map(run, rate_commands()))
+        list(ex.map(run, rate_commands(scratch)))
     return time.perf_counter() - t0

@@ -92,26 +92,48 @@ TINY = {"name": "tiny", "slots": 50, "noise": {"model": "markov", "good": 1.0, "
 
 def _tiny(out, **kw):
     cfg = ppo.PPOConfig(level="L3", episodes=kw.pop("episodes", 10), num_envs=8, num_steps=10, num_minibatches=1, anneal_lr=False,
-                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 2), **kw)
+                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 2), codecs="dpcm", **kw)
     return cfg, ppo.train_rate(cfg, out, progress=False, scn=parse(TINY))
 
 
 def test_ppo_improves_on_a_tiny_problem(tmp_path):
-    """The deployed (guarded, mean-rate) policy's held-out LQR cost, before and after 10 episodes."""
-    cfg, card = _tiny(tmp_path)
+    """The paper's recipe (random init): the deployed (guarded, mean-rate) policy's held-out LQR cost, before and
+    after 10 episodes."""
+    cfg, card = _tiny(tmp_path, init="none")
     scn = parse(TINY)
     torch.manual_seed(cfg.seed)  # the weights training started from
-    before = ppo.evaluate(ppo.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn, budget=1.0)
-    trained, _ = ppo.load_agent(tmp_path / "tiny" / "ppo-l3" / "agent.pt", scn)
-    after = ppo.evaluate(trained, cfg, scn, budget=1.0)
-    assert after == card["selected_heldout"]
+    before = ppo.evaluate(ppo.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn)[1.0]
+    trained, _ = ppo.load_agent(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", scn)
+    after = ppo.evaluate(trained, cfg, scn)[1.0]
+    assert after == card["selected_heldout"]["1"]
     assert after["loss"] < 0.8 * before["loss"]
     assert after["bits_per_slot"] <= 1.0 * 1.01
-    assert (tmp_path / "tiny" / "ppo-l3" / "agent.curve.png").is_file()
+    assert (tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.curve.png").is_file()
+    assert not (tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "clone.pt").exists()
 
 
-def test_ppo_resumes_bit_identically(tmp_path, monkeypatch):
-    _tiny(tmp_path / "a", episodes=2, eval_every=1, horizon=20)
+def test_cloned_agent_is_greedy_within_noise(tmp_path):
+    """Behaviour cloning (--init greedy) on the tiny problem: the clone grants what greedy grants, and on held-out
+    episodes of another seed its LQR cost is greedy's within noise (paired)."""
+    _tiny(tmp_path, episodes=1, bc_episodes=10)
+    scn = parse(TINY)
+    tapes = draw_tapes(scn, 11, 32, scn.slots)
+    runs = {}
+    for pol in ("greedy-l3", "bc-l3-dpcm", "ppo-l3-dpcm"):
+        sys_, policy = build(scn, "dpcm", pol, budget=1.0, models=tmp_path)
+        runs[pol] = rollout(sys_, policy, tapes, scn.slots, hash_codewords=False, record=True)
+    g, c = runs["greedy-l3"], runs["bc-l3-dpcm"]
+    assert (c.traj["bits"] == g.traj["bits"]).mean() > 0.98
+    d = (c.cost - g.cost).numpy()
+    assert abs(d.mean()) <= max(3 * d.std(ddof=1) / len(d) ** 0.5, 0.01 * float(g.cost.mean()))
+    assert (c.bits.sum(-1) <= 1.01).all()
+
+
+@pytest.mark.parametrize("init", ["greedy", "none"])
+def test_ppo_resumes_bit_identically(tmp_path, monkeypatch, init):
+    """Killed at its second evaluation (with --init greedy: after cloning), started again: the same weights."""
+    kw = {"episodes": 2, "eval_every": 1, "horizon": 20, "init": init, "bc_episodes": 1}
+    _tiny(tmp_path / "a", **kw)
     calls = {"n": 0}
     real = ppo.evaluate
 
@@ -123,12 +145,14 @@ def test_ppo_resumes_bit_identically(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ppo, "evaluate", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
-        _tiny(tmp_path / "b", episodes=2, eval_every=1, horizon=20)
+        _tiny(tmp_path / "b", **kw)
     monkeypatch.setattr(ppo, "evaluate", real)
-    _tiny(tmp_path / "b", episodes=2, eval_every=1, horizon=20)
-    a = torch.load(tmp_path / "a" / "tiny" / "ppo-l3" / "agent.pt", weights_only=True)["state_dict"]
-    b = torch.load(tmp_path / "b" / "tiny" / "ppo-l3" / "agent.pt", weights_only=True)["state_dict"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    _tiny(tmp_path / "b", **kw)
+    name = ppo.agent_name("L3", "dpcm", init)
+    for file in ("agent.pt",) + (("clone.pt",) if init == "greedy" else ()):
+        a = torch.load(tmp_path / "a" / "tiny" / name / file, weights_only=True)["state_dict"]
+        b = torch.load(tmp_path / "b" / "tiny" / name / file, weights_only=True)["state_dict"]
+        assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_agent_checkpoint_is_checked(tmp_path):
