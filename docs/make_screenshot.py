@@ -3,10 +3,10 @@
     .venv/bin/scc-net run --scenario paper-multi --slots 300 --budget 6 --json --no-progress
     .venv/bin/python docs/make_screenshot.py recordings/<run-id>/run.mcap [--out docs/rerun-view.png]
 
-Needs Debian's `chromium` (apt-get install chromium) and `playwright` from PyPI
-(.venv/bin/pip install playwright; no `playwright install`: the system browser is used). Everything
-stays on 127.0.0.1: `rerun` serves the viewer and the data, Chromium renders on WebGL2 through
-SwiftShader. The first render takes ~20 s on 2 cores, so the page is polled until the plane's
+Needs Debian's `chromium` (apt-get install chromium) and `playwright` (the `test` extra:
+.venv/bin/pip install -e '.[test]'; no `playwright install`: the system browser is used). Everything
+stays on 127.0.0.1: `scc_net.rerun_server.WebServer` serves the viewer and the data, as
+`scc-net view --web` does, and Chromium renders on WebGL2 through SwiftShader. The first render takes ~20 s on 2 cores, so the page is polled until the plane's
 trajectory colours show up and two screenshots in a row agree.
 """
 from __future__ import annotations
@@ -20,38 +20,37 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from scc_net import viewer
+from scc_net.rerun_convert import COLORS, convert, layout_of
+from scc_net.rerun_server import WebServer
 
-CHROMIUM = "/usr/lib/chromium/chromium"
+CHROMIUM = "/usr/bin/chromium"
 
 
 def _marks(png: bytes) -> int:
     """Pixels in the controlled vehicle's true-trajectory colour (the plane has rendered)."""
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    return int((np.abs(a - np.array(viewer.COLORS["ctl", "true"])).sum(axis=2) < 40).sum())
+    return int((np.abs(a - np.array(COLORS["ctl", "true"])).sum(axis=2) < 40).sum())
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("file", type=Path, help="run.mcap (or .rrd)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "rerun-view.png")
-    ap.add_argument("--web-port", type=int, default=19090)
-    ap.add_argument("--grpc-port", type=int, default=19876)
     ap.add_argument("--size", default="1280x800", help="viewport WxH (default: %(default)s)")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the render")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
-    rrd = viewer.convert(args.file, args.file.with_suffix(".rrd") if args.file.suffix != ".rrd" else None)
+    rrd = convert(args.file)
     w, h = (int(v) for v in args.size.split("x"))
-    server = viewer.serve_web(rrd, args.web_port, args.grpc_port)
-    try:
+    with WebServer() as server:
+        server.push(rrd, layout_of(rrd))
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
                                         args=["--disable-gpu", "--enable-unsafe-swiftshader"])
             page = browser.new_page(viewport={"width": w, "height": h})
             page.on("pageerror", lambda e: print(f"pageerror: {e}", file=sys.stderr))
-            page.goto(viewer.web_url(args.web_port, args.grpc_port) + "&renderer=webgl")
+            page.goto(server.url + "&renderer=webgl")
             t0, last, shot = time.time(), None, None
             while time.time() - t0 < args.timeout:
                 time.sleep(3.0)
@@ -64,8 +63,6 @@ def main() -> int:
             else:
                 print("warning: timed out waiting for a stable render; saving the last frame", file=sys.stderr)
             browser.close()
-    finally:
-        viewer.stop(server)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(shot)
     print(f"wrote {args.out}", file=sys.stderr)

@@ -90,8 +90,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="MCAP file for every message and state (default: <out>/<run-id>/run.mcap)")
     run.add_argument("--no-record", action="store_true", help="run without the recorder")
     run.add_argument("--rerun", nargs="?", const="spawn", choices=("spawn", "web"), default=None,
-                     help="stream the run to Rerun: a native viewer (default) or the web viewer on 127.0.0.1")
-    run.add_argument("--rerun-port", type=int, default=9090, metavar="P", help="web viewer port for --rerun web")
+                     help="stream the run to Rerun: a native viewer (default) or the web viewer on 127.0.0.1, "
+                          "served after the run until Ctrl-C or SIGTERM (--port, --grpc-port, --open)")
+    from .viewer import add_port_args
+    add_port_args(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     rp = sub.add_parser("replay", help="republish a recording onto Zenoh, or --verify it offline", description=(
@@ -237,6 +239,13 @@ def run_emulation(args: argparse.Namespace) -> dict:
     from .emulator import new_run_id, run
     from .service import RunSpec
 
+    if args.rerun == "web":
+        from .viewer import check_port_args
+        check_port_args(args)  # before the slow part
+    else:
+        for flag, given in (("--port", args.port), ("--grpc-port", args.grpc_port), ("--open", args.open)):
+            if given:
+                raise ValueError(f"{flag}: only with --rerun web")
     scn = load(args.scenario)
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1:
@@ -259,20 +268,32 @@ def run_emulation(args: argparse.Namespace) -> dict:
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget, models=str(args.models.resolve()) if args.models else None,
     )
+    if args.rerun != "web":
+        return _run_with_view(args, spec, scn, system, run)
+    from .rerun_server import signals_interrupt
+
+    with signals_interrupt():  # SIGTERM/SIGHUP unwind as Ctrl-C does: the server is stopped
+        return _run_with_view(args, spec, scn, system, run)
+
+
+def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | None:
+    """The run, streamed to Rerun with --rerun; with --rerun web, serve the view after it until Ctrl-C."""
     live = None
     if args.rerun:
-        from .viewer import LiveView
-        live = LiveView(spec, scn, mode=args.rerun, web_port=args.rerun_port)
-        if args.rerun == "web":
-            print(f"rerun: {live.url}", file=sys.stderr)
+        from .rerun_live import LiveView
+        live = LiveView(spec, scn, mode=args.rerun, web_port=args.port,
+                        grpc_port=args.grpc_port if args.rerun == "web" else None)
+        if live.server is not None:
+            print(f"rerun: {live.url}", file=sys.stderr, flush=True)
     try:
         out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live)
         m = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget, **out}
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
-        if args.rerun == "web":  # show the result, then keep serving the view until Ctrl-C
+        if live is not None and live.server is not None:  # show the result, then keep serving the view
             _emit(m, args.json)
-            print(f"rerun: serving {live.url} until Ctrl-C", file=sys.stderr)
+            from .viewer import announce
             live.close(keep_serving=True)
+            announce(live.server, "rerun", args.open)
             live.wait()
             return None
         return m

@@ -23,7 +23,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from .recording import Recording, read  # noqa: E402
+from .recording import Recording, output_dir, read  # noqa: E402
 
 CTL, UNCTL = "tab:blue", "tab:red"  # as in the paper's Fig. 3
 BAD = "#fbd3bd"  # shading of slots in the bad noise state
@@ -286,7 +286,8 @@ def add_plot_parser(subparsers) -> argparse.ArgumentParser:
         "plotted up to its last complete slot."))
     p.add_argument("file", type=Path, metavar="FILE", help="a run.mcap, or a run folder holding one")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="folder for the PNG files (default: the recording's folder)")
+                   help="folder for the PNG files (default: the recording's folder; for a shipped sample, "
+                        "~/.cache/scc-net/samples/NAME/)")
     return p
 
 
@@ -304,7 +305,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         if rec.truncated:
             print(f"scc-net: warning: {path}: truncated recording, plotting {rec.complete_slots} complete slots "
                   f"({rec.truncated})", file=sys.stderr)
-        written = plot_recording(rec, args.out if args.out is not None else path.parent)
+        written = plot_recording(rec, args.out if args.out is not None else output_dir(path))
     except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
         msg = str(e) if isinstance(e, ValueError) else f"{path}: {type(e).__name__}: {e}"
         print(f"scc-net: error: {msg}", file=sys.stderr)

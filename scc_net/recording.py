@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import platform
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,17 @@ from mcap.writer import CompressionType, Writer
 from . import __version__, wire
 
 PROFILE = "scc-net"
+SAMPLES = Path(__file__).resolve().parents[1] / "recordings" / "samples"  # shipped, tracked by git
+
+
+def output_dir(recording: Path | str) -> Path:
+    """Where files derived from a recording (its .rrd, its plots) go by default: next to a user's run;
+    for a shipped sample, $XDG_CACHE_HOME/scc-net/samples/<name>/, so the checkout gets no stray file."""
+    path = Path(recording).resolve()
+    if not path.is_relative_to(SAMPLES):
+        return path.parent
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "scc-net" / "samples" / path.stem
 _B64 = {"type": "string", "contentEncoding": "base64"}
 _VEC = {"type": "array", "items": {"type": "number"}}
 

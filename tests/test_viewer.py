@@ -1,7 +1,14 @@
-"""Rerun views (`scc_net.viewer`): MCAP -> .rrd, read back with Rerun's own reader; the live stream."""
+"""Rerun views: MCAP -> .rrd (`rerun_convert`, read back with Rerun's own reader), the live stream
+(`rerun_live`), the served viewer (`rerun_server`) and `scc-net view` (`viewer`)."""
 from __future__ import annotations
 
+import os
+import shutil
+import signal
 import socket
+import subprocess
+import sys
+import time
 import urllib.request
 from pathlib import Path
 
@@ -9,11 +16,14 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from scc_net import recording, viewer
+from scc_net import cli, recording, rerun_server, viewer
+from scc_net import rerun_convert as conv
+from scc_net.rerun_live import LiveView
 
 from .conftest import RECORDED_SLOTS
 
 SLOTS = RECORDED_SLOTS
+SAMPLE = recording.SAMPLES / "paper-multi-dpcm-b6.mcap"
 S = 4  # paper-multi
 
 
@@ -43,7 +53,7 @@ def _read(rrd: Path) -> tuple[dict[str, int], dict[str, list], set[str], list]:
 
 
 def _entities() -> list[str]:
-    paths = [f"/plane/{v}/{k}" for v in viewer.VEHICLES for k in (*viewer.KINDS, "now")]
+    paths = [f"/plane/{v}/{k}" for v in conv.VEHICLES for k in (*conv.KINDS, "now")]
     paths += [f"/bits/{w}/{s}" for w in ("granted", "admitted") for s in range(S)]
     paths += ["/queue/V", "/cost/lqr", "/error/est"] + [f"/noise/{s}" for s in range(S)]
     return paths
@@ -52,7 +62,7 @@ def _entities() -> list[str]:
 def test_convert_has_every_entity_with_a_row_per_slot(run_mcap, tmp_path):
     rec = recording.read(run_mcap)
     assert rec.truncated is None and rec.complete_slots == SLOTS
-    rrd = viewer.to_rerun(rec, tmp_path / "run.rrd")
+    rrd = conv.to_rerun(rec, tmp_path / "run.rrd")
     rows, cols, static, stores = _read(rrd)
     assert [(s.application_id, s.recording_id) for s in stores] == [("scc-net", rec.spec["run_id"])]
     for path in _entities():
@@ -113,9 +123,9 @@ def test_missing_or_corrupt_file_is_a_clear_error(tmp_path, capsys):
 def test_live_stream_equals_conversion(run_mcap, tmp_path):
     """Feeding the recorded wire messages to LiveView gives the same entities and values as to_rerun."""
     rec = recording.read(run_mcap)
-    bulk = viewer.to_rerun(rec, tmp_path / "bulk.rrd")
+    bulk = conv.to_rerun(rec, tmp_path / "bulk.rrd")
     live = tmp_path / "live.rrd"
-    view = viewer.LiveView(rec.spec, mode="save", save=live, flush_s=0.0)  # every slot its own send
+    view = LiveView(rec.spec, mode="save", save=live, flush_s=0.0)  # every slot its own send
     for r in rec.records:
         view.on_message(f"scc/{rec.spec['run_id']}/{r.topic}", r.raw)
     view.close()
@@ -132,36 +142,157 @@ def test_granted_bits_per_scheme():
     spec = {"run_id": "x", "scheme": "dpcm", "scenario": {"dt": 0.1, "sensors": [
         {"n_z": 2, "n_y": 20, "c_seed": 1}, {"n_z": 1, "C": [[0.0] * 8] * 3}]}}
     r = np.array([[3, 1], [0, 2]])
-    np.testing.assert_array_equal(viewer.RunInfo.from_spec(spec).granted_bits(r), [[6, 1], [0, 2]])
-    uc = viewer.RunInfo.from_spec({**spec, "scheme": "uc"})
+    np.testing.assert_array_equal(conv.RunInfo.from_spec(spec).granted_bits(r), [[6, 1], [0, 2]])
+    uc = conv.RunInfo.from_spec({**spec, "scheme": "uc"})
     np.testing.assert_array_equal(uc.granted_bits(r), [[1280, 192], [1280, 192]])
-    np.testing.assert_array_equal(viewer.RunInfo.from_spec({**spec, "scheme": "none"}).granted_bits(r), 0)
+    np.testing.assert_array_equal(conv.RunInfo.from_spec({**spec, "scheme": "none"}).granted_bits(r), 0)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def test_web_viewer_serves_on_loopback_without_analytics(run_mcap, tmp_path, monkeypatch):
+def _children(pid: int) -> list[int]:
+    return [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+
+
+def test_web_server_on_loopback_offline_idle_and_without_a_browser(run_mcap, tmp_path, monkeypatch):
+    """The served page is patched and fenced by a CSP; a served file costs (almost) no CPU; rerun opens no
+    browser; two servers with default ports run side by side; nothing listens off loopback."""
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # where Rerun would keep analytics state
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "home" / ".config"))
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "home" / ".local" / "share"))
-    rrd = viewer.to_rerun(run_mcap, tmp_path / "run.rrd")
-    web, grpc = _free_port(), _free_port()
-    proc = viewer.serve_web(rrd, web, grpc)
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
-            assert r.status == 200 and b"rerun" in r.read().lower()
-        for port in (web, grpc):  # nothing listens on other interfaces
+    rrd = conv.to_rerun(run_mcap, tmp_path / "run.rrd")
+    with rerun_server.WebServer() as srv, rerun_server.WebServer() as other:
+        assert len({srv.web_port, srv.grpc_port, other.web_port, other.grpc_port}) == 4
+        srv.push(rrd, conv.layout_of(rrd))
+        with urllib.request.urlopen(srv.url, timeout=10) as r:
+            page, csp = r.read(), r.headers["Content-Security-Policy"]
+        assert b"re_viewer" in page and b"fonts.googleapis.com" not in page and b"fonts.gstatic.com" not in page
+        assert f"connect-src 'self' http://127.0.0.1:{srv.grpc_port} " in csp and "default-src 'self'" in csp
+        assert "hide_welcome_screen" in srv.url
+        time.sleep(2.0)  # past the file's import
+        pid = srv.proc.pid
+        t0 = _cpu_s(pid)
+        time.sleep(3.0)
+        idle = _cpu_s(pid) - t0
+        assert idle < 0.3, f"rerun used {idle:.2f} CPU s in 3 s serving a file with no browser connected"
+        assert _children(pid) == [], "rerun started a child (a browser?)"
+        ip = socket.gethostbyname(socket.gethostname())
+        for port in (srv.web_port, srv.grpc_port):  # nothing listens on other interfaces
+            if ip.startswith("127."):
+                break
             with socket.socket() as s:
                 s.settimeout(0.5)
-                ip = socket.gethostbyname(socket.gethostname())
-                if ip.startswith("127."):
-                    continue
                 assert s.connect_ex((ip, port)) != 0
-    finally:
-        viewer.stop(proc)
-    assert proc.poll() is not None
+    assert srv.proc is None and rerun_server.port_free(srv.web_port) and rerun_server.port_free(srv.grpc_port)
     assert not list((tmp_path / "home").rglob("analytics*"))
+
+
+def test_patch_index_strips_external_fonts():
+    html = (b'<head><link rel="preconnect" href="https://fonts.googleapis.com" />\n<link\n  href="https://fonts.'
+            b'googleapis.com/css2?family=Inter" rel="stylesheet" /><link rel="icon" href="favicon.svg"></head>')
+    assert rerun_server.patch_index(html) == b'<head>\n<link rel="icon" href="favicon.svg"></head>'
+
+
+def _view(args: list[str], tmp_path: Path) -> subprocess.Popen:
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "scc_net", "view", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _served(proc: subprocess.Popen) -> int:
+    """Wait for the printed URL; returns rerun's pid (the serving command's only child)."""
+    line = proc.stdout.readline()
+    assert line.startswith("http://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
+    kids = _children(proc.pid)
+    assert len(kids) == 1, kids
+    return kids[0]
+
+
+def _gone(pid: int, timeout: float = 10.0) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                return True  # exited, not reaped yet
+        except FileNotFoundError:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_view_web_stops_its_server_on_sigterm_and_sighup(sig, tmp_path):
+    proc = _view([str(SAMPLE), "--web"], tmp_path)
+    try:
+        rerun_pid = _served(proc)
+        proc.send_signal(sig)
+        assert proc.wait(15) == 0, proc.stderr.read()  # unwound and stopped the server, not killed
+        assert _gone(rerun_pid)
+    finally:
+        proc.kill()
+
+
+def test_server_dies_with_a_killed_parent(tmp_path):
+    """Even SIGKILL, which no handler sees, leaves no rerun behind (the kernel's parent-death signal)."""
+    proc = _view([str(SAMPLE), "--web"], tmp_path)
+    try:
+        rerun_pid = _served(proc)
+        proc.kill()
+        proc.wait(5)
+        assert _gone(rerun_pid), "rerun outlived its killed parent"
+    finally:
+        proc.kill()
+
+
+def test_taken_port_fails_before_the_conversion(tmp_path, capsys):
+    mcap = tmp_path / "run.mcap"
+    shutil.copy(SAMPLE, mcap)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert viewer.main([str(mcap), "--web", "--grpc-port", str(port)]) == 2
+    err = capsys.readouterr().err
+    assert f"--grpc-port {port}: 127.0.0.1:{port} is in use" in err and err.count("\n") == 1
+    assert not mcap.with_suffix(".rrd").exists()  # nothing converted
+
+
+def test_run_view_flags_need_rerun_web(capsys):
+    assert cli.main(["run", "--slots", "3", "--port", "9999"]) == 2
+    assert "--port: only with --rerun web" in capsys.readouterr().err
+    assert cli.main(["run", "--slots", "3", "--rerun", "web", "--grpc-port", "70000"]) == 2
+    assert "--grpc-port 70000: expected a port in 0..65535" in capsys.readouterr().err
+
+
+def test_shipped_sample_outputs_go_to_the_cache(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    before = sorted(recording.SAMPLES.iterdir())
+    assert viewer.main([str(SAMPLE), "--no-open"]) == 0
+    assert cli.main(["plot", str(SAMPLE)]) == 0
+    assert sorted(recording.SAMPLES.iterdir()) == before
+    out = tmp_path / "scc-net" / "samples" / SAMPLE.stem
+    assert {p.name for p in out.iterdir()} == {SAMPLE.stem + ".rrd", "trajectories.png", "bits.png", "cost.png"}
+    assert recording.output_dir(tmp_path / "mine" / "run.mcap") == tmp_path / "mine"  # a user's run: beside it
+
+
+def test_colours_are_the_plots_and_equal_grants_stay_visible():
+    from matplotlib.colors import to_rgb
+
+    from scc_net import plots
+
+    rgb = lambda c: tuple(round(255 * v) for v in to_rgb(c))  # noqa: E731
+    assert conv.CTL == rgb(plots.CTL) and conv.UNCTL == rgb(plots.UNCTL) and conv.BAD == rgb(plots.BAD)
+    assert conv.COLORS["ctl", "true"] == conv.CTL and conv.COLORS["unctl", "true"] == conv.UNCTL
+    widths = [conv.bits_width(s, 4) for s in range(4)]
+    assert widths == sorted(widths, reverse=True) and len(set(widths)) == 4  # nested, none hidden
+
+
+def test_plane_bounds_frame_every_path():
+    pts = np.array([[-3.0, 1.0], [5.0, 2.0], [0.0, -7.0]])
+    (x0, x1), (y0, y1) = conv.plane_bounds(pts)
+    assert x0 < -3 and x1 > 5 and y0 < -2 and y1 > 7  # the view's y is flipped
+    assert conv.plane_bounds(np.empty((0, 2))) is None
