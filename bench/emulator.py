@@ -37,15 +37,15 @@ async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int) -> No
     names = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
     node = Node(run_id, role, connect=[endpoint])
     if role == "plant":
-        ins = [Inbox(node, "u")]
+        ins = [Inbox(node, "u", slots)]
     elif role.startswith("sensor-"):
-        ins = [Inbox(node, f"obs/{role[7:]}")]
+        ins = [Inbox(node, f"obs/{role[7:]}", slots)]
     elif role == "link":
-        ins = [Inbox(node, f"tx/{s}") for s in range(S)]
+        ins = [Inbox(node, f"tx/{s}", slots) for s in range(S)]
     elif role == "fusion":
-        ins = [Inbox(node, f"rx/{s}") for s in range(S)]
+        ins = [Inbox(node, f"rx/{s}", slots) for s in range(S)]
     else:
-        ins = [Inbox(node, "est")]
+        ins = [Inbox(node, "est", slots)]
     start = node.inbox("start")
     await node.announce([n for n in names if n != role] + ["launcher"])
     await start.get()

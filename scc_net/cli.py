@@ -307,18 +307,20 @@ def run_recording_cmd(args: argparse.Namespace) -> int:
 
     if not args.file.is_file():
         raise ValueError(f"{args.file}: no such file")
-    rec = recording.read(args.file)
-    if rec.truncated:
-        print(f"scc-net: warning: {args.file} is incomplete: {rec.truncated}; "
-              f"using the {rec.complete_slots} complete slots", file=sys.stderr)
-    if args.cmd == "info":
-        m = replay.info(rec)
-    elif args.verify:
-        m = replay.verify(rec)
+    if args.cmd == "info" or args.verify:  # one pass over the file, a slot at a time
+        rec = recording.Stream(args.file)
+        m = replay.info(rec) if args.cmd == "info" else replay.verify(rec)
     else:
+        rec = recording.read(args.file)
         topics = args.topics.split(",") if args.topics else None
         m = {"published": replay.replay(rec, args.speed, topics, args.loop, args.run_id, args.listen, args.connect,
                                         args.wait_for)}
+    if rec.damaged:
+        print(f"scc-net: {'error' if args.cmd == 'replay' and args.verify else 'warning'}: {args.file} is "
+              f"{rec.truncated}", file=sys.stderr)
+    elif rec.truncated:
+        print(f"scc-net: warning: {args.file} is incomplete: {rec.truncated}; "
+              f"using the {rec.complete_slots} complete slots", file=sys.stderr)
     _emit(m, args.json)
     return 0 if m.get("ok", True) else 1
 

@@ -9,6 +9,7 @@ service dies). Logs: <out>/<run-id>/logs/<service>.log, each line with the run i
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import os
 import secrets
 import signal
@@ -55,58 +56,137 @@ def commands(spec_path: Path, n_sensors: int, record: bool) -> dict[str, list[st
 
 
 @dataclass
+class _Slot:
+    """One slot's pieces, held only until the slot is folded into the sums."""
+
+    truth: np.ndarray | None = None  # x (8) and the stage cost
+    x_hat: np.ndarray | None = None
+    obs: dict[int, np.ndarray] = field(default_factory=dict)
+    tx: dict[int, bytes] = field(default_factory=dict)  # payloads of the codewords as sent (b"" if malformed)
+    rx: dict[int, tuple[int, wire.RxStatus]] = field(default_factory=dict)  # bits, status
+    decoded: dict[int, np.ndarray] = field(default_factory=dict)  # [sent, ŷ...]
+
+
+@dataclass
 class Collected:
-    """What the launcher hears, by slot."""
+    """What the launcher hears, reduced as it arrives to the running sums the metrics need.
+
+    Slot t is folded into the sums, in slot order, once all its messages are in (its delayed codewords'
+    ŷ come d slots later), and then forgotten: memory holds the slots still in flight, not the run.
+    Messages for slots outside 0..slots-1 or already folded are ignored: the link counts garbage.
+    """
 
     slots: int
-    S: int
-    truth: dict[int, np.ndarray] = field(default_factory=dict)
-    estimate: dict[int, np.ndarray] = field(default_factory=dict)
-    obs: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
-    tx: dict[tuple[int, int], bytes] = field(default_factory=dict)
-    rx: dict[tuple[int, int], tuple[int, wire.RxStatus]] = field(default_factory=dict)  # by origin slot: bits, status
-    decoded: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)  # by origin slot: [s, sent, ŷ...]
-    expected_decoded: int = 0
+    n_y: list[int]  # per sensor
+    delays: list[int]  # per sensor, in slots: slot t of sensor s is decoded iff t + delay < slots
     stats: dict[str, dict] = field(default_factory=dict)
+    pending: dict[int, _Slot] = field(default_factory=dict)
+    folded: int = 0  # slots 0..folded-1 are in the sums
+    tx_seen: list[int] = field(default_factory=list)  # per sensor: codewords seen (garbage is placed by arrival)
+    cost: float = 0.0
+    est: torch.Tensor = field(default_factory=lambda: torch.zeros(1, dtype=torch.float64))
+    rec: torch.Tensor | None = None
+    bits: np.ndarray | None = None
+    words: "hashlib._Hash" = field(default_factory=hashlib.sha256)
+
+    def __post_init__(self) -> None:
+        S = len(self.n_y)
+        self.tx_seen = [0] * S
+        self.rec = torch.zeros(1, S, dtype=torch.float64)
+        self.bits = np.zeros(S)
+
+    @property
+    def S(self) -> int:
+        return len(self.n_y)
+
+    def slot(self, t: int) -> _Slot | None:
+        """Slot t's holder, or None for a slot that is outside the run or already folded."""
+        if not self.folded <= t < self.slots:
+            return None
+        return self.pending.setdefault(t, _Slot())
+
+    def _ready(self, t: int) -> bool:
+        p = self.pending.get(t)
+        S = self.S
+        return (p is not None and p.truth is not None and p.x_hat is not None and len(p.obs) == S
+                and len(p.tx) == S and len(p.rx) == S
+                and all(s in p.decoded for s in range(S) if t + self.delays[s] < self.slots))
+
+    def fold_ready(self) -> None:
+        while self.folded < self.slots and self._ready(self.folded):
+            self._fold()
+
+    def _fold(self) -> None:
+        """Add the oldest pending slot to the sums, as the simulator does; missing pieces count as nothing."""
+        t = self.folded
+        p = self.pending.pop(t, None) or _Slot()
+        if p.truth is not None and p.x_hat is not None:
+            x, x_hat = torch.as_tensor(p.truth[:8]).unsqueeze(0), torch.as_tensor(p.x_hat).unsqueeze(0)
+            y_hats, ys = [], []
+            for s in range(self.S):
+                d = p.decoded.get(s)  # never decoded (still in flight at the end): ŷ = 0
+                sent = d is not None and d[0] > 0
+                y_hats.append(torch.as_tensor(d[1:] if sent else np.zeros(self.n_y[s])).unsqueeze(0))
+                ys.append(torch.as_tensor(p.obs.get(s, np.zeros(self.n_y[s]))).unsqueeze(0))
+            e, r = slot_errors(x, x_hat, ys, y_hats)
+            self.cost += float(p.truth[8])
+            self.est, self.rec = self.est + e, self.rec + r
+        for s in range(self.S):
+            self.words.update(p.tx.get(s, b""))
+            n_bits, status = p.rx.get(s, (0, wire.RxStatus.EMPTY))  # absent: a cut recording
+            if status in SPENT:
+                self.bits[s] += n_bits
+        self.folded += 1
 
     def complete(self) -> bool:
-        n = self.slots
-        return (len(self.truth) == n and len(self.estimate) == n and len(self.obs) == n * self.S
-                and len(self.tx) == n * self.S and len(self.rx) == n * self.S
-                and len(self.decoded) == self.expected_decoded
-                and {"link", "plant", "fusion"} <= set(self.stats))
+        return self.folded == self.slots and {"link", "plant", "fusion"} <= set(self.stats)
 
 
 def _ingest(c: Collected, key: str, data: bytes) -> None:
+    """Take one message into `c` and fold what it completes; anything malformed, or for a slot outside the
+    run, is ignored."""
     topic = key.split("/", 2)[2]
+    S = c.S
     try:
         if topic == "plant/truth":
-            slot, v = wire.decode_floats(data, wire.T.TRUTH)
-            c.truth[slot] = v
+            slot, v = wire.decode_floats(data, wire.T.TRUTH, 20)
+            if p := c.slot(slot):
+                p.truth = np.append(v[:8], v[18])
         elif topic == "fusion/estimate":
-            slot, v = wire.decode_floats(data, wire.T.ESTIMATE)
-            c.estimate[slot] = v
+            slot, v = wire.decode_floats(data, wire.T.ESTIMATE, 72 + S)
+            if p := c.slot(slot):
+                p.x_hat = v[:8]
         elif topic.startswith("plant/obs/"):
             slot, s, _, y = wire.decode_obs(data)
-            c.obs[(slot, s)] = y
+            if s < S and len(y) == c.n_y[s] and (p := c.slot(slot)):
+                p.obs[s] = y
         elif topic.startswith("sensor/") and topic.endswith("/tx"):
             s = int(topic.split("/")[1])
+            if s >= S:
+                return
+            slot = c.tx_seen[s]  # a sensor sends one message per slot, in order: place it by arrival
+            c.tx_seen[s] += 1
             try:
-                slot = wire.decode_codeword(data).slot
+                cw = wire.decode_codeword(data)
+                payload = cw.payload if cw.slot == slot else b""
             except wire.WireError:
-                slot = len([k for k in c.tx if k[1] == s])  # garbage: count it in arrival order
-            c.tx[(slot, s)] = data
+                payload = b""  # garbage sends no codeword
+            if p := c.slot(slot):
+                p.tx[s] = payload
         elif topic.startswith("link/rx/"):
             cw, status, _ = wire.decode_rx(data)
-            if cw.slot != wire.NO_SLOT:
-                c.rx[(cw.slot, cw.sensor)] = (cw.bits, status)
+            if cw.sensor < S and (p := c.slot(cw.slot)):  # NO_SLOT is outside the run
+                p.rx[cw.sensor] = (cw.bits, status)
         elif topic == "fusion/decoded":
             slot, v = wire.decode_floats(data, wire.T.DECODED)
-            c.decoded[(slot, int(v[0]))] = v[1:]
+            s = int(v[0]) if len(v) >= 2 and 0 <= v[0] < S else None
+            if s is not None and len(v) == 2 + c.n_y[s] and (p := c.slot(slot)):
+                p.decoded[s] = v[1:]
         elif topic.endswith("/stats"):
             c.stats[topic.split("/")[0]] = wire.decode_json(data)[1]
     except (wire.WireError, ValueError):
         pass  # the launcher only observes; the link counts malformed traffic
+    c.fold_ready()
 
 
 # Bits that count against the budget: what the shim let onto the link (a codeword the link then
@@ -114,48 +194,32 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
 SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wire.RxStatus.IN_FLIGHT)
 
 
-def summarize(c: Collected, scn: Scenario, seed: int) -> dict:
-    """The metrics JSON of `scc-net sim`, computed with the simulator's own error functions.
+def collector(scn: Scenario, slots: int) -> Collected:
+    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors])
+
+
+def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
+    """The metrics JSON of `scc-net sim` over the first `slots` slots (default all), computed with the
+    simulator's own error functions; slots not complete yet are folded with what they have.
 
     `codewords_sha256` covers the codewords as the sensors sent them, in slot and sensor order.
     """
-    T, S = c.slots, c.S
-    cost = torch.zeros(1, dtype=torch.float64)
-    est = torch.zeros(1, dtype=torch.float64)
-    rec = torch.zeros(1, S, dtype=torch.float64)
-    bits = torch.zeros(1, S, dtype=torch.float64)
-    words = bytearray()
-    n_y = [sen.n_y for sen in scn.sensors]
-    for t in range(T):
-        tr, es = c.truth[t], c.estimate[t]
-        x, x_hat = torch.as_tensor(tr[:8]).unsqueeze(0), torch.as_tensor(es[:8]).unsqueeze(0)
-        y_hats = []
-        for s in range(S):
-            d = c.decoded.get((t, s))  # never decoded (still in flight at the end): ŷ = 0
-            sent = d is not None and d[0] > 0
-            y_hats.append(torch.as_tensor(d[1:] if sent else np.zeros(n_y[s])).unsqueeze(0))
-        ys = [torch.as_tensor(c.obs[(t, s)]).unsqueeze(0) for s in range(S)]
-        e, r = slot_errors(x, x_hat, ys, y_hats)
-        cost = cost + float(tr[18])
-        est, rec = est + e, rec + r
-        for s in range(S):
-            try:
-                words += wire.decode_codeword(c.tx.get((t, s), b"")).payload
-            except wire.WireError:
-                pass
-            n_bits, status = c.rx.get((t, s), (0, wire.RxStatus.EMPTY))  # absent: a cut recording
-            if status in SPENT:
-                bits[0, s] += n_bits
-    ro = Rollout(cost=cost / T, est=est / T, rec=rec / T, bits=bits / T, codewords=[words], traj=None)
-    return metrics(ro, seed, T)
+    T = c.slots if slots is None else slots
+    c.fold_ready()
+    while c.folded < T:
+        c._fold()
+    ro = Rollout(cost=torch.tensor([c.cost / T], dtype=torch.float64), est=c.est / T, rec=c.rec / T,
+                 bits=torch.as_tensor(c.bits / T).unsqueeze(0), codewords=None, traj=None)
+    out = metrics(ro, seed, T)
+    out["codewords_sha256"] = c.words.hexdigest()
+    return out
 
 
 async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[str], progress: bool, live=None) -> dict:
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
     node = Node(spec.run_id, "launcher", listen=listen, connect=[])
-    col = Collected(spec.slots, scn.S)
-    col.expected_decoded = sum(max(0, spec.slots - sen.link.delay) for sen in scn.sensors)
+    col = collector(scn, spec.slots)
     inbox = node.inbox("**")
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -192,15 +256,15 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
                     key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
                 except asyncio.TimeoutError:
                     if time.time() - last > 60:
-                        missing = spec.slots - len(col.truth)
-                        raise TimeoutError(f"run stalled: {missing} slots without a plant update for 60 s") from None
+                        raise TimeoutError(f"run stalled: slot {col.folded} of {spec.slots} incomplete, "
+                                           "no message for 60 s") from None
                     continue
                 last = time.time()
-                n = len(col.truth)
+                n = col.folded
                 _ingest(col, key, data)
                 if live is not None:
                     live.on_message(key, data)
-                bar.update(len(col.truth) - n)
+                bar.update(col.folded - n)
 
         await _first(collect(), watcher)
         bar.close()
@@ -213,7 +277,7 @@ async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[st
         node.close()
         for f in logs:
             f.close()
-    out = summarize(col, scn, spec.seed)
+    out = summarize(col, spec.seed)
     out["shim"] = col.stats["link"]["sensors"]
     plant = col.stats["plant"]
     out["control_misses"] = plant["control_misses"]

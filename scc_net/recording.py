@@ -23,6 +23,7 @@ from typing import Any, Iterator
 import numpy as np
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC as MAGIC
 from mcap.writer import CompressionType, Writer
 
 from . import __version__, wire
@@ -128,7 +129,7 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
             out["u"] = v.tolist()
         else:
             out["slot"], out["body"] = wire.decode_json(data)
-    except (wire.WireError, ValueError, IndexError):
+    except (wire.WireError, ValueError, IndexError, OverflowError):  # OverflowError: int(inf)
         out.setdefault("slot", -1)
         out["malformed"] = True
     return out
@@ -191,7 +192,7 @@ class Record:
 
 @dataclass
 class Recording:
-    """A run as read back: its spec, metadata and messages, and where reading stopped if it had to."""
+    """A run as read back whole: its spec, metadata and messages, and where reading stopped if it had to."""
 
     path: Path
     spec: dict
@@ -199,6 +200,10 @@ class Recording:
     records: list[Record]
     truncated: str | None = None  # None for a complete file, else what went wrong and where
     complete_slots: int = 0  # slots whose truth, estimate and control are all in the file
+    damaged: bool = False  # the problem is damage before the end, not a clean cut of the tail
+
+    def __iter__(self) -> Iterator[Record]:
+        return iter(self.records)
 
     def topic(self, prefix: str) -> Iterator[Record]:
         return (r for r in self.records if r.topic.startswith(prefix))
@@ -238,32 +243,103 @@ class Recording:
         return out
 
 
-def read(path: Path | str) -> Recording:
-    """Read an MCAP recording sequentially; a truncated or corrupt tail ends reading, not the program."""
-    path = Path(path)
-    records: list[Record] = []
-    channels: dict[int, str] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    truncated = None
-    with open(path, "rb") as f:
+class _Prefix:
+    """How many slots 0..n-1 have all been seen, holding only the slots seen ahead of n."""
+
+    def __init__(self) -> None:
+        self.n, self.ahead = 0, set()
+
+    def add(self, slot: int) -> None:
+        if slot >= self.n:
+            self.ahead.add(slot)
+        while self.n in self.ahead:
+            self.ahead.remove(self.n)
+            self.n += 1
+
+
+_COMPLETE = ("plant/truth", "fusion/estimate", "controller/u")  # a slot with all three is complete
+
+
+class Stream:
+    """A recording read front to back once, one chunk (one slot) in memory at a time.
+
+    The spec and metadata are read on opening (the recorder writes them first); iterating yields the
+    messages. When iteration stops early, `truncated` says why and where, and `damaged` tells damage
+    before the end (a CRC or decompression error with more data after it, or any error in a file that
+    has its closing magic) from a clean cut of the tail (a killed run), which reading can only find at
+    the very end of the file. `complete_slots` counts, as far as read, the slots whose truth, estimate
+    and control are all in.
+    """
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        self.size = self.path.stat().st_size
+        self.truncated: str | None = None
+        self.damaged = False
+        self.metadata: dict[str, dict[str, str]] = {}
+        self._channels: dict[int, str] = {}
+        self._done = {k: _Prefix() for k in _COMPLETE}
+        self._read = 0
+        self._f = open(self.path, "rb")
+        self._f.seek(max(0, self.size - len(MAGIC)))
+        self._finished = self._f.read() == MAGIC and self.size > 2 * len(MAGIC)
+        self._f.seek(0)
+        # Lengths are bounded by the file's: a damaged length fails at once instead of allocating it.
+        self._records = StreamReader(self._f, validate_crcs=True, record_size_limit=self.size).records
+        self._early: list[Record] = []  # messages met before the run metadata (none in scc-net's files)
+        self._gen = self._pull()
+        for rec in self._gen:
+            if rec is not None:
+                self._early.append(rec)
+            if "run" in self.metadata:
+                break
+        if "run" not in self.metadata:
+            self._f.close()
+            raise ValueError(f"{self.path}: not an scc-net recording (no run metadata could be read)")
+        self.spec: dict = json.loads(self.metadata["run"]["spec"])
+
+    @property
+    def complete_slots(self) -> int:
+        return min(p.n for p in self._done.values())
+
+    def _pull(self) -> Iterator[Record | None]:
+        """Records as they come (None for what is not a message); a read error ends them and is classified."""
         try:
-            for rec in StreamReader(f, validate_crcs=True).records:
+            for rec in self._records:
                 if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
+                    self._channels[rec.id] = rec.topic
                 elif isinstance(rec, Message):
-                    records.append(Record(channels[rec.channel_id], rec.log_time, rec.publish_time,
-                                          json.loads(rec.data)))
+                    r = Record(self._channels[rec.channel_id], rec.log_time, rec.publish_time, json.loads(rec.data))
+                    self._read += 1
+                    if r.topic in self._done and isinstance(r.body.get("slot"), int):
+                        self._done[r.topic].add(r.body["slot"])
+                    yield r
+                    continue
                 elif isinstance(rec, Metadata):
-                    metadata[rec.name] = dict(rec.metadata)
+                    self.metadata[rec.name] = dict(rec.metadata)
+                yield None
         except Exception as e:  # noqa: BLE001 - any damage ends reading; what was read stands
-            truncated = f"{type(e).__name__}: {e}".strip() or type(e).__name__
-            truncated += f" (after {len(records)} messages, at byte {f.tell()} of {path.stat().st_size})"
-    if "run" not in metadata:
-        raise ValueError(f"{path}: not an scc-net recording (no run metadata could be read)")
-    spec = json.loads(metadata["run"]["spec"])
-    done = {prefix: {r.body.get("slot") for r in records if r.topic == prefix}
-            for prefix in ("plant/truth", "fusion/estimate", "controller/u")}
-    complete = 0
-    while all(complete in s for s in done.values()):
-        complete += 1
-    return Recording(path, spec, metadata, records, truncated, complete)
+            at = self._f.tell()
+            self.damaged = self._finished or at < self.size
+            what = f"{type(e).__name__}: {e}".strip(": ")
+            where = f"after {self._read} messages, at byte {at} of {self.size}"
+            self.truncated = (f"damaged at slot {self.complete_slots} ({what}; {where})" if self.damaged
+                              else f"{what} ({where})")
+        finally:
+            self._f.close()
+
+    def __iter__(self) -> Iterator[Record]:
+        yield from self._early
+        self._early = []
+        for rec in self._gen:
+            if rec is not None:
+                yield rec
+
+
+def read(path: Path | str) -> Recording:
+    """Read a whole MCAP recording into memory; a truncated or corrupt tail ends reading, not the program.
+    (`Stream` reads one slot at a time, for long files.)"""
+    stream = Stream(path)
+    records = list(stream)
+    return Recording(stream.path, stream.spec, stream.metadata, records, stream.truncated, stream.complete_slots,
+                     stream.damaged)

@@ -8,6 +8,8 @@
   Kalman filter and controller, offline, and checks every decoded ŷ, estimate,
   covariance and control against the record, bit for bit.
 - `info` summarizes a recording: scenario, duration, channels, bits, metrics.
+
+`verify` and `info` take a `recording.Stream` (one slot in memory at a time) or a whole `Recording`.
 """
 from __future__ import annotations
 
@@ -19,92 +21,130 @@ import numpy as np
 import torch
 
 from . import wire
-from .emulator import Collected, _ingest, summarize
+from .emulator import _ingest, collector, summarize
 from .fusion import FusionCentre
 from .plant import mv
-from .recording import Recording
+from .recording import Recording, Stream
 from .rng import initial_state
 from .service import RunSpec
 from .sim import System, control_law
 from .transport import Node
 
 
-def _spec(rec: Recording) -> RunSpec:
+Source = Recording | Stream  # iterates Records; `truncated`, `damaged`, `complete_slots` once read through
+
+
+def _spec(rec: Source) -> RunSpec:
     return RunSpec(**rec.spec)
 
 
-def verify(rec: Recording) -> dict:
-    """Re-run fusion and controller on the recorded link traffic; compare with the record."""
+_PER_SLOT = ("plant/noise", "rate/grant", "fusion/estimate", "controller/u")
+
+
+def verify(rec: Source) -> dict:
+    """Re-run fusion and controller on the recorded link traffic; compare with the record.
+
+    Reads once, front to back: slot t is checked when slot t + 1's truth arrives (everything of slot t
+    was published before it) or at the end, so only a slot or two is held. Damage before the end of
+    the file fails; a clean cut of its tail checks the complete slots before it.
+    """
     spec = _spec(rec)
     scn = spec.scn()
-    T, S = rec.complete_slots, scn.S
+    S = scn.S
     x0 = torch.as_tensor(initial_state(scn, spec.seed, 0)).unsqueeze(0)
     fc = FusionCentre(scn, spec.scheme, x0, spec.models)
     ctl = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
-    by: dict[tuple[str, int], bytes] = {}
-    rx: dict[tuple[int, int], bytes] = {}
-    decoded: dict[tuple[int, int], np.ndarray] = {}
-    for r in rec.records:
-        slot = r.body.get("slot", -1)
-        if r.topic.startswith("link/rx/"):
-            rx[(slot, r.body["sensor"])] = r.raw
-        elif r.topic == "fusion/decoded":
-            decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
-        else:
-            by[(r.topic, slot)] = r.raw
-    mismatches: list[str] = []
+    held: dict[int, dict[str, bytes]] = {}  # slot -> topic (link/rx/<s> by delivery slot) -> wire bytes
+    decoded: dict[tuple[int, int], np.ndarray] = {}  # (origin slot, sensor) -> [s, sent, ŷ...]
+    mismatches: list[str] = []  # the first few
+    n_mismatches = checked = 0
+    x_des = x0.clone()
+
+    def mismatch(what: str) -> None:
+        nonlocal n_mismatches
+        n_mismatches += 1
+        if len(mismatches) < 5:
+            mismatches.append(what)
 
     def check(what: str, got: np.ndarray, want: np.ndarray | None) -> None:
         if want is None or got.shape != want.shape or not np.array_equal(got, want):
-            mismatches.append(what)
+            mismatch(what)
 
-    x_des = x0.clone()
-    for t in range(T):
-        fc.begin(t, wire.decode_flags(by[("plant/noise", t)], wire.T.NOISE)[1],
-                 wire.decode_grant(by[("rate/grant", t)], S)[1])
+    def check_slot(t: int, by: dict[str, bytes]) -> None:
+        nonlocal x_des
+        missing = [k for k in _PER_SLOT if k not in by]
+        if missing:
+            mismatch(f"slot {t}: no {', '.join(missing)} in the record")
+            return
+        fc.begin(t, wire.decode_flags(by["plant/noise"], wire.T.NOISE)[1], wire.decode_grant(by["rate/grant"], S)[1])
         for s in range(S):
-            if (t, s) not in rx:
-                mismatches.append(f"slot {t}: no link/rx/{s} in the record")
+            if f"link/rx/{s}" not in by:
+                mismatch(f"slot {t}: no link/rx/{s} in the record")
                 continue
-            cw, status, _ = wire.decode_rx(rx[(t, s)])
+            cw, status, _ = wire.decode_rx(by[f"link/rx/{s}"])
             got = fc.receive(s, cw, status)
             if got is not None:
                 k, ok, y_hat = got
-                check(f"slot {k}: ŷ of sensor {s}", np.array([s, float(ok), *y_hat]), decoded.get((k, s)))
+                check(f"slot {k}: ŷ of sensor {s}", np.array([s, float(ok), *y_hat]), decoded.pop((k, s), None))
         x_hat, P, flags = fc.estimate()
-        est = wire.decode_floats(by[("fusion/estimate", t)], wire.T.ESTIMATE)[1]
+        est = wire.decode_floats(by["fusion/estimate"], wire.T.ESTIMATE)[1]
         check(f"slot {t}: x̂", x_hat, est[:8])
         check(f"slot {t}: Σ", P.reshape(-1), est[8:72])
-        u_rec = wire.decode_floats(by[("controller/u", t)], wire.T.CONTROL, 2)[1]
+        u_rec = wire.decode_floats(by["controller/u"], wire.T.CONTROL, 2)[1]
         u = control_law(ctl, torch.as_tensor(x_hat).unsqueeze(0), x_des)[0].numpy()
         check(f"slot {t}: u", u, u_rec)
         fc.end(u_rec)
         x_des = mv(ctl.m["A"], x_des)
-    return {"ok": not mismatches and T > 0, "slots_checked": T, "mismatches": len(mismatches),
-            "first_mismatches": mismatches[:5], "truncated": rec.truncated}
+
+    for r in rec:
+        slot = r.body.get("slot", -1)
+        if not checked <= slot < spec.slots:
+            continue
+        if r.topic == "fusion/decoded":
+            decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
+        elif r.topic in _PER_SLOT or r.topic.startswith("link/rx/") or r.topic == "plant/truth":
+            held.setdefault(slot, {})[r.topic] = r.raw
+        if r.topic == "plant/truth":
+            while checked < slot:
+                check_slot(checked, held.pop(checked, {}))
+                checked += 1
+    while checked < rec.complete_slots:  # the last slots, as far as the file is complete
+        check_slot(checked, held.pop(checked, {}))
+        checked += 1
+    return {"ok": not n_mismatches and checked > 0 and not rec.damaged, "slots_checked": checked,
+            "mismatches": n_mismatches, "first_mismatches": mismatches,
+            "damaged": rec.truncated if rec.damaged else None,
+            "truncated": None if rec.damaged else rec.truncated}
 
 
-def info(rec: Recording) -> dict:
+def info(rec: Source) -> dict:
+    """Scenario, duration, channels, bits and metrics of a recording, read once with the launcher's collector."""
     spec = _spec(rec)
     scn = spec.scn()
-    counts = Counter(r.topic for r in rec.records)
-    times = [r.log_time for r in rec.records]
-    col = Collected(rec.complete_slots, scn.S)
-    for r in rec.records:
+    counts: Counter[str] = Counter()
+    t_min, t_max = None, None
+    col = collector(scn, spec.slots)
+    stats = None
+    for r in rec:
+        counts[r.topic] += 1
+        t_min = r.log_time if t_min is None else min(t_min, r.log_time)
+        t_max = r.log_time if t_max is None else max(t_max, r.log_time)
         _ingest(col, f"scc/{spec.run_id}/{r.topic}", r.raw)
+        if r.topic == "link/stats" and stats is None:
+            stats = r.body.get("body")
     out = {
         "run_id": spec.run_id, "scenario": scn.name, "scheme": spec.scheme, "policy": spec.policy,
         "rate": spec.rate, "budget": spec.budget, "seed": spec.seed, "mode": spec.mode,
         "slots_planned": spec.slots, "slots_complete": rec.complete_slots,
-        "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
-        "messages": len(rec.records), "channels": dict(sorted(counts.items())),
-        "truncated": rec.truncated, "versions": rec.metadata.get("versions", {}),
+        "duration_s": (t_max - t_min) / 1e9 if counts else 0.0,
+        "messages": sum(counts.values()), "channels": dict(sorted(counts.items())),
+        "damaged": rec.truncated if rec.damaged else None, "truncated": None if rec.damaged else rec.truncated,
+        "versions": rec.metadata.get("versions", {}),
     }
     if rec.complete_slots:
-        m = summarize(col, scn, spec.seed)
+        m = summarize(col, spec.seed, rec.complete_slots)
         out["metrics"] = {k: m[k] for k in ("lqr_cost", "est_mse", "rec_mse", "bits_per_slot", "bits_per_sensor",
                                             "codewords_sha256")}
-    stats = next((r.body.get("body") for r in rec.topic("link/stats")), None)
     if stats:
         out["shim"] = stats["sensors"]
     return out

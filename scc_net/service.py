@@ -72,11 +72,17 @@ def service_names(n_sensors: int, record: bool = False) -> list[str]:
 
 
 class Inbox:
-    """Messages of one topic, handed out by slot: early ones wait, stale ones are counted and dropped."""
+    """Messages of one topic, handed out by slot: early ones wait, stale ones are counted and dropped.
 
-    def __init__(self, node: Node, suffix: str):
+    `slots`: the run's length. Only slots 0..slots (the last for after-run messages) can be early; a
+    header naming any other slot is garbage, handed out as the current slot's so its reader counts it
+    as malformed, instead of being held for a slot that never comes while the reader waits forever.
+    """
+
+    def __init__(self, node: Node, suffix: str, slots: int):
         self.q = node.inbox(suffix)
         self.suffix = suffix
+        self.slots = slots
         self.early: dict[int, list[tuple[bytes, float]]] = {}
         self.stale = 0
 
@@ -100,7 +106,8 @@ class Inbox:
         """The next message for `slot`, or None if none arrived by `deadline` (wall clock).
 
         A message is judged by its arrival time, not by when this service gets
-        round to reading it. An unparseable message counts as the current slot's.
+        round to reading it. An unparseable message, or one for a slot outside the run, counts as the
+        current slot's.
         """
         while True:
             if self.early.get(slot):
@@ -113,6 +120,8 @@ class Inbox:
                 try:
                     s = wire.parse_header(data)[1]
                 except wire.WireError:
+                    s = slot
+                if s > self.slots:
                     s = slot
                 if s > slot:
                     self.early.setdefault(s, []).append((data, t_rx))
@@ -136,7 +145,7 @@ class Context:
     t0: float = 0.0  # realtime: wall-clock start of slot 0
 
     def inbox(self, suffix: str) -> Inbox:
-        return Inbox(self.node, suffix)
+        return Inbox(self.node, suffix, self.spec.slots)
 
     @property
     def realtime(self) -> bool:

@@ -129,8 +129,14 @@ def encode_rx(cw: Codeword, status: RxStatus, delivered: int) -> bytes:
 
 def decode_rx(data: bytes) -> tuple[Codeword, RxStatus, int]:
     delivered, body = _expect(data, T.RX)
+    if len(body) < _RX.size:
+        raise WireError(f"rx body of {len(body)} bytes is shorter than its {_RX.size}-byte header")
     sensor, origin, bits, status = _RX.unpack_from(body)
-    return Codeword(origin, sensor, bits, bytes(body[_RX.size:])), RxStatus(status), delivered
+    try:
+        status = RxStatus(status)
+    except ValueError:
+        raise WireError(f"unknown rx status {status}") from None
+    return Codeword(origin, sensor, bits, bytes(body[_RX.size:])), status, delivered
 
 
 # ---------------------------------------------------------------- numeric messages
@@ -147,14 +153,19 @@ def decode_grant(data: bytes, n_sensors: int) -> tuple[int, np.ndarray]:
     return slot, np.frombuffer(body, dtype=np.uint8).astype(np.int64)
 
 
+_OBS = struct.Struct(">HB")  # sensor, bad
+
+
 def encode_obs(slot: int, sensor: int, bad: bool, y: np.ndarray) -> bytes:
-    return header(T.OBS, slot) + struct.pack(">HB", sensor, int(bad)) + f8(y)
+    return header(T.OBS, slot) + _OBS.pack(sensor, int(bad)) + f8(y)
 
 
 def decode_obs(data: bytes) -> tuple[int, int, bool, np.ndarray]:
     slot, body = _expect(data, T.OBS)
-    sensor, bad = struct.unpack_from(">HB", body)
-    return slot, sensor, bool(bad), floats(body[3:])
+    if len(body) < _OBS.size:
+        raise WireError(f"observation body of {len(body)} bytes is shorter than its {_OBS.size}-byte header")
+    sensor, bad = _OBS.unpack_from(body)
+    return slot, sensor, bool(bad), floats(body[_OBS.size:])
 
 
 def encode_flags(kind: T, slot: int, flags: np.ndarray) -> bytes:
@@ -182,6 +193,9 @@ def encode_json(slot: int, obj: dict) -> bytes:
 def decode_json(data: bytes) -> tuple[int, dict]:
     slot, body = _expect(data, T.JSON)
     try:
-        return slot, json.loads(bytes(body))
-    except json.JSONDecodeError as e:
-        raise WireError(f"bad JSON body: {e}") from None
+        obj = json.loads(bytes(body))
+    except (ValueError, RecursionError) as e:  # bad JSON, bad UTF-8, or nesting deep enough to blow the stack
+        raise WireError(f"bad JSON body: {type(e).__name__}") from None
+    if not isinstance(obj, dict):
+        raise WireError(f"JSON body is a {type(obj).__name__}, expected an object")
+    return slot, obj
