@@ -104,12 +104,22 @@ class RunInfo:
 
 
 Bounds = tuple[tuple[float, float], tuple[float, float]]
-COLUMN_SHARES = (5, 4)  # plane : series
+COLUMN_SHARES = (5, 4)  # left (per sensor) : right (per run)
+# Right column: queue, cost, error. A time series labels its y axis only at steps of a power of ten
+# that lie over 20 points apart (egui_plot), so a short plot of 0..70 keeps only "0": the cost and
+# the error get about 250 points of an 800-point window, which labels any range.
+SERIES_SHARES = (2, 4, 4)
 
 
-def row_shares(S: int) -> tuple[float, ...]:
-    """Heights of bits, queue, cost, error and noise in the right column (the tests find panels by them)."""
-    return (4, 3, 3, 3, 0.8 + 1.1 * S)
+def left_shares(S: int) -> tuple[float, float, float]:
+    """Heights of the plane, the bits and the noise strips (a lane per sensor) in the left column."""
+    return 8.0, 4.0, 0.8 + 1.1 * S
+
+
+def positions(states: np.ndarray) -> np.ndarray:
+    """(2T, 2) plane positions of both vehicles in 8-d states (T, 8)."""
+    st = np.asarray(states, dtype=np.float64).reshape(-1, 8)
+    return np.concatenate([st[:, _POS[v]] for v in VEHICLES])
 
 
 def plane_bounds(points: np.ndarray) -> Bounds | None:
@@ -125,10 +135,11 @@ def plane_bounds(points: np.ndarray) -> Bounds | None:
 
 
 def blueprint(S: int, bounds: Bounds | None = None):
-    """The layout: the plane (left), bits, queue, cost, estimation error and noise states (right).
+    """The layout: the plane, the bits and the noise states (left); the queue, the cost and the estimation
+    error (right), each tall enough that its y axis keeps its labels (see SERIES_SHARES).
 
-    bounds (see `plane_bounds`) frame every path whole; without them (a live run) the view fits
-    what has arrived."""
+    bounds (see `plane_bounds`) frame every path whole; without them (a live run, until it ends)
+    the view fits what has arrived."""
     import rerun.blueprint as rrb
 
     trail = rrb.VisibleTimeRanges(timeline="slot", start=rrb.TimeRangeBoundary.infinite(),
@@ -141,18 +152,20 @@ def blueprint(S: int, bounds: Bounds | None = None):
         background=(250, 250, 250))
     legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
     hidden = rrb.PlotLegend(visible=False)
+    bits = rrb.TimeSeriesView(
+        name=f"bits per slot, last {BITS_WINDOW} slots: granted (lines), admitted (dots)", origin="/bits",
+        plot_legend=legend, time_ranges=rrb.VisibleTimeRange(
+            "slot", start=rrb.TimeRangeBoundary.cursor_relative(seq=-BITS_WINDOW),
+            end=rrb.TimeRangeBoundary.cursor_relative(seq=0)))
     series = [
-        rrb.TimeSeriesView(name=f"bits per slot, last {BITS_WINDOW} slots: granted (lines), admitted (dots)",
-                           origin="/bits", plot_legend=legend,
-                           time_ranges=rrb.VisibleTimeRange("slot", start=rrb.TimeRangeBoundary.cursor_relative(
-                               seq=-BITS_WINDOW), end=rrb.TimeRangeBoundary.cursor_relative(seq=0))),
         rrb.TimeSeriesView(name="virtual queue V", origin="/queue", plot_legend=hidden),
         rrb.TimeSeriesView(name="LQR cost J_t", origin="/cost", plot_legend=hidden),
         rrb.TimeSeriesView(name="estimation error |x - x_hat|^2 / 8", origin="/error", plot_legend=hidden),
-        rrb.StateTimelineView(name="noise state per sensor", origin="/noise"),
     ]
+    noise = rrb.StateTimelineView(name="noise state per sensor", origin="/noise")
     return rrb.Blueprint(
-        rrb.Horizontal(plane, rrb.Vertical(*series, row_shares=list(row_shares(S))), column_shares=list(COLUMN_SHARES)),
+        rrb.Horizontal(rrb.Vertical(plane, bits, noise, row_shares=list(left_shares(S))),
+                       rrb.Vertical(*series, row_shares=list(SERIES_SHARES)), column_shares=list(COLUMN_SHARES)),
         rrb.TimePanel(timeline="slot", state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
@@ -264,8 +277,7 @@ def to_rerun(recording, rrd_path: Path | str) -> Path:
     rrd_path = Path(rrd_path)
     rrd_path.parent.mkdir(parents=True, exist_ok=True)
     s = rec_.series() if rec_.complete_slots > 0 else None
-    bounds = None if s is None else plane_bounds(np.concatenate(
-        [s[k][:, _POS[v]] for k in ("x", "x_hat", "x_des") for v in VEHICLES]))
+    bounds = None if s is None else plane_bounds(np.concatenate([positions(s[k]) for k in ("x", "x_hat", "x_des")]))
     rec = rr.RecordingStream(application_id=APP_ID, recording_id=run.run_id)
     rec.save(rrd_path, default_blueprint=blueprint(run.S, bounds))
     rec.send_recording_name(run.run_id)

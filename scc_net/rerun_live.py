@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .rerun_convert import APP_ID, RunInfo, blueprint, log, log_properties, log_static
+from .rerun_convert import APP_ID, RunInfo, blueprint, log, log_properties, log_static, plane_bounds, positions
 from .rerun_server import WebServer, grpc_url, spawn_native
 
 DEFAULT_GRPC_PORT = 9876  # the native viewer's, where `rerun` and the SDK meet by default
@@ -42,6 +42,7 @@ class LiveView:
         self._done: set[int] = set()
         self._buf: list[tuple[int, dict]] = []  # log_slot: slots not sent yet
         self._closed = False
+        self._extent: list[np.ndarray] = []  # per flush: min and max of the positions sent
         self.flush_s = flush_s
         self._flushed = time.monotonic()
         sink_url = None
@@ -110,6 +111,10 @@ class LiveView:
             run = buf[i:j]
             slots = np.array([t for t, _ in run])
             pieces = {k: np.concatenate([p[k] for _, p in run]) for k in keys}
+            pos = [positions(pieces[k]) for k in ("x", "x_hat", "x_des") if k in pieces]
+            if pos:
+                pos = np.concatenate(pos)
+                self._extent += [pos.min(axis=0), pos.max(axis=0)]
             moves = "x" in keys or "x_hat" in keys
             prev = self._prev if t0 == self._last + 1 else {}  # a gap starts new segments
             prev = log(self.rec, self.run, slots, prev=prev, **pieces)
@@ -196,6 +201,8 @@ class LiveView:
                 for s, b in p.get("rx", {}).items():
                     self._log_rx_one(t, s, b)
             self.flush()
+            if self._extent:  # the run is over: frame every path whole, as the file's view does
+                self.rec.send_blueprint(blueprint(self.run.S, plane_bounds(np.array(self._extent))))
             self.rec.flush()
             self.rec.disconnect()  # before the server goes, or the gRPC sink complains
         if not keep_serving:

@@ -52,6 +52,27 @@ def _read(rrd: Path) -> tuple[dict[str, int], dict[str, list], set[str], list]:
     return rows, {k: sorted(v, key=lambda a: a[0]) for k, v in cols.items()}, static, reader.recordings()
 
 
+def _plane_range(rrd: Path) -> tuple[list[float], list[float]] | None:
+    """x and y ranges of the plane view in the file's last blueprint that sets them."""
+    reader, found = RrdReader(str(rrd)), None
+    for bp in reader.blueprints():
+        for ch in reader.stream(store=bp).to_chunks():
+            b = ch.to_record_batch()
+            if "VisualBounds2D:range" in b.schema.names:
+                r = b.column("VisualBounds2D:range").to_pylist()[-1][0]
+                found = r["x_range"], r["y_range"]
+    return found
+
+
+def _framed(rrd: Path, s: dict) -> None:
+    """Every position of both vehicles lies inside the plane view, off its edges (y is flipped)."""
+    (x0, x1), (y0, y1) = _plane_range(rrd)
+    pts = np.concatenate([conv.positions(s[k]) for k in ("x", "x_hat", "x_des")])
+    pad = 0.03 * max(x1 - x0, y1 - y0)
+    assert x0 + pad < pts[:, 0].min() and pts[:, 0].max() < x1 - pad
+    assert y0 + pad < -pts[:, 1].max() and -pts[:, 1].min() < y1 - pad
+
+
 def _entities() -> list[str]:
     paths = [f"/plane/{v}/{k}" for v in conv.VEHICLES for k in (*conv.KINDS, "now")]
     paths += [f"/bits/{w}/{s}" for w in ("granted", "admitted") for s in range(S)]
@@ -93,6 +114,7 @@ def test_convert_has_every_entity_with_a_row_per_slot(run_mcap, tmp_path):
     np.testing.assert_allclose(starts[1:], ends[:-1])  # one continuous trail
     heads = cols["/plane/unctl/now#Points2D:positions"]
     np.testing.assert_allclose(np.array(heads[-1][1][0]), s["x"][-1, 4:6], rtol=1e-6, atol=1e-6)
+    _framed(rrd, s)  # no path cut at the panel's edge
 
 
 def test_truncated_recording_converts_what_was_readable(run_mcap, tmp_path, capsys):
@@ -136,6 +158,8 @@ def test_live_stream_equals_conversion(run_mcap, tmp_path):
     for k in cols_b:
         assert cols_l[k] == cols_b[k], k
     assert stores[0].recording_id == rec.spec["run_id"]
+    assert _plane_range(bulk) is not None
+    _framed(live, rec.series())  # once the run is over, the live view frames every path too
 
 
 def test_granted_bits_per_scheme():
@@ -214,14 +238,15 @@ def _served(proc: subprocess.Popen) -> int:
 
 def _gone(pid: int, timeout: float = 10.0) -> bool:
     deadline = time.time() + timeout
-    while time.time() < deadline:
+    while True:
         try:
             if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
                 return True  # exited, not reaped yet
         except FileNotFoundError:
             return True
+        if time.time() > deadline:
+            return False
         time.sleep(0.1)
-    return False
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
@@ -239,6 +264,7 @@ def test_view_web_stops_its_server_on_sigterm_and_sighup(sig, tmp_path):
 def test_server_dies_with_a_killed_parent(tmp_path):
     """Even SIGKILL, which no handler sees, leaves no rerun behind (the kernel's parent-death signal)."""
     proc = _view([str(SAMPLE), "--web"], tmp_path)
+    rerun_pid = None
     try:
         rerun_pid = _served(proc)
         proc.kill()
@@ -246,6 +272,8 @@ def test_server_dies_with_a_killed_parent(tmp_path):
         assert _gone(rerun_pid), "rerun outlived its killed parent"
     finally:
         proc.kill()
+        if rerun_pid is not None and not _gone(rerun_pid, 0):
+            os.kill(rerun_pid, signal.SIGKILL)  # an orphan would hold its ports and a core
 
 
 def test_taken_port_fails_before_the_conversion(tmp_path, capsys):

@@ -29,7 +29,7 @@ from scc_net.rerun_server import free_port, port_free, rerun_executable
 CHROMIUM = Path("/usr/bin/chromium")
 SAMPLE = SAMPLES / "paper-multi-dpcm-b6.mcap"
 W, H = 1280, 800
-RENDER_TIMEOUT = 90.0
+RENDER_TIMEOUT = 150.0  # breaks off as soon as the panels show data (about 20 s on an idle 2-core machine)
 
 if not CHROMIUM.exists():
     pytest.skip(f"{CHROMIUM} not found: apt-get install chromium (as .ci/run does)", allow_module_level=True)
@@ -41,16 +41,27 @@ def _near(a: np.ndarray, rgb: tuple[int, int, int], tol: int = 45) -> np.ndarray
 
 
 def _panels(a: np.ndarray, S: int) -> dict[str, np.ndarray]:
-    """The screenshot cut along the blueprint's shares (rerun_convert.blueprint): the plane, and the
-    middle of each band of the right column; between the top bar and the collapsed time panel."""
+    """The screenshot cut along the blueprint's shares (rerun_convert.blueprint), between the top bar
+    and the collapsed time panel: the plane, the middle of the bits' and the noise strips' bands on
+    the left, the middle of each time series' band (and its y labels) on the right."""
     top, bottom = 40, H - 35
     split = int(W * conv.COLUMN_SHARES[0] / sum(conv.COLUMN_SHARES))
-    shares = np.array(conv.row_shares(S), dtype=float)
-    edges = top + (bottom - top) * np.concatenate([[0], np.cumsum(shares) / shares.sum()])
-    out = {"plane": a[top:bottom, :split - 5]}
-    for name, lo, hi in zip(("bits", "queue", "cost", "error", "noise"), edges[:-1], edges[1:]):
-        pad = 0.2 * (hi - lo)
-        out[name] = a[int(lo + pad):int(hi - pad), split + 40:]
+
+    def bands(shares) -> list[tuple[int, int]]:
+        sh = np.array(shares, dtype=float)
+        e = top + (bottom - top) * np.concatenate([[0], np.cumsum(sh) / sh.sum()])
+        return [(int(lo), int(hi)) for lo, hi in zip(e[:-1], e[1:])]
+
+    def middle(lo: int, hi: int) -> slice:
+        return slice(int(lo + 0.2 * (hi - lo)), int(hi - 0.2 * (hi - lo)))
+
+    plane, bits, noise = bands(conv.left_shares(S))
+    out = {"plane": a[plane[0] + 25:plane[1] - 5, :split - 5], "bits": a[middle(*bits), 40:split - 5],
+           "noise": a[middle(*noise), :split - 5]}
+    for name, (lo, hi) in zip(("queue", "cost", "error"), bands(conv.SERIES_SHARES)):
+        out[name] = a[middle(lo, hi), split + 40:]
+        # the y axis's labels above "0": below the title bar, above the "0" label and the x axis
+        out[name + " y labels"] = a[lo + 30:hi - 25, split + 2:split + 30]
     return out
 
 
@@ -65,10 +76,12 @@ def _shows_data(png: bytes, S: int) -> dict[str, int]:
         "unctl path": int(_near(p["plane"], conv.COLORS["unctl", "true"]).sum()),
         "cost line": int(_near(p["cost"], conv.CTL).sum()),
         "noise strips": int((_near(p["noise"], conv.GOOD, 20) | _near(p["noise"], conv.BAD, 20)).sum()),
+        # a plot too short for its axis keeps only its "0" label: count the text of the others
+        "cost y labels": int((p["cost y labels"].sum(axis=2) < 350).sum()),
     }
 
 
-NEEDED = {"ctl path": 300, "unctl path": 300, "cost line": 60, "noise strips": 3000}
+NEEDED = {"ctl path": 300, "unctl path": 300, "cost line": 60, "noise strips": 3000, "cost y labels": 15}
 
 
 def _rerun_left(grpc_port: int) -> list[str]:
