@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -200,7 +201,31 @@ def policy_name(args: argparse.Namespace) -> str:
     return args.policy or ("equal" if args.budget is not None and args.rate is None else "fixed")
 
 
+def check_budget(args: argparse.Namespace) -> None:
+    """--budget must be finite and non-negative for every policy (NaN would pass any range check)."""
+    if args.budget is not None and not (math.isfinite(args.budget) and args.budget >= 0):
+        raise ValueError(f"--budget: expected a finite, non-negative number of bits per slot, got {args.budget:g}")
+
+
+def parse_faults(specs: list[str], n_sensors: int) -> dict[str, str]:
+    """--fault S=KIND by sensor index, each checked here, so no service fails on one later."""
+    faults = {}
+    for f in specs:
+        s, _, kind = f.partition("=")
+        seconds = kind[5:] if kind.startswith("slow:") else None
+        try:
+            slow_ok = seconds is not None and math.isfinite(float(seconds)) and float(seconds) >= 0
+        except ValueError:
+            slow_ok = False
+        if not (s.isdigit() and int(s) < n_sensors and (kind in ("garbage", "over-budget") or slow_ok)):
+            raise ValueError(f"--fault {f!r}: expected S=garbage|over-budget|slow:SECONDS with S in "
+                             f"0..{n_sensors - 1} and SECONDS a non-negative number")
+        faults[str(int(s))] = kind
+    return faults
+
+
 def run_sim(args: argparse.Namespace) -> dict:
+    check_budget(args)
     scn = load(args.scenario)
     slots = scn.slots if args.slots is None else args.slots
     if slots < 1 or args.episodes < 1 or args.batch < 1:
@@ -239,6 +264,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
     from .emulator import new_run_id, run
     from .service import RunSpec
 
+    check_budget(args)
     if args.rerun == "web":
         from .viewer import check_port_args
         check_port_args(args)  # before the slow part
@@ -252,13 +278,8 @@ def run_emulation(args: argparse.Namespace) -> dict:
         raise ValueError("--slots: expected a positive integer")
     args.scheme = default_scheme(args, scn)
     system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models, slots)  # validates it all
-    faults = {}
-    for f in args.fault:
-        s, _, kind = f.partition("=")
-        if not s.isdigit() or int(s) >= scn.S or not (kind in ("garbage", "over-budget") or kind.startswith("slow:")):
-            raise ValueError(f"--fault {f!r}: expected S=garbage|over-budget|slow:SECONDS with S in 0..{scn.S - 1}")
-        faults[s] = kind
-    if args.time_scale <= 0 or not 0 < args.deadline <= 1:
+    faults = parse_faults(args.fault, scn.S)
+    if not (math.isfinite(args.time_scale) and args.time_scale > 0) or not 0 < args.deadline <= 1:
         raise ValueError("--time-scale: expected > 0; --deadline: expected a fraction in (0, 1]")
     run_id = new_run_id(args.scheme, args.seed)
     record = None if args.no_record else str(args.record or args.out / run_id / "run.mcap")
@@ -354,8 +375,19 @@ def _int_list(text: str, flag: str) -> tuple[int, ...]:
         raise ValueError(f"{flag}: expected comma-separated integers, got {text!r}") from None
 
 
+def _json_safe(v):
+    """NaN and ±inf as null: JSON has no such numbers, and Python's json would print them bare."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
+
+
 def _emit(m: dict, as_json: bool) -> None:
-    print(json.dumps(m), flush=True) if as_json else _print_table(m)
+    print(json.dumps(_json_safe(m), allow_nan=False), flush=True) if as_json else _print_table(m)
 
 
 def _print_table(m: dict) -> None:

@@ -215,15 +215,19 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
     return out
 
 
-async def _launch(spec: RunSpec, spec_path: Path, log_dir: Path, listen: list[str], progress: bool, live=None) -> dict:
+async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live=None) -> dict:
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
-    node = Node(spec.run_id, "launcher", listen=listen, connect=[])
+    node = Node(spec.run_id, "launcher", listen=listen, connect=[])  # first: a port in use leaves no run folder
     col = collector(scn, spec.slots)
     inbox = node.inbox("**")
     procs: dict[str, subprocess.Popen] = {}
     logs = []
     try:
+        log_dir = run_dir / "logs"
+        log_dir.mkdir(parents=True, exist_ok=True)
+        spec_path = run_dir / "spec.json"
+        spec.save(spec_path)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for name, cmd in commands(spec_path, scn.S, spec.record is not None).items():
             f = open(log_dir / f"{name}.log", "w")
@@ -324,14 +328,10 @@ def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress:
 
     `live`: a `scc_net.viewer.LiveView` that gets every message as it arrives (`scc-net run --rerun`)."""
     run_dir = out_dir / spec.run_id
-    log_dir = run_dir / "logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
     listen = listen or [f"tcp/127.0.0.1:{free_port()}"]
     spec.connect = spec.connect or listen
-    spec_path = run_dir / "spec.json"
-    spec.save(spec_path)
     t0 = time.time()
-    out = asyncio.run(_launch(spec, spec_path, log_dir, listen, progress, live))
+    out = asyncio.run(_launch(spec, run_dir, listen, progress, live))
     out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3),
                recording=spec.record)
     return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -83,12 +84,31 @@ def save(path: Path, codec: nn.Module, meta: dict[str, Any]) -> None:
     tmp.replace(path)  # never a half-written checkpoint
 
 
+def torch_file(path: Path, what: str = "checkpoint") -> dict[str, Any]:
+    """The dict in a torch file, loaded with weights_only=True: a full pickle could run any code on load.
+
+    A file that is not one (garbage, empty, truncated, or holding objects other than tensors and plain
+    data) is refused in one line naming it; torch's own message would suggest turning weights_only off.
+    """
+    try:
+        with warnings.catch_warnings():  # torch warns about a foreign file's pickle protocol before failing on it
+            warnings.simplefilter("ignore")
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - zip, pickle, EOF and unsafe-type errors alike
+        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}); delete or replace it") from None
+    if not isinstance(blob, dict):
+        raise ValueError(f"{path}: not a readable {what} (holds a {type(blob).__name__}, expected a dict)")
+    return blob
+
+
 def read(path: Path, fmt: str, what: str, trainer: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """(blob, meta) of a torch file of format `fmt`; a missing or foreign file is refused by name."""
     if not path.is_file():
         raise ValueError(f"{path}: no such {what} (train one with `{trainer}`, or pass --models DIR)")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
+    blob = torch_file(path, what)
     meta = blob.get("meta", {})
+    if not isinstance(meta, dict):
+        meta = {}
     if meta.get("format") != fmt:
         raise ValueError(f"{path}: not an scc-net {what} (format {meta.get('format')!r}, expected {fmt!r})")
     return blob, meta

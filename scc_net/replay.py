@@ -39,14 +39,15 @@ def _spec(rec: Source) -> RunSpec:
 
 
 _PER_SLOT = ("plant/noise", "rate/grant", "fusion/estimate", "controller/u")
+VERIFY_LAG = 64  # slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores)
 
 
 def verify(rec: Source) -> dict:
     """Re-run fusion and controller on the recorded link traffic; compare with the record.
 
-    Reads once, front to back: slot t is checked when slot t + 1's truth arrives (everything of slot t
-    was published before it) or at the end, so only a slot or two is held. Damage before the end of
-    the file fails; a clean cut of its tail checks the complete slots before it.
+    Reads once, front to back: slot t is checked as soon as all its messages are in (or VERIFY_LAG
+    slots later, missing what is missing), so only the slots in flight are held. Damage before the end
+    of the file fails; a clean cut of its tail checks the complete slots before it.
     """
     spec = _spec(rec)
     scn = spec.scn()
@@ -96,18 +97,21 @@ def verify(rec: Source) -> dict:
         fc.end(u_rec)
         x_des = mv(ctl.m["A"], x_des)
 
+    needed = {*_PER_SLOT, *(f"link/rx/{s}" for s in range(S))}
+    newest = -1
     for r in rec:
         slot = r.body.get("slot", -1)
         if not checked <= slot < spec.slots:
             continue
         if r.topic == "fusion/decoded":
             decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
-        elif r.topic in _PER_SLOT or r.topic.startswith("link/rx/") or r.topic == "plant/truth":
+        elif r.topic in needed:
             held.setdefault(slot, {})[r.topic] = r.raw
-        if r.topic == "plant/truth":
-            while checked < slot:
-                check_slot(checked, held.pop(checked, {}))
-                checked += 1
+            newest = max(newest, slot)
+        # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
+        while checked in held and (needed <= held[checked].keys() or newest - checked > VERIFY_LAG):
+            check_slot(checked, held.pop(checked))
+            checked += 1
     while checked < rec.complete_slots:  # the last slots, as far as the file is complete
         check_slot(checked, held.pop(checked, {}))
         checked += 1

@@ -19,6 +19,8 @@ from .plant import N_X, N_X_CTL, Plant
 
 PRESETS = ("paper-single", "paper-multi")
 MAX_BITS = 6  # bits per latent element, r in 0..6 (paper)
+# Largest |C| entry: y = C x and the filter's C P Cᵀ stay far from float64 overflow (the paper's are 0.2).
+C_MAX = 1e6
 
 
 class ScenarioError(ValueError):
@@ -139,10 +141,15 @@ def _prob(v: float, key: str, where: str) -> float:
     return v
 
 
+def _finite(a: Any, bound: float = math.inf) -> bool:
+    """A real number (not a bool), finite, of magnitude at most `bound`. TOML has nan and inf."""
+    return isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and abs(a) <= bound
+
+
 def _pair(d: dict, key: str, where: str) -> tuple[float, float]:
     v = _take(d, key, where, list)
-    if len(v) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
-        raise ScenarioError(f"{where}{key}: expected a list of 2 numbers [v_x, v_y], got {v!r}")
+    if len(v) != 2 or not all(_finite(a) for a in v):
+        raise ScenarioError(f"{where}{key}: expected a list of 2 finite numbers [v_x, v_y], got {v!r}")
     return float(v[0]), float(v[1])
 
 
@@ -179,15 +186,18 @@ def _parse_sensor(d: dict, i: int) -> Sensor:
             not isinstance(rows, list)
             or not rows
             or not all(isinstance(r, list) and len(r) == N_X for r in rows)
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for r in rows for a in r)
+            or not all(_finite(a, C_MAX) for r in rows for a in r)
         ):
-            raise ScenarioError(f"{where}C: expected a non-empty list of rows, each a list of {N_X} numbers (y = C x)")
+            raise ScenarioError(f"{where}C: expected a non-empty list of rows, each a list of {N_X} finite numbers "
+                                f"of magnitude at most {C_MAX:g} (y = C x)")
         for k in ("n_y", "sees"):
             if k in d:
                 raise ScenarioError(f"{where}{k}: only used with c_seed, not with an explicit C")
         C = np.array(rows, dtype=float)
     else:
         seed = _take(d, "c_seed", where, int)
+        if seed < 0:
+            raise ScenarioError(f"{where}c_seed: expected a non-negative integer, got {seed!r}")
         n_y = _take(d, "n_y", where, int)
         if n_y < 1:
             raise ScenarioError(f"{where}n_y: expected a positive integer, got {n_y!r}")

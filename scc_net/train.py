@@ -326,7 +326,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     curve: list[dict] = []
     step, wall, best = 0, 0.0, None
     if ckpt.is_file():
-        blob = torch.load(ckpt, map_location="cpu", weights_only=False)
+        blob = models.torch_file(ckpt, "training checkpoint")
         if blob["config"] != dataclasses.asdict(cfg):
             raise ValueError(f"{ckpt}: a checkpoint of a different configuration; delete it or use the same "
                              f"arguments ({blob['config']})")

@@ -17,12 +17,22 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import time
 from typing import Iterable
 
 import zenoh
 
 ROOT = "scc"
+
+
+class TransportError(RuntimeError):
+    """A Zenoh session that could not be opened, said in one line naming its endpoints."""
+
+
+def _reason(e: Exception) -> str:
+    """zenoh's error text on one line, without its Rust source locations."""
+    return " ".join(re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(e)).split())
 
 
 def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False) -> zenoh.Config:
@@ -48,7 +58,12 @@ class Node:
                  connect: Iterable[str] = (), multicast: bool = False):
         self.run_id, self.name = run_id, name
         self.prefix = f"{ROOT}/{run_id}"
-        self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+        listen, connect = list(listen), list(connect)
+        try:
+            self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+        except zenoh.ZError as e:  # a port in use, a malformed endpoint: one line, not zenoh's traceback
+            eps = ", ".join([f"listen {ep}" for ep in listen] + [f"connect {ep}" for ep in connect]) or "no endpoints"
+            raise TransportError(f"{name}: cannot open a Zenoh session ({eps}): {_reason(e)}") from None
         self.loop = asyncio.get_running_loop()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: list = []

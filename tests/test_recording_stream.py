@@ -9,6 +9,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from scc_net import recording, wire
 from scc_net.cli import main
@@ -44,6 +46,37 @@ def test_a_cut_tail_is_a_warning(capsys, tmp_path):
     assert rc == 0 and m["ok"] and m["damaged"] is None and m["truncated"]
     assert 30 < m["slots_checked"] < 100
     assert len(err) == 1 and err[0].startswith("scc-net: warning:") and "incomplete" in err[0]
+
+
+def test_messages_out_of_order_across_publishers_still_verify(capsys, tmp_path):
+    """The recorder hears publishers over separate links: a control can land after the next slots' truth."""
+    late = tmp_path / "late.mcap"
+    with open(SAMPLE, "rb") as f, open(late, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        summary = reader.get_summary()
+        sids = {sid: w.register_schema(x.name, x.encoding, x.data) for sid, x in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                for cid, c in summary.channels.items()}
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        held = []  # (release after this truth slot, channel, message)
+        for _, ch, msg in reader.iter_messages(log_time_order=False):
+            if ch.topic == "controller/u":
+                held.append((json.loads(msg.data)["slot"] + 2, ch.id, msg))
+                continue
+            w.add_message(cids[ch.id], msg.log_time, msg.data, msg.publish_time)
+            if ch.topic == "plant/truth":
+                t = json.loads(msg.data)["slot"]
+                for item in [h for h in held if h[0] <= t]:
+                    held.remove(item)
+                    w.add_message(cids[item[1]], item[2].log_time, item[2].data, item[2].publish_time)
+        for _, cid, msg in held:
+            w.add_message(cids[cid], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+    rc, m, _ = _verify(capsys, late)
+    assert rc == 0 and m["ok"] and m["slots_checked"] == 100, m
 
 
 # ---------------------------------------------------------------- memory
