@@ -95,6 +95,15 @@ def test_bad_checkpoint_is_one_line_naming_the_file(capsys, tmp_path, damage):
     assert "weights_only" not in line
 
 
+def test_bad_agent_checkpoint_is_one_line_naming_the_file(capsys, tmp_path):
+    bad = tmp_path / "paper-multi/ppo-l3/agent.pt"
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    line = _error(capsys, ["sim", "--policy", "ppo-l3", "--scheme", "dpcm", "--budget", "4", "--models", str(tmp_path),
+                           "--episodes", "1", *QUICK], str(bad))
+    assert "weights_only" not in line
+
+
 def test_nothing_loads_checkpoints_unsafely():
     """weights_only=False unpickles arbitrary objects: loading a file could run its code."""
     offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "scc_net").rglob("*.py")
