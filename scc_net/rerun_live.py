@@ -8,9 +8,7 @@ from typing import Any
 import numpy as np
 
 from .rerun_convert import APP_ID, RunInfo, blueprint, log, log_properties, log_static, plane_bounds, positions
-from .rerun_server import WebServer, grpc_url, spawn_native
-
-DEFAULT_GRPC_PORT = 9876  # the native viewer's, where `rerun` and the SDK meet by default
+from .rerun_server import NATIVE_GRPC_PORT, WebServer, grpc_url, spawn_native
 
 
 class LiveView:
@@ -47,7 +45,7 @@ class LiveView:
         self._flushed = time.monotonic()
         sink_url = None
         if mode == "spawn":
-            port = DEFAULT_GRPC_PORT if grpc_port is None else grpc_port
+            port = NATIVE_GRPC_PORT if grpc_port is None else grpc_port
             spawn_native(None, port)
             self.url = sink_url = grpc_url(port)
         elif mode == "web":

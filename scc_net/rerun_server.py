@@ -32,8 +32,8 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-APP_ID = "scc-net"
 NO_ANALYTICS = {"CI": "1"}
+NATIVE_GRPC_PORT = 9876  # where the native viewer and the SDK meet by default
 _PR_SET_PDEATHSIG = 1
 
 
@@ -116,9 +116,10 @@ def _die_with_parent() -> None:
     ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _popen(cmd: list[str], log=None, tied: bool = True) -> subprocess.Popen:
-    return subprocess.Popen(cmd, env=_env(), stdin=subprocess.DEVNULL, stdout=log or subprocess.DEVNULL,
-                            stderr=subprocess.STDOUT if log else subprocess.DEVNULL, start_new_session=True,
+def _popen(cmd: list[str], tied: bool = True) -> subprocess.Popen:
+    """Start a Rerun process in its own session; `tied`: it dies with us (Linux)."""
+    return subprocess.Popen(cmd, env=_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=_die_with_parent if tied and sys.platform.startswith("linux") else None)
 
 
@@ -197,7 +198,7 @@ class WebServer:
     The server starts empty (an SDK streams into `grpc_url`, or `push` loads a file) and runs until
     `stop`, which a `with` block calls."""
 
-    def __init__(self, web_port: int = 0, grpc_port: int = 0, log=None):
+    def __init__(self, web_port: int = 0, grpc_port: int = 0):
         check_ports(**{"--port": web_port, "--grpc-port": grpc_port})
         self.grpc_port = grpc_port or free_port()
         self._thread: threading.Thread | None = None
@@ -206,7 +207,7 @@ class WebServer:
         upstream = free_port()
         self.proc: subprocess.Popen | None = _popen(
             [rerun_executable(), "--serve-web", "--web-viewer-port", str(upstream), "--port", str(self.grpc_port),
-             "--bind", "127.0.0.1"], log)
+             "--bind", "127.0.0.1"])
         try:
             _wait_port(self.grpc_port, self.proc, 30.0)
             _wait_port(upstream, self.proc, 30.0)
@@ -225,7 +226,10 @@ class WebServer:
         import rerun as rr
         from rerun.chunk import RrdReader
 
-        store = RrdReader(str(rrd)).recordings()[0]
+        stores = RrdReader(str(rrd)).recordings()
+        if not stores:
+            raise ValueError(f"{rrd}: no recording in the file")
+        store = stores[0]
         rec = rr.RecordingStream(application_id=store.application_id, recording_id=store.recording_id)
         rec.connect_grpc(self.grpc_url, default_blueprint=blueprint)
         rec.log_file_from_path(rrd)
@@ -282,7 +286,7 @@ def signals_interrupt() -> Iterator[None]:
             signal.signal(s, h)
 
 
-def spawn_native(rrd: Path | None = None, grpc_port: int = 9876) -> subprocess.Popen | None:
+def spawn_native(rrd: Path | None = None, grpc_port: int = NATIVE_GRPC_PORT) -> subprocess.Popen | None:
     """Start the native viewer, detached (it outlives us): on `rrd`, or listening on `grpc_port`
     (None when a viewer listens there already: the caller streams into it)."""
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):

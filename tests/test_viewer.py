@@ -11,6 +11,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -324,3 +325,13 @@ def test_plane_bounds_frame_every_path():
     (x0, x1), (y0, y1) = conv.plane_bounds(pts)
     assert x0 < -3 and x1 > 5 and y0 < -2 and y1 > 7  # the view's y is flipped
     assert conv.plane_bounds(np.empty((0, 2))) is None
+
+
+def test_a_browser_opens_only_with_open(monkeypatch, capsys):
+    opened: list[str] = []
+    monkeypatch.setattr(viewer.webbrowser, "open", opened.append)
+    server = SimpleNamespace(url="http://127.0.0.1:1/?url=x")
+    viewer.announce(server, "scc-net view", open_browser=False)
+    assert opened == [] and capsys.readouterr().out == server.url + "\n"  # the URL, for the user to open
+    viewer.announce(server, "scc-net view", open_browser=True)
+    assert opened == [server.url]
