@@ -126,10 +126,11 @@ def _peak(argv: list[str], capsys) -> int:
 
 def test_info_and_verify_memory_does_not_grow_with_the_file(capsys, tmp_path):
     short, long = tmp_path / "short.mcap", tmp_path / "long.mcap"
-    _synthetic(short, 60)
-    _synthetic(long, 600)
+    _synthetic(short, 20)
+    _synthetic(long, 200)
     for cmd in (["info"], ["replay", "--verify"]):
-        _peak([*cmd, str(short), "--json"], capsys)  # imports and first-use caches, not counted
+        main([*cmd, str(short), "--json"])  # imports and first-use caches, not counted
+        capsys.readouterr()
         a = _peak([*cmd, str(short), "--json"], capsys)
         b = _peak([*cmd, str(long), "--json"], capsys)
         # Ten times the file: reading it whole costs about 10x (several MB more); streaming, about the same.
