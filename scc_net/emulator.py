@@ -326,7 +326,7 @@ def _reap(procs: dict[str, subprocess.Popen], grace: float = 3.0) -> None:
 def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True, live=None) -> dict:
     """Run one emulation; returns the metrics dict (with `shim`, `run_id`, `run_dir`).
 
-    `live`: a `scc_net.viewer.LiveView` that gets every message as it arrives (`scc-net run --rerun`)."""
+    `live`: a `scc_net.rerun_live.LiveView` that gets every message as it arrives (`scc-net run --rerun`)."""
     run_dir = out_dir / spec.run_id
     listen = listen or [f"tcp/127.0.0.1:{free_port()}"]
     spec.connect = spec.connect or listen

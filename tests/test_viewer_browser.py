@@ -98,17 +98,18 @@ def _rerun_left(grpc_port: int) -> list[str]:
     return left
 
 
-def _url_from(proc: subprocess.Popen, timeout: float) -> str:
-    """The first line of stdout that is the page's URL."""
+def _url_from(proc: subprocess.Popen, timeout: float, stderr: bool = False) -> str:
+    """The page's URL: the first line of stdout that is one (or of stderr, after "rerun: ")."""
+    stream, prefix = (proc.stderr, "rerun: ") if stderr else (proc.stdout, "")
     deadline = time.time() + timeout
     while time.time() < deadline:
-        line = proc.stdout.readline()
+        line = stream.readline()
         if not line:
             if proc.poll() is not None:
                 raise AssertionError(f"exited with {proc.returncode}: {proc.stderr.read()}")
             continue
-        if line.startswith("http://127.0.0.1:"):
-            return line.strip()
+        if line.startswith(prefix + "http://127.0.0.1:"):
+            return line[len(prefix):].strip()
     raise AssertionError("no URL printed")
 
 
@@ -178,8 +179,9 @@ def test_live_run_web_in_chromium(tmp_path):
     proc = _start(["run", "--scenario", "paper-multi", "--budget", "6", "--slots", "30", "--out", str(tmp_path),
                    "--no-progress", "--rerun", "web", "--port", str(web), "--grpc-port", str(grpc)], tmp_path)
     try:
-        url = _url_from(proc, 120)  # printed once the run is over and the view is served
+        url = _url_from(proc, 60, stderr=True)  # printed as the run starts: watch it live
         _check_in_browser(url, S=4)
+        assert _url_from(proc, 60) == url  # on stdout once the run is over and the view is served on
     finally:
         if proc.poll() is None:
             _stop(proc, grpc, web)
