@@ -82,12 +82,12 @@ class Collected:
     stats: dict[str, dict] = field(default_factory=dict)
     pending: dict[int, _Slot] = field(default_factory=dict)
     folded: int = 0  # slots 0..folded-1 are in the sums
-    tx_seen: list[int] = field(default_factory=list)  # per sensor: codewords seen (garbage is placed by arrival)
+    tx_seen: list[int] = field(init=False)  # per sensor: codewords seen (garbage is placed by arrival)
     cost: float = 0.0
     est: torch.Tensor = field(default_factory=lambda: torch.zeros(1, dtype=torch.float64))
-    rec: torch.Tensor | None = None
-    bits: np.ndarray | None = None
-    words: "hashlib._Hash" = field(default_factory=hashlib.sha256)
+    rec: torch.Tensor = field(init=False)  # (1, S)
+    bits: np.ndarray = field(init=False)  # (S,) bits spent
+    words: "hashlib._Hash" = field(default_factory=hashlib.sha256)  # every codeword sent, slot and sensor order
 
     def __post_init__(self) -> None:
         S = len(self.n_y)

@@ -195,7 +195,7 @@ def decode_json(data: bytes) -> tuple[int, dict]:
     try:
         obj = json.loads(bytes(body))
     except (ValueError, RecursionError) as e:  # bad JSON, bad UTF-8, or nesting deep enough to blow the stack
-        raise WireError(f"bad JSON body: {type(e).__name__}") from None
+        raise WireError(f"bad JSON body: {e}") from None
     if not isinstance(obj, dict):
         raise WireError(f"JSON body is a {type(obj).__name__}, expected an object")
     return slot, obj
