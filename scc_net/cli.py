@@ -38,9 +38,12 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                         "(default: dpcm, or with --policy ppo-l* the codecs its agent was trained with)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR",
                    help="trained checkpoints for the learned schemes (default: the shipped models/)")
-    p.add_argument("--policy", choices=POLICIES, default=None,
-                   help="rate policy: fixed, equal, greedy-l1..3 (drift-plus-penalty on a Kalman model) or "
-                        "ppo-l1..3 (trained agents in --models) (default: fixed with --rate, equal with --budget)")
+    p.add_argument("--policy", default=None, metavar="P",
+                   help=f"rate policy: {', '.join(POLICIES)} (drift-plus-penalty on a Kalman model), a trained "
+                        "agent in --models (ppo-l1..3 over their level's kgru codecs, ppo-l1..3-dpcm over dpcm, "
+                        "bc-… the same runs' clones of their classical teacher before PPO, ppo-scratch-l1..3-dpcm "
+                        "the paper's recipe), or your own RatePolicy class as "
+                        "package.module:ClassName (default: fixed with --rate, equal with --budget)")
     p.add_argument("--rate", type=int, default=None, metavar="r",
                    help="bits per latent element for every sensor, 0..6 (policy fixed; default 2)")
     p.add_argument("--budget", type=float, default=None, metavar="R",
@@ -185,12 +188,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def default_scheme(args: argparse.Namespace, scn) -> str:
-    """--scheme as given; else a ppo-l* agent's training codecs; else dpcm."""
+    """--scheme as given; else a trained agent's training codecs; else dpcm."""
     if args.scheme is not None:
         return args.scheme
-    if args.policy and args.policy.startswith("ppo-l"):
+    from .ppo import agent_path, is_agent, load_agent
+
+    if args.policy and is_agent(args.policy):
         from .envs import level_scheme
-        from .ppo import agent_path, load_agent
 
         meta = load_agent(agent_path(args.models, scn.name, args.policy), scn)[1]
         return level_scheme(meta["level"], meta["codecs"])

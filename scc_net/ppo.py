@@ -31,7 +31,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
-from .models import DEFAULT_MODELS, read
+from .models import DEFAULT_MODELS, read, torch_file
 from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, teacher
 from .scenario import MAX_BITS, Scenario
 from .scenario import load as load_scenario
@@ -128,7 +128,7 @@ class RunningStd:
         return reward / np.sqrt(self.m2 / self.count + 1e-8)
 
     def state(self) -> dict:
-        return {"ret": self.ret.tolist(), "count": self.count, "mean": self.mean, "m2": self.m2}
+        return {"ret": self.ret.tolist(), "count": float(self.count), "mean": float(self.mean), "m2": float(self.m2)}
 
     def load(self, d: dict) -> None:
         self.ret, self.count, self.mean, self.m2 = np.array(d["ret"]), d["count"], d["mean"], d["m2"]
@@ -318,7 +318,7 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
     episode, wall0, clone = 0, 0.0, None
     best: dict = {"score": float("inf"), "episode": 0, "state_dict": None}  # the held-out best weights ship
     if ckpt.is_file():
-        blob = torch.load(ckpt, map_location="cpu", weights_only=False)
+        blob = torch_file(ckpt, "training checkpoint")
         same = {k: v for k, v in blob["config"].items() if k != "episodes"} == \
             {k: v for k, v in asdict(cfg).items() if k != "episodes"}  # a run may be lengthened or cut short
         if not same:

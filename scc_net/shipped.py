@@ -86,7 +86,7 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
 # The rate agents: each level cloned from its best classical allocator (equal for L1's reconstruction
 # error, greedy for L2 and L3), then fine-tuned by PPO; over each level's kgru codecs and over dpcm.
 RATE_TEACHER = {"L1": "equal", "L2": "greedy", "L3": "greedy"}
-RATE_ENV_SLOTS = 96000  # PPO fine-tuning: 6 episodes of 32 environments x 500 slots, after 4 of cloning
+RATE_ENV_SLOTS = 64000  # PPO fine-tuning: 4 episodes of 32 environments x 500 slots, after 4 of cloning
 RATE_TUNING = ["--bc-episodes", "4", "--lr", "3e-5", "--ent-coef", "0", "--eval-episodes", "8", "--eval-every", "2"]
 # The paper's recipe (random init, 480 000 slots), shipped as ppo-scratch-l*-dpcm for the record.
 SCRATCH_ENV_SLOTS = 480000

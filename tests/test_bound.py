@@ -146,3 +146,15 @@ def test_bound_lies_below_every_codec(r):
         ro = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False)
         assert float(ro.bits.sum(-1).mean()) == R
         assert float(ro.cost.mean()) > J_lb, scheme
+
+
+def test_bits_to_bound_matches_excess_to_excess():
+    """R − R_lb where the bound's excess equals the scheme's paired excess; limits at both ends of the grid."""
+    from scc_net.bound import bits_to_bound
+
+    grid = np.array([1.0, 2.0, 4.0])
+    excess = np.array([8.0, 4.0, 1.0])  # the bound's J_lb − J_uc, falling with R
+    assert bits_to_bound(100.0 + 4.0, 100.0, grid, excess, 5.0) == (3.0, False)
+    assert bits_to_bound(100.0 + 2.5, 100.0, grid, excess, 5.0) == (5.0 - 3.0, False)  # halfway from 2 to 4
+    assert bits_to_bound(100.0 + 9.0, 100.0, grid, excess, 5.0) == (4.0, True)  # beyond the grid: at least
+    assert bits_to_bound(100.0 + 0.5, 100.0, grid, excess, 5.0) == (None, False)  # as good as uc

@@ -107,7 +107,7 @@ def test_bad_agent_checkpoint_is_one_line_naming_the_file(capsys, tmp_path):
 def test_nothing_loads_checkpoints_unsafely():
     """weights_only=False unpickles arbitrary objects: loading a file could run its code."""
     offenders = [str(p.relative_to(ROOT)) for p in (ROOT / "scc_net").rglob("*.py")
-                 if "weights_only=False" in p.read_text() and p.name != "ppo.py"]  # ppo.py: see the issue's report
+                 if "weights_only=False" in p.read_text()]
     assert not offenders
 
 
