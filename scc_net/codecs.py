@@ -57,6 +57,10 @@ class Codec:
     def unpack(self, data: bytes, r: int) -> np.ndarray:
         return unpack(data, self.n_z, r).astype(np.float64)
 
+    def silence(self) -> torch.Tensor:
+        """The q (1, width) a decoder is handed when nothing usable arrived (with r = 0)."""
+        return torch.zeros(1, self.n_z, dtype=torch.float64)
+
 
 class Uncompressed(Codec):
     """`uc`: y as float64, unconstrained (64 N_y bits per slot, every slot)."""

@@ -64,7 +64,7 @@ class FusionCentre:
             return None
         codec, k = self.sys.codecs[s], cw.slot
         rate = received_rate(codec, cw, status, int(self.r[k][s]))
-        q = torch.zeros(1, codec.n_z, dtype=torch.float64)
+        q = codec.silence()
         if rate is not None and codec.n_z:
             try:
                 q = torch.as_tensor(codec.unpack(cw.payload, rate)).reshape(1, -1)

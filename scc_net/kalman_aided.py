@@ -123,3 +123,6 @@ class KalmanAided(nn.Module, Codec):
 
     def unpack(self, data, r):
         return np.concatenate([self.base.unpack(data, r), np.zeros(self.n_z)])
+
+    def silence(self):
+        return torch.cat([self.base.silence(), torch.zeros(1, self.n_z, dtype=torch.float64)], -1)  # + carrier
