@@ -7,6 +7,9 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -25,3 +28,22 @@ def recorded_run(tmp_path_factory) -> dict:
                    "--slots", str(RECORDED_SLOTS), "--out", str(out), "--json", "--no-progress"])
     assert rc == 0
     return json.loads(buf.getvalue())
+
+
+README = Path(__file__).parents[1] / "README.md"
+
+
+def readme_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
+    """The README's `<!-- tag -->` python block as an importable `module` in tmp_path (also for subprocesses)."""
+    code = re.search(rf"<!-- {tag} -->\n```python\n(.*?)```\n<!-- /{tag} -->", README.read_text(), re.S)
+    assert code, f"README lost its {tag} example"
+    (tmp_path / f"{module}.py").write_text(code.group(1))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    sys.modules.pop(module, None)
+
+
+def cli_json(capsys, *argv: str) -> dict:
+    """`scc-net <argv> --json --no-progress`, which must succeed, as its JSON."""
+    assert main(list(argv) + ["--json", "--no-progress"]) == 0
+    return json.loads(capsys.readouterr().out)
