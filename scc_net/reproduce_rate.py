@@ -307,7 +307,7 @@ def rate_figure(res: dict, path: Path) -> None:
             ax.set_yscale("log")  # some policies diverge at R = 2; log keeps the rest readable
             ax.set(xlabel="budget R (bits per slot, all sensors)", title=f"{label}\n{family}", xticks=R)
             ax.grid(alpha=0.3)
-        axes[row][2].legend(fontsize=7, ncol=2, loc="best")
+        axes[row][2].legend(fontsize=7, ncol=2, loc="upper right")
     fig.suptitle(f"{res['scenario']}: {res['episodes']} episodes x {res['slots']} slots per point, seed "
                  f"{res['seed']}, every policy on the same noise")
     fig.tight_layout()
