@@ -230,7 +230,7 @@ class Greedy(RatePolicy):
 TEACHERS = ("greedy", "equal")  # the classical allocators a learned agent may start from (`ppo`, --init)
 
 
-def teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int) -> RatePolicy:
+def make_teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int) -> RatePolicy:
     """The level's greedy allocator, or equal allocation: what a cloned agent copies and sees as its proposal."""
     if name == "greedy":
         return Greedy(level, scn, budget, BETA[level], horizon)

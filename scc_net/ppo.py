@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
 from .models import DEFAULT_MODELS, read, torch_file
-from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, teacher
+from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, make_teacher
 from .scenario import MAX_BITS, Scenario
 from .scenario import load as load_scenario
 
@@ -150,7 +150,7 @@ class PPOPolicy(RatePolicy):
         self.agent, self.level, self.R, self.T = agent, level, torch.as_tensor(budget, dtype=torch.float64), horizon
         self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
-        self.teacher = teacher(teacher_name, level, scn, self.R, horizon) if teacher_name else None
+        self.teacher = make_teacher(teacher_name, level, scn, self.R, horizon) if teacher_name else None
 
     def init_state(self, batch):
         taught = self.teacher.init_state(batch) if self.teacher is not None else None
