@@ -208,10 +208,14 @@ def claims(res: dict, per: dict) -> list[dict]:
     add("Target: R = 4, the best policy with the best codec within 10% of uncompressed LQR cost", gap <= 10,
         f"{best['policy']} + {best['scheme']}: {best['lqr_cost']:.4g} vs uc {uc:.4g}, {gap:+.1f}%"
         + (f"; {best['bits_to_bound']:.1f} bits per slot from the bound" if best.get("bits_to_bound") else ""))
-    shipped = [r for r in res["rows"] if r["budget"] == min(res["budgets"]) and r["policy"].startswith(("ppo-", "bc-"))]
-    worst = max(shipped, key=lambda r: r["lqr_cost"])
-    add(f"Target: no shipped agent diverges at R = {min(res['budgets']):g} (LQR cost under {DIVERGED}x uc)",
-        worst["lqr_cost"] <= DIVERGED * uc, f"worst: {worst['policy']} + {worst['scheme']} {worst['lqr_cost']:.4g}")
+    low = min(res["budgets"])
+    for who, pick in (("shipped agent", lambda p: p.startswith(("ppo-", "bc-"))),
+                      ("agent of today's recipe (ppo-*, bc-*, not the paper's ppo-scratch-*)",
+                       lambda p: p.startswith(("ppo-", "bc-")) and "scratch" not in p)):
+        rows = [r for r in res["rows"] if r["budget"] == low and pick(r["policy"])]
+        worst = max(rows, key=lambda r: r["lqr_cost"])
+        add(f"Target: no {who} diverges at R = {low:g} (LQR cost under {DIVERGED}x uc)",
+            worst["lqr_cost"] <= DIVERGED * uc, f"worst: {worst['policy']} + {worst['scheme']} {worst['lqr_cost']:.4g}")
     met = [r for r in res["rows"] if r["budget"] is not None]
     add("Every policy meets its budget in every episode (bits per slot <= 1.01 R)",
         all(r["budget_met"] for r in met),
