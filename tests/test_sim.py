@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net import assemble, codecs, kalman, policies, quantize, rng, scenario, schemes, sim
+from scc_net import assemble, codecs, kalman, policies, quantize, rng, scenario, sim
 
 T64 = torch.float64
 # Tiny batched 8x8 algebra: one intra-op thread is much faster on a small, shared machine.
