@@ -61,7 +61,7 @@ def _scale_state(x: torch.Tensor) -> torch.Tensor:
 
 def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int,
              proposal: torch.Tensor | None = None) -> torch.Tensor:
-    """U_l,t as one float32 vector per episode (B, n_features); `proposal` (B, S): greedy's rates, one-hot last."""
+    """U_l,t as one float32 vector per episode (B, n_features); `proposal` (B, S): a teacher's rates, one-hot last."""
     B = obs.V.shape[0]
     parts = [obs.bad.to(torch.float64), (obs.V / 16.0).clamp(-10, 10).unsqueeze(-1),
              (budget / 16.0).expand(B).unsqueeze(-1), torch.full((B, 1), obs.t / horizon, dtype=torch.float64)]

@@ -175,7 +175,7 @@ def agent_name(level: str, codecs: str, init: str) -> str:
 
 
 def is_agent(policy: str) -> bool:
-    """A trained agent's name: ppo-… (agent.pt), or bc-… (the same run's clone of greedy, clone.pt)."""
+    """A trained agent's name: ppo-… (agent.pt), or bc-… (the same run's clone of its teacher, clone.pt)."""
     return policy.startswith(("ppo-", "bc-"))
 
 
