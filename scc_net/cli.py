@@ -293,11 +293,9 @@ def run_emulation(args: argparse.Namespace) -> dict:
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget, models=str(args.models.resolve()) if args.models else None,
     )
-    if args.rerun != "web":
-        return _run_with_view(args, spec, scn, system, run)
     from .rerun_server import signals_interrupt
 
-    with signals_interrupt():  # SIGTERM/SIGHUP unwind as Ctrl-C does: the server is stopped
+    with signals_interrupt():  # SIGTERM/SIGHUP (kill, a closed terminal) unwind as Ctrl-C does: services stopped
         return _run_with_view(args, spec, scn, system, run)
 
 

@@ -17,9 +17,10 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from .kalman import Decoded, kf_predict, kf_update
+from .kalman import Decoded, kf_info, kf_predict_cov, kf_predict_mean, kf_update_mean
 from .plant import Plant, lqr_control, mv
 from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_rows, unpack
+from .rows import per_distinct_row
 from .scenario import MAX_BITS
 
 State = Any
@@ -249,6 +250,19 @@ def _same(a: Any, b: Any) -> bool:
     return isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b) and all(x is y for x, y in zip(a, b))
 
 
+class DPCMPlan(NamedTuple):
+    """dpcm's slot quantities that depend on (Σ̃, W, r) only, shared by both ends."""
+
+    L: torch.Tensor  # Cholesky factor of S = C Σ̃ Cᵀ + W
+    Li: torch.Tensor  # L⁻¹
+    D: torch.Tensor  # (B, n_y, n_z) the coded directions
+    prec: torch.Tensor  # Λ handed to the fusion
+    w_hat: torch.Tensor  # diag Ŵ, for the record
+    P_post: torch.Tensor  # the local filter's Σ̃_t|t
+    gains: list  # its update's gain term (`kalman.kf_info`)
+    P_next: torch.Tensor  # Σ̃_t+1|t
+
+
 class DPCM(PredictiveCodec):
     """`dpcm`: predictive coding of the Kalman innovation.
 
@@ -284,7 +298,11 @@ class DPCM(PredictiveCodec):
         return s, s
 
     def prepare(self, w, r, state):
-        x, P, _ = state
+        """Bases, precision and the local filter's covariances: functions of (Σ̃, W, r) alone, computed once
+        per distinct row (`rows.per_distinct_row`); the data enters only in `coefficients` and `interpret`."""
+        return Slot(r.unsqueeze(-1).expand(-1, self.n_z), per_distinct_row(self._plan, state[1], w, r))
+
+    def _plan(self, P, w, r):
         PC = P @ self.C.T  # (B, 8, n_y)
         CPC = self.C @ PC
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
@@ -297,26 +315,26 @@ class DPCM(PredictiveCodec):
         D = D * torch.sign(torch.gather(D, -2, D.abs().argmax(dim=-2, keepdim=True)))
         H = D.transpose(-1, -2) @ (Li @ self.C)  # c = H (x − x̃) + noise
         M = H @ P @ H.transpose(-1, -2)  # signal part of c's covariance
-        return Slot(r.unsqueeze(-1).expand(-1, self.n_z), (L, Li, M, D))
-
-    def coefficients(self, y, w, state, slot):
-        _, Li, _, D = slot.model
-        nu = y - mv(self.C, state[0])
-        return ((Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ D).squeeze(-2), None
-
-    def interpret(self, c_hat, w, r, state, slot):
-        x, P, x_des = state
-        L, Li, M, D = slot.model
-        y_hat = mv(self.C, x) + mv(L, mv(D, c_hat))
-        delta = torch.diag_embed(self.mse[slot.bits])
+        bits = r.unsqueeze(-1).expand(-1, self.n_z)
+        delta = torch.diag_embed(self.mse[bits])
         R_m = torch.eye(self.n_z, dtype=w.dtype) - M + delta  # noise of c given the state: projected W plus quantization
         LiT_D = Li.transpose(-1, -2) @ D
         prec = LiT_D @ torch.linalg.solve(R_m, LiT_D.transpose(-1, -2))
         # diag Ŵ: covariance of y − ŷ, L[I − D diag(1 − δ_r) Dᵀ]Lᵀ = S − (LD) diag(1 − δ_r) (LD)ᵀ, for the record.
         LD = L @ D
-        w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[slot.bits]).unsqueeze(-2)).sum(-1)
-        out = Decoded(y_hat, w_hat, prec)
-        x_post, P_post = kf_update(x, P, [self.C], [out], [r > 0])
+        w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[bits]).unsqueeze(-2)).sum(-1)
+        P_post, gains = kf_info(P, [self.C], [prec], ["full"], [r > 0])
+        return DPCMPlan(L, Li, D, prec, w_hat, P_post, gains, kf_predict_cov(P_post, self.m))
+
+    def coefficients(self, y, w, state, slot):
+        p = slot.model
+        nu = y - mv(self.C, state[0])
+        return ((p.Li @ nu.unsqueeze(-1)).transpose(-1, -2) @ p.D).squeeze(-2), None
+
+    def interpret(self, c_hat, w, r, state, slot):
+        x, _, x_des = state
+        p = slot.model
+        out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec)
+        x_post = kf_update_mean(x, p.P_post, [self.C], [out], [r > 0], p.gains)
         u = lqr_control(x_post, x_des, self.m["K"])
-        x_next, P_next = kf_predict(x_post, P_post, u, x_des, self.m)
-        return out, (x_next, P_next, mv(self.m["A"], x_des)), None
+        return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None

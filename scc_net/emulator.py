@@ -31,6 +31,8 @@ from .sim import Rollout, metrics, slot_errors
 from .transport import Node
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
+STALL_TIMEOUT = 60.0  # lockstep: seconds without any message before the run is declared stalled
+REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 
 
@@ -65,6 +67,8 @@ class _Slot:
     tx: dict[int, bytes] = field(default_factory=dict)  # payloads of the codewords as sent (b"" if malformed)
     rx: dict[int, tuple[int, wire.RxStatus]] = field(default_factory=dict)  # bits, status
     decoded: dict[int, np.ndarray] = field(default_factory=dict)  # [sent, ŷ...]
+    grant: bool = False  # seen, only to name the service a stalled run waits on
+    u: bool = False
 
 
 @dataclass
@@ -74,14 +78,19 @@ class Collected:
     Slot t is folded into the sums, in slot order, once all its messages are in (its delayed codewords'
     ŷ come d slots later), and then forgotten: memory holds the slots still in flight, not the run.
     Messages for slots outside 0..slots-1 or already folded are ignored: the link counts garbage.
+    In realtime a late or absent service sends nothing for some slots: a slot the plant has left
+    behind by more than every delay is folded with what it has, and the run is complete once the
+    plant, link and fusion have reported.
     """
 
     slots: int
     n_y: list[int]  # per sensor
     delays: list[int]  # per sensor, in slots: slot t of sensor s is decoded iff t + delay < slots
+    realtime: bool = False
     stats: dict[str, dict] = field(default_factory=dict)
     pending: dict[int, _Slot] = field(default_factory=dict)
     folded: int = 0  # slots 0..folded-1 are in the sums
+    last_truth: int = -1  # the latest slot the plant has finished
     tx_seen: list[int] = field(init=False)  # per sensor: codewords seen (garbage is placed by arrival)
     cost: float = 0.0
     est: torch.Tensor = field(default_factory=lambda: torch.zeros(1, dtype=torch.float64))
@@ -113,8 +122,23 @@ class Collected:
                 and all(s in p.decoded for s in range(S) if t + self.delays[s] < self.slots))
 
     def fold_ready(self) -> None:
-        while self.folded < self.slots and self._ready(self.folded):
+        while self.folded < self.slots and (self._ready(self.folded) or self._left_behind(self.folded)):
             self._fold()
+
+    def _left_behind(self, t: int) -> bool:
+        return self.realtime and self.last_truth > t + max(self.delays) + 2
+
+    def waiting_on(self) -> str:
+        """The service a stalled run waits on: the first piece missing, in the order a slot's messages are made."""
+        for t in range(self.folded, self.slots):
+            p = self.pending.get(t, _Slot())
+            order = [("plant", len(p.obs) == self.S), ("rate_agent", p.grant),
+                     *((f"sensor-{s}", s in p.tx) for s in range(self.S)), ("link", len(p.rx) == self.S),
+                     ("fusion", p.x_hat is not None), ("controller", p.u), ("plant", p.truth is not None)]
+            for who, there in order:
+                if not there:
+                    return who
+        return ", ".join(sorted(REPORTERS - set(self.stats)))
 
     def _fold(self) -> None:
         """Add the oldest pending slot to the sums, as the simulator does; missing pieces count as nothing."""
@@ -139,7 +163,10 @@ class Collected:
         self.folded += 1
 
     def complete(self) -> bool:
-        return self.folded == self.slots and {"link", "plant", "fusion"} <= set(self.stats)
+        return (self.realtime or self.folded == self.slots) and REPORTERS <= set(self.stats)
+
+
+REPORTERS = {"link", "plant", "fusion"}  # services that send their counters after their last slot
 
 
 def _ingest(c: Collected, key: str, data: bytes) -> None:
@@ -152,6 +179,13 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
             slot, v = wire.decode_floats(data, wire.T.TRUTH, 20)
             if p := c.slot(slot):
                 p.truth = np.append(v[:8], v[18])
+                c.last_truth = max(c.last_truth, slot)
+        elif topic == "rate/grant":
+            if p := c.slot(wire.decode_grant(data, S)[0]):
+                p.grant = True
+        elif topic == "controller/u":
+            if p := c.slot(wire.decode_floats(data, wire.T.CONTROL, 2)[0]):
+                p.u = True
         elif topic == "fusion/estimate":
             slot, v = wire.decode_floats(data, wire.T.ESTIMATE, 72 + S)
             if p := c.slot(slot):
@@ -164,15 +198,18 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
             s = int(topic.split("/")[1])
             if s >= S:
                 return
-            slot = c.tx_seen[s]  # a sensor sends one message per slot, in order: place it by arrival
-            c.tx_seen[s] += 1
             try:
                 cw = wire.decode_codeword(data)
-                payload = cw.payload if cw.slot == slot else b""
             except wire.WireError:
-                payload = b""  # garbage sends no codeword
+                cw = None  # garbage sends no codeword
+            # A sensor sends one message per slot, in order: place it by arrival (garbage names no slot),
+            # but in realtime by its slot, as a sensor skips the slots it heard nothing for in time.
+            slot = c.tx_seen[s]
+            if c.realtime and cw is not None and slot <= cw.slot < c.slots:
+                slot = cw.slot
+            c.tx_seen[s] = slot + 1
             if p := c.slot(slot):
-                p.tx[s] = payload
+                p.tx[s] = cw.payload if cw is not None and cw.slot == slot else b""
         elif topic.startswith("link/rx/"):
             cw, status, _ = wire.decode_rx(data)
             if cw.sensor < S and (p := c.slot(cw.slot)):  # NO_SLOT is outside the run
@@ -194,8 +231,8 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
 SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wire.RxStatus.IN_FLIGHT)
 
 
-def collector(scn: Scenario, slots: int) -> Collected:
-    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors])
+def collector(scn: Scenario, slots: int, realtime: bool = False) -> Collected:
+    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors], realtime)
 
 
 def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
@@ -219,7 +256,7 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
     node = Node(spec.run_id, "launcher", listen=listen, connect=[])  # first: a port in use leaves no run folder
-    col = collector(scn, spec.slots)
+    col = collector(scn, spec.slots, spec.mode == "realtime")
     inbox = node.inbox("**")
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -235,11 +272,13 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
             procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
         async def watch_children() -> None:
+            """Every service stays until stop: one that exits before, with any code (0 too), fails the run."""
             while True:
                 for name, p in procs.items():
-                    if p.poll() is not None and p.returncode != 0:
+                    if p.poll() is not None:
                         tail = (log_dir / f"{name}.log").read_text().strip().splitlines()[-5:]
-                        raise RuntimeError(f"service {name} exited with code {p.returncode}:\n  " + "\n  ".join(tail))
+                        raise RuntimeError(f"service {name} exited with code {p.returncode} before the end of "
+                                           "the run:\n  " + "\n  ".join(tail))
                 await asyncio.sleep(0.2)
 
         watcher = asyncio.create_task(watch_children())
@@ -249,19 +288,23 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
             await node.wait_ready(names, timeout=READY_TIMEOUT)
 
         await _first(ready(), watcher)
-        node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": time.time() + START_MARGIN}))
+        t0 = time.time() + START_MARGIN
+        node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": t0}))
+        end = t0 + (spec.slots + 2) * spec.period + REALTIME_GRACE  # realtime: every service is done by then
         bar = tqdm(total=spec.slots, desc=f"run {spec.run_id}", unit="slot", file=sys.stderr, leave=False,
                    disable=not progress)
 
         async def collect() -> None:
             last = time.time()
             while not col.complete():
+                if col.realtime and time.time() > end:
+                    return  # what is missing is from a late or absent service: silent, as the shim counts it
                 try:
                     key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
                 except asyncio.TimeoutError:
-                    if time.time() - last > 60:
-                        raise TimeoutError(f"run stalled: slot {col.folded} of {spec.slots} incomplete, "
-                                           "no message for 60 s") from None
+                    if not col.realtime and time.time() - last > STALL_TIMEOUT:
+                        raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no message for "
+                                           f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}") from None
                     continue
                 last = time.time()
                 n = col.folded
@@ -282,8 +325,10 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         for f in logs:
             f.close()
     out = summarize(col, spec.seed)
-    out["shim"] = col.stats["link"]["sensors"]
-    plant = col.stats["plant"]
+    if silent := sorted(REPORTERS - set(col.stats)):
+        out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
+    out["shim"] = col.stats.get("link", {}).get("sensors")
+    plant = col.stats.get("plant", {"control_misses": None, "loop_s": 0, "lateness_s": []})
     out["control_misses"] = plant["control_misses"]
     out["slots_per_s"] = spec.slots / plant["loop_s"] if plant["loop_s"] > 0 else None
     if plant["lateness_s"]:

@@ -17,6 +17,7 @@ from typing import NamedTuple, Sequence
 import torch
 
 from .plant import mv
+from .rows import per_distinct_row
 
 
 class Decoded(NamedTuple):
@@ -31,14 +32,74 @@ class Decoded(NamedTuple):
     state_info: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
+def kf_predict_cov(P: torch.Tensor, m: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Σ_t+1|t = F Σ_t|t Fᵀ + Q."""
+    F = m["F"]
+    return F @ P @ F.T + m["Q"]
+
+
+def kf_predict_mean(x: torch.Tensor, u_ctl: torch.Tensor, x_des: torch.Tensor, m: dict[str, torch.Tensor]) -> torch.Tensor:
+    """x̂_t+1|t = F x̂_t + G u_t + H x_des,t."""
+    return mv(m["F"], x) + mv(m["G"], u_ctl) + mv(m["H"], x_des)
+
+
 def kf_predict(
     x: torch.Tensor, P: torch.Tensor, u_ctl: torch.Tensor, x_des: torch.Tensor, m: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """x̂_t+1|t = F x̂_t + G u_t + H x_des,t;  Σ_t+1|t = F Σ_t|t Fᵀ + Q (model: `scc_net.plant`)."""
-    F = m["F"]
-    x_pred = mv(F, x) + mv(m["G"], u_ctl) + mv(m["H"], x_des)
-    P_pred = F @ P @ F.T + m["Q"]
-    return x_pred, P_pred
+    return kf_predict_mean(x, u_ctl, x_des, m), kf_predict_cov(P, m)
+
+
+def _cov_of(d: Decoded) -> torch.Tensor:
+    """What the update's covariance takes from a decoder: M (state-space information), Λ, or diag Ŵ."""
+    if d.state_info is not None:
+        return d.state_info[0]
+    return d.w_hat if d.precision is None else d.precision
+
+
+def kf_info(P_pred: torch.Tensor, C: Sequence[torch.Tensor], covs: Sequence[torch.Tensor], kinds: Sequence[str],
+          sent: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Σ_t|t and each sensor's gain term (Cᵀ Λ, or M): the data-free half of the update, row by row.
+    kinds[s]: "state" (covs[s] is M), "full" (Λ) or "diag" (diag Ŵ)."""
+    info = torch.linalg.inv(P_pred)
+    gains = []
+    for C_s, cov, kind, m_s in zip(C, covs, kinds, sent):
+        w = m_s.to(P_pred.dtype)
+        if kind == "state":
+            info = info + w[:, None, None] * cov
+            gains.append(cov)
+            continue
+        CtL = C_s.T * (1.0 / cov).unsqueeze(-2) if kind == "diag" else C_s.T @ cov  # (B, 8, n_y)
+        info = info + w[:, None, None] * (CtL @ C_s)
+        gains.append(CtL)
+    P = torch.linalg.inv(info)
+    return 0.5 * (P + P.transpose(-1, -2)), gains
+
+
+def kf_update_cov(
+    P_pred: torch.Tensor, C: Sequence[torch.Tensor], meas: Sequence[Decoded], sent: Sequence[torch.Tensor]
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """(Σ_t|t, gain terms for `kf_update_mean`), computed once per distinct row (`rows.per_distinct_row`)."""
+    kinds = ["state" if d.state_info is not None else "diag" if d.precision is None else "full" for d in meas]
+    S = len(meas)
+    return per_distinct_row(lambda P, *rest: kf_info(P, C, rest[:S], kinds, rest[S:]),
+                            P_pred, *(_cov_of(d) for d in meas), *sent)
+
+
+def kf_update_mean(
+    x_pred: torch.Tensor, P: torch.Tensor, C: Sequence[torch.Tensor], meas: Sequence[Decoded],
+    sent: Sequence[torch.Tensor], gains: Sequence[torch.Tensor],
+) -> torch.Tensor:
+    """x̂_t = x̂_t|t-1 + Σ_t|t Σ_s m_s (Cᵀ Λ (ŷ − C x̂_t|t-1), or b − M x̂_t|t-1)."""
+    grad = torch.zeros_like(x_pred)
+    for C_s, d, m_s, g in zip(C, meas, sent, gains):
+        w = m_s.to(x_pred.dtype)
+        if d.state_info is not None:
+            grad = grad + w[:, None] * (d.state_info[1] - mv(g, x_pred))
+            continue
+        innov = d.y_hat - mv(C_s, x_pred)
+        grad = grad + w[:, None] * (g @ innov.unsqueeze(-1)).squeeze(-1)
+    return x_pred + (P @ grad.unsqueeze(-1)).squeeze(-1)
 
 
 def kf_update(
@@ -49,22 +110,5 @@ def kf_update(
     sent: Sequence[torch.Tensor],
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Fuse every sensor's decoded observation; `sent[s]` (B,) bool masks sensors that sent nothing."""
-    info = torch.linalg.inv(P_pred)
-    grad = torch.zeros_like(x_pred)
-    for C_s, d, m_s in zip(C, meas, sent):
-        w = m_s.to(x_pred.dtype)
-        if d.state_info is not None:
-            M, b = d.state_info
-            info = info + w[:, None, None] * M
-            grad = grad + w[:, None] * (b - mv(M, x_pred))
-            continue
-        if d.precision is None:
-            CtL = C_s.T * (1.0 / d.w_hat).unsqueeze(-2)  # (B, 8, n_y)
-        else:
-            CtL = C_s.T @ d.precision
-        innov = d.y_hat - mv(C_s, x_pred)
-        info = info + w[:, None, None] * (CtL @ C_s)
-        grad = grad + w[:, None] * (CtL @ innov.unsqueeze(-1)).squeeze(-1)
-    P = torch.linalg.inv(info)
-    P = 0.5 * (P + P.transpose(-1, -2))
-    return x_pred + (P @ grad.unsqueeze(-1)).squeeze(-1), P
+    P, gains = kf_update_cov(P_pred, C, meas, sent)
+    return kf_update_mean(x_pred, P, C, meas, sent, gains), P

@@ -52,18 +52,17 @@ def _collect_uc(scn: Scenario) -> list[np.ndarray]:
 
 def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[Codec]:
     """One codec per sensor; learned schemes load <models>/<scenario>/<scheme>/s<k>.pt (default: models/)."""
+    return [codec_for(scheme, scn, s, models) for s in range(scn.S)]
+
+
+def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = None) -> Codec:
+    """The codec of sensor s alone (what a sensor service runs: it builds nobody else's)."""
     if is_user_class(scheme):
-        cls = user_class(scheme, Codec, "scheme")
-        return [cls(scn, s) for s in range(scn.S)]
+        return user_class(scheme, Codec, "scheme")(scn, s)
     if scheme not in SCHEMES:
         raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)}, "
                          "or package.module:ClassName)")
     if scheme in LEARNED_SCHEMES:
-        return list(load_scheme(scheme, scn, models))
+        return load_scheme(scheme, scn, models, sensors=[s])[0]
     kw = {"fit_data": pca_fit_data(scn)} if scheme == "pca" else {}
-    return [make_codec(scheme, scn, s, **kw) for s in range(scn.S)]
-
-
-def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = None) -> Codec:
-    """The codec of one sensor (what a sensor service, or the fusion for one link, runs)."""
-    return codecs_for(scheme, scn, models)[s]
+    return make_codec(scheme, scn, s, **kw)

@@ -25,6 +25,7 @@ else the autonomous vehicle's (weighted by I); the other block is only predicted
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg as sla
@@ -34,6 +35,7 @@ from .codecs import PredictiveCodec, Slot
 from .kalman import Decoded
 from .plant import Plant, lqr_control, mv
 from .quantize import gauss_tables, unpack
+from .rows import per_distinct_row
 from .scenario import MAX_BITS
 
 MAX_DIR_BITS = 12  # most bits one direction may get
@@ -97,6 +99,22 @@ def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: flo
     return blk, H, bits
 
 
+class SDPPlan(NamedTuple):
+    """sdp-dpcm's slot quantities that depend on the covariances, W and r only, shared by both ends."""
+
+    bits: torch.Tensor  # (B, n_z) bits of each direction
+    K: torch.Tensor  # the sensor filter's gain
+    H: torch.Tensor  # (B, n_z, 8) coded directions
+    s: torch.Tensor  # their prior standard deviations
+    Kz: torch.Tensor  # the gain of x̌ on the codeword
+    Pc: torch.Tensor  # Cov(x̂ | codewords) after it
+    M: torch.Tensor  # the fusion's information increment
+    info_post: torch.Tensor
+    info_prior: torch.Tensor
+    w_hat: torch.Tensor  # diag C Σ̌ Cᵀ, for the record
+    Pf_next: torch.Tensor  # the sensor filter's next prior covariance
+
+
 class SDPDPCM(PredictiveCodec):
     """Fixed-length R = N_z r bits per slot; q holds the codeword's bits (B, N_z·6), zero-padded."""
 
@@ -124,8 +142,13 @@ class SDPDPCM(PredictiveCodec):
         return state[1]
 
     def prepare(self, w, r, shared):
-        """Everything both ends compute before the codeword: filter gain, priors, directions, bits."""
-        x_p, Pc, Pf_pred, _ = shared
+        """Everything both ends compute before the codeword (filter gain, priors, directions, bits, and the
+        covariances the codeword leads to): functions of (Σ̌, Σ_f, W, r) alone, computed once per distinct
+        row (`rows.per_distinct_row`); the data enters only in `coefficients` and `interpret`."""
+        p = per_distinct_row(self._plan, shared[1], shared[2], w, r)
+        return Slot(p.bits, p)
+
+    def _plan(self, Pc, Pf_pred, w, r):
         C = self.C
         PC = Pf_pred @ C.T
         S = C @ PC + torch.diag_embed(w)
@@ -138,22 +161,9 @@ class SDPDPCM(PredictiveCodec):
         H = self.H[regime, r]  # (B, n_z, 8)
         bits = self.dir_bits[regime, r]  # (B, n_z)
         s = torch.sqrt(((H @ Ppx) * H).sum(-1).clamp(min=1e-300))  # row-wise: the same bits at any batch size
-        return Slot(bits, (K, Pf_post, Ppx, H, s))
-
-    def coefficients(self, y, w, state, slot):
-        xf_pred, shared = state
-        K, _, _, H, s = slot.model
-        xf = xf_pred + (K @ (y - mv(self.C, xf_pred)).unsqueeze(-1)).squeeze(-1)
-        return (H @ (xf - shared[0]).unsqueeze(-1)).squeeze(-1) / s, xf
-
-    def interpret(self, c_hat, w, r, shared, slot):
-        K, Pf_post, Ppx, H, s = slot.model
-        bits = slot.bits
-        x_p, _, _, x_des = shared
         var = torch.where(bits > 0, self.mse[bits] * s**2, torch.full_like(s, NOT_INFORMED))
         Sz = H @ Ppx @ H.transpose(-1, -2) + torch.diag_embed(var)
         Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_z)
-        x_c = x_p + (Kz @ (s * c_hat).unsqueeze(-1)).squeeze(-1)
         Pc = Ppx - Kz @ H @ Ppx
         Pc = 0.5 * (Pc + Pc.transpose(-1, -2))
         # What this codeword tells the fusion about x, in information form (see the module docstring).
@@ -161,14 +171,26 @@ class SDPDPCM(PredictiveCodec):
         info_prior = torch.linalg.inv(Ppx + Pf_post)
         M = info_post - info_prior
         M = 0.5 * (M + M.transpose(-1, -2))
-        b = mv(info_post, x_c) - mv(info_prior, x_p)
-        w_hat = ((self.C @ (Pc + Pf_post)) * self.C).sum(-1)  # diag C Σ̌ Cᵀ, for the record
-        out = Decoded(mv(self.C, x_c), w_hat, state_info=(M, b))
+        w_hat = ((C @ (Pc + Pf_post)) * C).sum(-1)  # diag C Σ̌ Cᵀ, for the record
+        Pf_next = F @ Pf_post @ F.T + self.m["Q"]
+        return SDPPlan(bits, K, H, s, Kz, Pc, M, info_post, info_prior, w_hat, Pf_next)
+
+    def coefficients(self, y, w, state, slot):
+        xf_pred, shared = state
+        p = slot.model
+        xf = xf_pred + (p.K @ (y - mv(self.C, xf_pred)).unsqueeze(-1)).squeeze(-1)
+        return (p.H @ (xf - shared[0]).unsqueeze(-1)).squeeze(-1) / p.s, xf
+
+    def interpret(self, c_hat, w, r, shared, slot):
+        p = slot.model
+        x_p, _, _, x_des = shared
+        x_c = x_p + (p.Kz @ (p.s * c_hat).unsqueeze(-1)).squeeze(-1)
+        b = mv(p.info_post, x_c) - mv(p.info_prior, x_p)
+        out = Decoded(mv(self.C, x_c), p.w_hat, state_info=(p.M, b))
         u = lqr_control(x_c, x_des, self.m["K"])
         m = self.m
         x_next = mv(m["F"], x_c) + mv(m["G"], u) + mv(m["H"], x_des)
-        Pf_next = m["F"] @ Pf_post @ m["F"].T + m["Q"]
-        return out, (x_next, Pc, Pf_next, mv(m["A"], x_des)), u
+        return out, (x_next, p.Pc, p.Pf_next, mv(m["A"], x_des)), u
 
     def advance_encoder(self, state, shared_next, xf, u):
         m = self.m

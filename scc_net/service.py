@@ -5,7 +5,9 @@ inbox it will read (before the node announces itself, so no early message is
 missed), `run` is the async slot loop. `serve(name, setup)` parses the command
 line (--spec FILE [--sensor s] [--listen EP] [--connect EP]), opens the Zenoh
 node, calls setup, announces, waits for the launcher's start, runs, and exits on
-the launcher's stop, SIGTERM or SIGINT, undeclaring everything.
+the launcher's stop, SIGTERM or SIGINT, undeclaring everything. It also exits on
+its own once the launcher's liveliness token has gone (`kill -9` of `scc-net run`),
+so no service outlives its run and the recorder still closes its file.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -28,6 +31,7 @@ from .scenario import Scenario, parse
 from .transport import Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
+LAUNCHER_GRACE = 1.0  # seconds the launcher's token may be gone (a lease lapse it recovers from) before we stop
 
 
 @dataclass
@@ -155,6 +159,11 @@ class Context:
         """Wall-clock start of slot t (realtime)."""
         return self.t0 + t * self.spec.period
 
+    def grant_deadline(self, t: int) -> float | None:
+        """How long the shim and fusion wait for slot t's grant: to the end of the next slot in realtime, as
+        under load a grant can come after the codewords it rules (a wait to t + 1 made them over budget)."""
+        return self.tick(t + 2) if self.realtime else None
+
     def x0(self) -> torch.Tensor:
         """The known initial state (x̂_0|0 = x_0, paper), as a (1, 8) tensor."""
         return torch.as_tensor(initial_state(self.scn, self.spec.seed, 0)).unsqueeze(0)
@@ -218,23 +227,30 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, list
             elif msg.get("cmd") == "stop":
                 stop.set()
 
+    async def watch_launcher() -> None:
+        """A killed launcher (even by kill -9) sends no stop: its liveliness token going is the stop."""
+        await node.wait_gone("launcher", LAUNCHER_GRACE)
+        log.warning("the launcher is gone: stopping")
+        stop.set()
+
     async def lifecycle() -> None:
         peers = {"launcher"} if standalone else set(service_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
-        log.info("ready")
+        log.info("ready (pid %d)", os.getpid())  # which process is which, for whoever has to signal one
         await started.wait()
         await body()
         log.info("done")
         # Stay until the launcher says stop, so late readers still get our messages.
         await asyncio.wait_for(stop.wait(), LOCKSTEP_TIMEOUT)
 
-    reader, life, stopper = (asyncio.create_task(c) for c in (read_ctl(), lifecycle(), stop.wait()))
+    tasks = [asyncio.create_task(c) for c in (lifecycle(), stop.wait(), read_ctl(), watch_launcher())]
+    life, stopper = tasks[:2]
     try:
         await asyncio.wait([life, stopper], return_when=asyncio.FIRST_COMPLETED)
-        for t in (life, reader, stopper):
+        for t in tasks:
             t.cancel()
         # Let the body clean up (the recorder closes its file), and re-raise a real failure.
-        results = await asyncio.gather(life, reader, stopper, return_exceptions=True)
+        results = await asyncio.gather(*tasks, return_exceptions=True)
         if isinstance(results[0], Exception) and not isinstance(results[0], asyncio.TimeoutError):
             raise results[0]
         if not life.done() or stop.is_set():

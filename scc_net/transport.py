@@ -142,6 +142,24 @@ class Node:
     def alive(self) -> set[str]:
         return set(self._alive)
 
+    async def wait_gone(self, name: str, grace: float) -> None:
+        """Return once `name`, seen alive, has stayed gone for `grace` s: its process died (a killed
+        process's token goes in milliseconds) or hung past the lease; a lapse it recovers from is no exit."""
+        seen, gone_at = False, None
+        while True:
+            self._live_changed.clear()
+            if name in self._alive:
+                seen, gone_at = True, None
+            elif seen and gone_at is None:
+                gone_at = self.loop.time()
+            left = None if gone_at is None else gone_at + grace - self.loop.time()
+            if left is not None and left <= 0:
+                return
+            try:
+                await asyncio.wait_for(self._live_changed.wait(), left)
+            except asyncio.TimeoutError:
+                pass
+
     def close(self) -> None:
         for t in self._tokens:
             t.undeclare()

@@ -1,7 +1,9 @@
 """Controller: u_t = -K (x̂_t,ctl - x_des,t,ctl) on the fusion's estimate. Never sees the true state.
 
 The desired trajectory is known (it starts at the known x_0 and evolves as
-x_des,t+1 = A x_des,t), so the controller rolls it forward itself.
+x_des,t+1 = A x_des,t), so the controller rolls it forward itself. In realtime,
+a slot whose estimate has not come by the slot's end gets no control (the plant
+coasts).
 """
 from __future__ import annotations
 
@@ -19,9 +21,10 @@ def setup(ctx: Context):
     async def run() -> None:
         x_des = ctx.x0()
         for t in range(spec.slots):
-            est = wire.decode_floats((await estimates.get(t))[0], wire.T.ESTIMATE)[1]
-            u = control_law(sys_, as_batch(est[:8]), x_des)
-            ctx.node.put("controller/u", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))
+            got = await estimates.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
+            if got is not None:
+                u = control_law(sys_, as_batch(wire.decode_floats(got[0], wire.T.ESTIMATE)[1][:8]), x_des)
+                ctx.node.put("controller/u", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))
             x_des = mv(sys_.m["A"], x_des)
 
     return run

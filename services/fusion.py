@@ -6,6 +6,10 @@ sent; a delayed link's codeword belongs to an earlier slot and is decoded with
 that slot's noise state and grant), fuses with the simulator's `fuse_window`,
 publishes `fusion/estimate` (x̂_t, Σ_t|t, which sensors counted) and one
 `fusion/decoded` (ŷ) per decoded codeword, then takes u_t from the controller.
+
+In realtime every wait ends with the slot (the grant's a slot later, as the shim's):
+a noise state not in time counts as good, a grant as r = 0, a link message as
+nothing sent and a control as u = 0 (the plant coasts).
 """
 from __future__ import annotations
 
@@ -14,6 +18,11 @@ import numpy as np
 from scc_net import wire
 from scc_net.fusion import FusionCentre
 from scc_net.service import Context, serve, warm_up
+
+
+def missed(t: int, s: int, delay: int) -> tuple[wire.Codeword, wire.RxStatus, int]:
+    """A link message not in time, taken as the shim's own notice of a missed deadline for what was due."""
+    return wire.Codeword(t - delay if t >= delay else wire.NO_SLOT, s, 0, b""), wire.RxStatus.DEADLINE, t
 
 
 def setup(ctx: Context):
@@ -26,17 +35,22 @@ def setup(ctx: Context):
 
     async def run() -> None:
         for t in range(spec.slots):
-            bad = wire.decode_flags((await noise_in.get(t))[0], wire.T.NOISE)[1]
-            fc.begin(t, bad, wire.decode_grant((await grants.get(t))[0], scn.S)[1])
+            end = ctx.tick(t + 1) if ctx.realtime else None
+            got = await noise_in.get(t, end)
+            bad = wire.decode_flags(got[0], wire.T.NOISE)[1] if got else np.zeros(scn.S)
+            got = await grants.get(t, ctx.grant_deadline(t))
+            fc.begin(t, bad, wire.decode_grant(got[0], scn.S)[1] if got else np.zeros(scn.S, dtype=np.int64))
             for s in range(scn.S):
-                cw, status, _ = wire.decode_rx((await rx[s].get(t))[0])
+                got = await rx[s].get(t, end)
+                cw, status, _ = wire.decode_rx(got[0]) if got else missed(t, s, scn.sensors[s].link.delay)
                 got = fc.receive(s, cw, status)
                 if got is not None:
                     k, ok, y_hat = got
                     node.put("fusion/decoded", wire.encode_floats(wire.T.DECODED, k, np.array([s, float(ok)]), y_hat))
             x_hat, P, flags = fc.estimate()
             node.put("fusion/estimate", wire.encode_floats(wire.T.ESTIMATE, t, x_hat, P, flags))
-            fc.end(wire.decode_floats((await controls.get(t))[0], wire.T.CONTROL, 2)[1])
+            got = await controls.get(t, end)
+            fc.end(wire.decode_floats(got[0], wire.T.CONTROL, 2)[1] if got else np.zeros(2))
         node.put("fusion/stats", wire.encode_json(spec.slots, {"undecodable": fc.undecodable}))
 
     return run

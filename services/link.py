@@ -8,7 +8,8 @@ truncated instead where the spec says so and the codec is prefix-decodable);
 they never reach fusion. Seeded Bernoulli / Gilbert-Elliott loss from the
 scenario applies to admitted codewords (their bits still count as spent), and a
 link with a delay of d slots delivers slot t's codeword in slot t + d. In realtime mode a codeword must arrive
-within `deadline` x period of its slot's start, else it counts as nothing sent.
+within `deadline` x period of its slot's start, else it counts as nothing sent; it is judged against its
+own slot's grant, which may come after it (the shim waits for the grant up to the end of the next slot).
 Exactly one `link/rx/<s>` message per sensor and slot goes to fusion, so fusion
 never waits on a dead sensor.
 """
@@ -61,7 +62,7 @@ def setup(ctx: Context):
         pipes: list[list[tuple[wire.Codeword, wire.RxStatus]]] = [[] for _ in range(scn.S)]
         for t in range(spec.slots):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
-            got = await grants.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
+            got = await grants.get(t, deadline=ctx.grant_deadline(t))
             r = wire.decode_grant(got[0], scn.S)[1] if got else [0] * scn.S
             for s, codec in enumerate(codecs):
                 st = stats[s]

@@ -1,7 +1,9 @@
 """Rate agent: grants r_t^s to every sensor each slot from the policy and the virtual queue.
 
 It sees what the paper's U_l,t holds: the noise states W_t, its own virtual queue
-V_t and (from fusion) x̂_t-1, Σ_t-1|t-1, plus the known desired state.
+V_t and (from fusion) x̂_t-1, Σ_t-1|t-1, plus the known desired state. In realtime,
+a slot whose noise state has not come by the slot's end gets no grant (every
+receiver takes r = 0: no bits are spent).
 """
 from __future__ import annotations
 
@@ -31,11 +33,14 @@ def setup(ctx: Context):
                 if got is not None:
                     est = wire.decode_floats(got[0], wire.T.ESTIMATE)[1]
                     x_post, P_post = as_batch(est[:8]), torch.as_tensor(est[8:72]).reshape(1, 8, 8)
-            bad = torch.as_tensor(wire.decode_flags((await noise_in.get(t))[0], wire.T.NOISE)[1]).unsqueeze(0)
-            r, pst = policy.act(PolicyObs(t, bad, V, x_post, P_post, x_des), pst)
-            ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
+            got = await noise_in.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
+            bits = torch.zeros(1, scn.S)  # no grant: the sensors send nothing
+            if got is not None:
+                bad = torch.as_tensor(wire.decode_flags(got[0], wire.T.NOISE)[1]).unsqueeze(0)
+                r, pst = policy.act(PolicyObs(t, bad, V, x_post, P_post, x_des), pst)
+                ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
+                bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
             ctx.node.put("rate/queue", wire.encode_floats(wire.T.QUEUE, t, V.numpy()))
-            bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
             V = queue_step(V, bits, sys_.budget)
             x_des = mv(sys_.m["A"], x_des)
 

@@ -3,6 +3,11 @@
 Fault injection for tests and what-if runs (`faults` in the run spec):
 `garbage` sends random bytes, `over-budget` declares and sends 8 bits more than
 granted, `slow:SECONDS` sleeps before every send.
+
+In realtime a slot whose observation or grant has not come by the codeword's
+deadline is skipped (nothing sent, the shim counts a deadline miss), so a sensor
+that was stopped or cut off resumes with the current slot instead of waiting
+forever for messages that were never delivered to it.
 """
 from __future__ import annotations
 
@@ -29,9 +34,12 @@ def setup(ctx: Context):
     async def run() -> None:
         state, _ = codec.init_state(ctx.x0())
         for t in range(spec.slots):
-            data, _ = await obs.get(t)
-            _, _, bad, y = wire.decode_obs(data)
-            r = int(wire.decode_grant((await grants.get(t))[0], scn.S)[1][s])
+            deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
+            got, grant = await obs.get(t, deadline), await grants.get(t, deadline)
+            if got is None or grant is None:
+                continue
+            _, _, bad, y = wire.decode_obs(got[0])
+            r = int(wire.decode_grant(grant[0], scn.S)[1][s])
             rt = torch.tensor([r])
             w = torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
             q, state = codec.encode(as_batch(y), w, rt, state)

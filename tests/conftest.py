@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -41,6 +42,24 @@ def readme_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
     sys.modules.pop(module, None)
+
+
+def run_processes(run_id: str) -> dict[int, str]:
+    """Live processes of a run, pid -> what names it: its command line or, for a service forked by the
+    zygote (`scc_net.spawn`, whose command line it keeps), an open file in the run's folder (its log)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            names = [(d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")]
+            names += [os.readlink(f) for f in (d / "fd").iterdir()]
+        except OSError:
+            continue
+        hit = next((n for n in names if run_id in n), None)
+        if hit is not None:
+            out[int(d.name)] = hit
+    return out
 
 
 def cli_json(capsys, *argv: str) -> dict:

@@ -17,12 +17,13 @@ from mcap.writer import Writer
 
 import tomllib
 
-from scc_net import recording, replay, wire
+from scc_net import recording, replay, security, wire
 from scc_net.scenario import load, parse
 from scc_net.cli import main
+from scc_net.service import service_names
 from scc_net.transport import Node
 
-from .conftest import RECORDED_SLOTS
+from .conftest import RECORDED_SLOTS, run_processes
 
 SLOTS = RECORDED_SLOTS
 
@@ -117,13 +118,11 @@ def test_killed_run_is_readable_up_to_the_kill(tmp_path):
         assert path, "the run never recorded"
         run_id = path.parent.name
         # Kill every process of the run at once, recorder included: no clean shutdown.
-        for d in Path("/proc").iterdir():
-            if d.name.isdigit():
-                try:
-                    if run_id in (d / "cmdline").read_bytes().decode(errors="replace"):
-                        os.kill(int(d.name), signal.SIGKILL)
-                except (OSError, ProcessLookupError):
-                    pass
+        for pid in run_processes(run_id):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
         os.killpg(proc.pid, signal.SIGKILL)
     finally:
         proc.wait(timeout=30)
@@ -151,10 +150,13 @@ def test_replay_feeds_a_new_fusion(run, tmp_path):
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     spec = Path(run["run_dir"]) / "spec.json"
+    keys = tmp_path / "keys"  # as `replay --credentials keys` makes them; replay reuses them
+    security.issue(rec.spec["run_id"], service_names(parse(rec.spec["scenario"]).S, record=True), keys)
     fusion = subprocess.Popen([sys.executable, "-m", "services.fusion", "--spec", str(spec), "--standalone",
-                               "--connect", ep], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--credentials", str(keys / "fusion.json"), "--connect", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        got = asyncio.run(_replay_and_listen(rec, ep))
+        got = asyncio.run(_replay_and_listen(rec, ep, keys))
     finally:
         fusion.terminate()
         fusion.wait(timeout=30)
@@ -162,12 +164,14 @@ def test_replay_feeds_a_new_fusion(run, tmp_path):
     assert got == want
 
 
-async def _replay_and_listen(rec, ep) -> dict[int, bytes]:
-    listener = Node(rec.spec["run_id"], "listener", connect=[ep])
-    est = listener.inbox("fusion/estimate")
+async def _replay_and_listen(rec, ep, keys) -> dict[int, bytes]:
     task = asyncio.get_running_loop().run_in_executor(None, lambda: replay.replay(
         rec, speed=0, topics=["plant/noise", "rate/grant", "link/rx", "controller/u"], listen=[ep],
-        wait_for=["fusion"]))
+        wait_for=["fusion", "recorder"], credentials=keys))
+    run_id = rec.spec["run_id"]  # the test listens as the recorder would, with its credentials
+    listener = Node(run_id, "recorder", security.load(keys / "recorder.json", run_id), connect=[ep])
+    est = listener.inbox("fusion/estimate")
+    await listener.announce([])
     got: dict[int, bytes] = {}
     try:
         while len(got) < SLOTS:

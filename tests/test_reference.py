@@ -91,7 +91,7 @@ def _record_bases(codec) -> list:
 
     def wrapped(w, r, state):
         out = inner(w, r, state)
-        seen.append(out.model[3].detach().numpy().copy())
+        seen.append(out.model.D.detach().numpy().copy())
         return out
 
     codec.prepare = wrapped

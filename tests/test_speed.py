@@ -1,0 +1,75 @@
+"""Exactness of what makes the simulator and the emulator's start-up fast (speed itself: bench/)."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+import torch
+
+from scc_net.assemble import build
+from scc_net.rng import draw_tapes
+from scc_net.rows import per_distinct_row
+from scc_net.scenario import load
+from scc_net.sim import rollout
+from scc_net.spawn import Service
+
+
+def test_per_distinct_row_computes_each_distinct_row_once_and_changes_no_bit():
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(3, 6, 6, generator=g, dtype=torch.float64)
+    pick = torch.tensor([0, 1, 0, 2, 2, 0, 1, 0])
+    A, r = base[pick] @ base[pick].transpose(-1, -2) + torch.eye(6, dtype=torch.float64), pick % 2
+    seen = []
+
+    def fn(A, r):
+        seen.append(A.shape[0])
+        return torch.linalg.inv(A) * (1 + r)[:, None, None], [torch.linalg.cholesky(A)]
+
+    got = per_distinct_row(fn, A, r)
+    want = fn(A, r)
+    assert seen == [3, 8]  # 3 distinct rows (r follows A), then the plain call
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1][0], want[1][0])
+    same = per_distinct_row(fn, A[:1].expand(5, 6, 6), r[:1].expand(5))
+    assert seen[-1] == 1 and torch.equal(same[0], fn(A[:5], torch.zeros(5, dtype=torch.int64))[0][:1].expand(5, 6, 6))
+
+
+def test_a_shared_noise_schedule_gives_every_episode_the_bits_it_gets_alone():
+    """paper-multi's noise follows a fixed schedule and `equal` grants the same rates everywhere, so the
+    covariances are computed once for all rows: episode 0 of a batch of 64 is then episode 0 alone, to the
+    last bit of x̂ (before, the batched covariance products differed from B = 1 in the last bits)."""
+    scn = load("paper-multi")
+    sys_, pol = build(scn, "dpcm", policy="equal", budget=4.0)
+    many = rollout(sys_, pol, draw_tapes(scn, 3, 64, 30), 30, record=True)
+    one = rollout(sys_, pol, draw_tapes(scn, 3, 1, 30), 30, record=True)
+    assert (many.traj["x_hat"][0] == one.traj["x_hat"][0]).all()
+    assert many.codewords[0] == one.codewords[0]
+
+
+def _wait(svc: Service, timeout: float = 30.0) -> int | None:
+    deadline = time.time() + timeout
+    while svc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    return svc.poll()
+
+
+def test_forked_services_get_their_argv_cwd_environment_log_and_exit_code(tmp_path, monkeypatch):
+    (tmp_path / "probe_mod.py").write_text(
+        "import os, sys\nprint('argv', sys.argv[1:], 'cwd', os.getcwd(), 'tag', os.environ.get('PROBE_TAG'))\n"
+        "sys.exit(int(sys.argv[1]))\n")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))  # set after the zygote started: must still reach the fork
+    monkeypatch.setenv("PROBE_TAG", "t42")
+    monkeypatch.chdir(tmp_path)
+    svc = Service([sys.executable, "-m", "probe_mod", "3"], tmp_path / "probe.log")
+    assert svc.pid != os.getpid() and _wait(svc) == 3 and svc.returncode == 3
+    assert (tmp_path / "probe.log").read_text().strip() == f"argv ['3'] cwd {tmp_path} tag t42"
+
+
+def test_a_killed_service_reports_the_signal_like_popen(tmp_path):
+    (tmp_path / "sleeper.py").write_text("import time\ntime.sleep(60)\n")
+    svc = Service([sys.executable, "-m", "sleeper"], tmp_path / "sleeper.log", {"PYTHONPATH": str(tmp_path)})
+    time.sleep(0.3)
+    assert svc.poll() is None
+    os.killpg(svc.pid, signal.SIGKILL)  # its own session: the launcher signals the group
+    assert _wait(svc) == -signal.SIGKILL
