@@ -3,7 +3,9 @@
     python bench/emulator.py [--slots 300] [--rt-slots 100] [--json]
 
 1. Lockstep: `scc-net run` on paper-multi with dpcm (equal budget 4); slots per
-   second of the plant's slot loop (process start-up excluded).
+   second of the plant's slot loop (process start-up excluded); the same with the
+   shipped kgru-l3 codecs, and with no codec work (`none`, no recorder).
+   Start-up: from the command to the start of slot 0 (the launcher's start message).
 2. Hop floor, measured in the same run of this script: the same processes and
    chain of hops (plant -> S sensors -> link shim -> fusion -> controller ->
    plant) over the same `scc_net.transport.Node`s, passing empty messages with no
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -96,10 +99,14 @@ async def _floor(slots: int, S: int = 4) -> float:
 
 
 def _run(args: list[str]) -> dict:
+    """`scc-net run ARGS` as a user types it; adds startup_s, from the command to the start of slot 0."""
     with tempfile.TemporaryDirectory() as out:
+        t0 = time.time()
         res = subprocess.run([sys.executable, "-m", "scc_net", "run", *args, "--json", "--no-progress", "--out", out],
                              capture_output=True, text=True, check=True)
-    return json.loads(res.stdout)
+    m = json.loads(res.stdout)
+    m["startup_s"] = m["started_at"] - t0
+    return m
 
 
 def main() -> None:
@@ -113,29 +120,41 @@ def main() -> None:
         role, run_id, endpoint, slots, S = a.role
         asyncio.run(_role(role, run_id, endpoint, int(slots), int(S)))
         return
-    lock = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.slots)])
+    multi = ["--scenario", "paper-multi", "--budget", "4", "--slots", str(a.slots)]
+    lock = _run([*multi, "--scheme", "dpcm"])
     floor = asyncio.run(_floor(a.slots))
+    learned = _run([*multi, "--scheme", "kgru-l3"])
+    bare = _run([*multi, "--scheme", "none", "--no-record"])
     rt = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.rt_slots),
                "--mode", "realtime"])
     res = {
         "lockstep_slots_per_s": lock["slots_per_s"],
         "floor_slots_per_s": floor,
-        "floor_over_lockstep": floor / lock["slots_per_s"],
+        "lockstep_over_floor": floor / lock["slots_per_s"],
+        "kgru_l3_slots_per_s": learned["slots_per_s"],
+        "none_no_record_slots_per_s": bare["slots_per_s"],
+        "startup_s": lock["startup_s"],
+        "kgru_l3_startup_s": learned["startup_s"],
         "realtime_jitter_ms": rt["slot_start_jitter_ms"],
         "realtime_deadline_misses": sum(c["deadline_misses"] for c in rt["shim"]),
         "realtime_control_misses": rt["control_misses"],
         "slots": a.slots,
+        "loadavg_1min": round(os.getloadavg()[0], 2),
     }
     if a.json:
         print(json.dumps(res))
         return
-    print(f"lockstep emulator (paper-multi, dpcm, 4 sensors): {res['lockstep_slots_per_s']:8.1f} slots/s")
-    print(f"hop floor (same chain, empty messages):           {res['floor_slots_per_s']:8.1f} slots/s")
-    print(f"floor / lockstep:                                 {res['floor_over_lockstep']:8.2f} x")
+    print(f"lockstep emulator (paper-multi, dpcm, 4 sensors, recorder): {res['lockstep_slots_per_s']:8.1f} slots/s")
+    print(f"hop floor (same chain, empty messages):                     {res['floor_slots_per_s']:8.1f} slots/s")
+    print(f"emulator time per slot / floor's:                           {res['lockstep_over_floor']:8.2f} x")
+    print(f"lockstep, kgru-l3 codecs:                                   {res['kgru_l3_slots_per_s']:8.1f} slots/s")
+    print(f"lockstep, no codec work (none), no recorder:                {res['none_no_record_slots_per_s']:8.1f} slots/s")
+    print(f"start-up, command to slot 0: dpcm {res['startup_s']:.2f} s, kgru-l3 {res['kgru_l3_startup_s']:.2f} s")
     j = res["realtime_jitter_ms"]
     print(f"realtime dt = 0.1 s, slot-start lateness: median {j['median']:.3f} ms, p99 {j['p99']:.3f} ms, "
           f"max {j['max']:.3f} ms; deadline misses {res['realtime_deadline_misses']}, "
           f"control misses {res['realtime_control_misses']}")
+    print(f"(1-minute load average {res['loadavg_1min']}: numbers are wall-clock)")
 
 
 if __name__ == "__main__":

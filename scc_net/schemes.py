@@ -8,6 +8,7 @@ for each sensor s and implementing the `codecs.Codec` interface.
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy as np
 from .classical import SCHEMES as CLASSICAL
 from .classical import make_codec
 from .codecs import Codec, Uncompressed
+from .diskcache import cached_arrays
 from .models import LEARNED_SCHEMES, load_scheme
 from .plugins import is_user_class, user_class
 from .policies import Fixed
@@ -34,10 +36,14 @@ _PCA_CACHE: dict[str, list[np.ndarray]] = {}
 
 
 def pca_fit_data(scn: Scenario) -> list[np.ndarray]:
-    """Each sensor's uncompressed observations (N, n_y) from the fixed fitting seed (cached)."""
+    """Each sensor's uncompressed observations (N, n_y) from the fixed fitting seed (cached in memory and on disk)."""
     key = dumps(scn)
     if key not in _PCA_CACHE:
-        _PCA_CACHE[key] = _collect_uc(scn)
+        from . import codecs, kalman, plant, policies, rng, rows, scenario, sim
+
+        _PCA_CACHE[key] = cached_arrays("pca-fit", (key, PCA_FIT_SEED, PCA_FIT_EPISODES), lambda: _collect_uc(scn),
+                                        code=(sys.modules[__name__], codecs, kalman, plant, policies, rng, rows,
+                                              scenario, sim))
     return _PCA_CACHE[key]
 
 

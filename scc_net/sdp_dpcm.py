@@ -25,6 +25,7 @@ else the autonomous vehicle's (weighted by I); the other block is only predicted
 from __future__ import annotations
 
 import functools
+import sys
 from typing import NamedTuple
 
 import numpy as np
@@ -32,6 +33,7 @@ import scipy.linalg as sla
 import torch
 
 from .codecs import PredictiveCodec, Slot
+from .diskcache import cached_arrays
 from .kalman import Decoded
 from .plant import Plant, lqr_control, mv
 from .quantize import gauss_tables, unpack
@@ -73,7 +75,18 @@ def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.
 @functools.lru_cache(maxsize=32)
 def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
             regimes: tuple[float, ...]) -> tuple[slice, np.ndarray, np.ndarray]:
-    """(coded block, H (regime, r, n_z, 4), bits (regime, r, n_z)) for r = 0..6 (r = 0: nothing)."""
+    """(coded block, H (regime, r, n_z, 4), bits (regime, r, n_z)) for r = 0..6 (r = 0: nothing), from the
+    disk cache (`diskcache`) when this code has solved them before."""
+    from . import bound, plant, quantize
+
+    key = (C_bytes, n_y, n_z, dt, q, q_goal, r_goal, regimes)
+    start, H, bits = cached_arrays("sdp-dpcm", key, lambda: _solve_tables(*key),
+                                   code=(sys.modules[__name__], bound, plant, quantize))
+    return slice(int(start), int(start) + 4), H, bits
+
+
+def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
+                  regimes: tuple[float, ...]) -> list[np.ndarray]:
     from .bound import optimal_sensor
 
     C = np.frombuffer(C_bytes).reshape(n_y, 8)
@@ -96,7 +109,7 @@ def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: flo
             U = U[:, :n_z] * np.sign(U[np.abs(U[:, :n_z]).argmax(0), np.arange(n_z)])  # canonical sign
             H[i, r] = U.T @ Li  # c = h x̂ has unit prior variance in steady state
             bits[i, r] = _allocate(Pp, H[i, r], theta, n_z * r, mse.numpy())
-    return blk, H, bits
+    return [np.array(blk.start), H, bits]
 
 
 class SDPPlan(NamedTuple):

@@ -73,3 +73,30 @@ def test_a_killed_service_reports_the_signal_like_popen(tmp_path):
     assert svc.poll() is None
     os.killpg(svc.pid, signal.SIGKILL)  # its own session: the launcher signals the group
     assert _wait(svc) == -signal.SIGKILL
+
+
+def test_sdp_tables_are_solved_once_then_read_back_bit_for_bit_and_a_damaged_entry_is_solved_again(
+        tmp_path, monkeypatch):
+    from scc_net import sdp_dpcm
+    from scc_net.classical import make_codec
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    scn = load("paper-single")
+    solve = sdp_dpcm._solve_tables
+    sdp_dpcm._tables.cache_clear()
+    first = make_codec("sdp-dpcm", scn, 0)
+    (entry,) = (tmp_path / "scc-net").glob("sdp-dpcm-*.npz")
+
+    def unsolvable(*a):
+        raise AssertionError("solved again although the disk has the tables")
+
+    sdp_dpcm._tables.cache_clear()
+    monkeypatch.setattr(sdp_dpcm, "_solve_tables", unsolvable)
+    again = make_codec("sdp-dpcm", scn, 0)
+    assert torch.equal(again.H, first.H) and torch.equal(again.dir_bits, first.dir_bits)
+    entry.write_bytes(b"\x00garbage")  # a damaged entry: solved again, and rewritten whole
+    sdp_dpcm._tables.cache_clear()
+    monkeypatch.setattr(sdp_dpcm, "_solve_tables", solve)
+    third = make_codec("sdp-dpcm", scn, 0)
+    assert torch.equal(third.H, first.H) and entry.stat().st_size > 1000
+    sdp_dpcm._tables.cache_clear()
