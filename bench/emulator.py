@@ -25,71 +25,76 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 from scc_net.emulator import free_port, new_run_id
 
 ROLES = ("plant", "link", "fusion", "controller")
 
 
-async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int) -> None:
-    """One process of the floor chain: wait for the upstream message(s) of slot t, pass an empty one on."""
+async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int, keys: str) -> None:
+    """One process of the floor chain: wait for the upstream message(s) of slot t, pass an empty one on.
+
+    Same topics and credentials as the emulator's services, so the launcher's router filters them alike."""
+    from scc_net.security import load
     from scc_net.service import Inbox
     from scc_net.transport import Node
     from scc_net.wire import header, T
 
     names = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
-    node = Node(run_id, role, connect=[endpoint])
+    node = Node(run_id, role, load(Path(keys) / f"{role}.json", run_id, role), connect=[endpoint])
     if role == "plant":
-        ins = [Inbox(node, "u", slots)]
+        ins = [Inbox(node, "controller/u", slots)]
     elif role.startswith("sensor-"):
-        ins = [Inbox(node, f"obs/{role[7:]}", slots)]
+        ins = [Inbox(node, f"plant/obs/{role[7:]}", slots)]
     elif role == "link":
-        ins = [Inbox(node, f"tx/{s}", slots) for s in range(S)]
+        ins = [Inbox(node, f"sensor/{s}/tx", slots) for s in range(S)]
     elif role == "fusion":
-        ins = [Inbox(node, f"rx/{s}", slots) for s in range(S)]
+        ins = [Inbox(node, f"link/rx/{s}", slots) for s in range(S)]
     else:
-        ins = [Inbox(node, "est", slots)]
-    start = node.inbox("start")
+        ins = [Inbox(node, "fusion/estimate", slots)]
+    start = node.inbox("ctl")
     await node.announce([n for n in names if n != role] + ["launcher"])
     await start.get()
     t0 = time.time()
     for t in range(slots):
         if role == "plant":
             for s in range(S):
-                node.put(f"obs/{s}", header(T.OBS, t))
+                node.put(f"plant/obs/{s}", header(T.OBS, t))
             await ins[0].get(t)
         else:
             for q in ins:
                 await q.get(t)
             if role.startswith("sensor-"):
-                node.put(f"tx/{role[7:]}", header(T.CODEWORD, t))
+                node.put(f"sensor/{role[7:]}/tx", header(T.CODEWORD, t))
             elif role == "link":
                 for s in range(S):
-                    node.put(f"rx/{s}", header(T.RX, t))
+                    node.put(f"link/rx/{s}", header(T.RX, t))
             elif role == "fusion":
-                node.put("est", header(T.ESTIMATE, t))
+                node.put("fusion/estimate", header(T.ESTIMATE, t))
             else:
-                node.put("u", header(T.CONTROL, t))
+                node.put("controller/u", header(T.CONTROL, t))
     if role == "plant":
-        node.put("done", json.dumps({"loop_s": time.time() - t0}).encode())
+        node.put("plant/stats", json.dumps({"loop_s": time.time() - t0}).encode())
     await asyncio.sleep(0.5)
     node.close()
 
 
-async def _floor(slots: int, S: int = 4) -> float:
+async def _floor(slots: int, keys: str, S: int = 4) -> float:
+    from scc_net.security import issue
     from scc_net.transport import Node
 
     run_id, port = new_run_id("floor", 0), free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    node = Node(run_id, "launcher", listen=[endpoint])
-    done = node.inbox("done")
     roles = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
-    procs = [subprocess.Popen([sys.executable, __file__, "--role", r, run_id, endpoint, str(slots), str(S)])
+    node = Node(run_id, "launcher", issue(run_id, roles, Path(keys)), listen=[endpoint])
+    done = node.inbox("plant/stats")
+    procs = [subprocess.Popen([sys.executable, __file__, "--role", r, run_id, endpoint, str(slots), str(S), keys])
              for r in roles]
     try:
         await node.announce(roles, timeout=120)
         await node.wait_ready(roles, timeout=120)
-        node.put("start", b"go")
+        node.put("ctl", b"go")
         _, data, _, _ = await asyncio.wait_for(done.get(), 300)
         return slots / json.loads(data)["loop_s"]
     finally:
@@ -114,15 +119,16 @@ def main() -> None:
     ap.add_argument("--slots", type=int, default=300, help="lockstep slots for the emulator and the floor")
     ap.add_argument("--rt-slots", type=int, default=100, help="realtime slots at dt = 0.1 s")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--role", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--role", nargs=6, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.role:
-        role, run_id, endpoint, slots, S = a.role
-        asyncio.run(_role(role, run_id, endpoint, int(slots), int(S)))
+        role, run_id, endpoint, slots, S, keys = a.role
+        asyncio.run(_role(role, run_id, endpoint, int(slots), int(S), keys))
         return
     multi = ["--scenario", "paper-multi", "--budget", "4", "--slots", str(a.slots)]
     lock = _run([*multi, "--scheme", "dpcm"])
-    floor = asyncio.run(_floor(a.slots))
+    with tempfile.TemporaryDirectory() as keys:
+        floor = asyncio.run(_floor(a.slots, keys))
     learned = _run([*multi, "--scheme", "kgru-l3"])
     bare = _run([*multi, "--scheme", "none", "--no-record"])
     rt = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.rt_slots),

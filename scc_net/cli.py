@@ -86,6 +86,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="launcher's Zenoh endpoint (default tcp/127.0.0.1:<free port>)")
     run.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                      help="endpoint the services connect to (default: the launcher's)")
+    run.add_argument("--external", action="append", default=[], metavar="SERVICE",
+                     help="do not start this service (e.g. sensor-0), wait for it: its command line, with its "
+                          "credentials file, is printed on stderr for you to start it, e.g. on another host "
+                          "(repeatable)")
     run.add_argument("--fault", action="append", default=[], metavar="S=KIND",
                      help="inject a sensor fault: garbage, over-budget or slow:SECONDS (repeatable)")
     run.add_argument("--over-budget", choices=("drop", "truncate"), default="drop",
@@ -103,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="republish a recording onto Zenoh, or --verify it offline", description=(
         "Publish a recording's messages back onto Zenoh under scc/<run-id>/ with the recorded timing, acting as "
         "the run's launcher, so that a new service started with `python -m services.<name> --spec SPEC "
-        "--standalone --connect ENDPOINT` runs against recorded traffic. With --verify, re-decode the recorded "
+        "--credentials DIR/<name>.json --standalone --connect ENDPOINT` runs against recorded traffic. With "
+        "--verify, re-decode the recorded "
         "admitted codewords through the run's codecs, Kalman filter and controller offline and check every "
         "estimate and control against the record."))
     rp.add_argument("file", type=Path, metavar="FILE")
@@ -117,6 +122,9 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
     rp.add_argument("--wait-for", action="append", default=None, metavar="SERVICE",
                     help="wait until this service is ready before publishing (repeatable)")
+    rp.add_argument("--credentials", type=Path, default=None, metavar="DIR",
+                    help="folder of the replayed run's credentials, <service>.json each, for --standalone services: "
+                         "made (mode 0700) and filled if it has none (default: a temporary one, named on stderr)")
     rp.add_argument("--json", action="store_true")
 
     inf = sub.add_parser("info", help="summarize a recording: scenario, duration, channels, bits, metrics")
@@ -309,7 +317,7 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
         if live.server is not None:
             print(f"rerun: {live.url}", file=sys.stderr, flush=True)
     try:
-        out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live)
+        out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live, external=args.external)
         m = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget, **out}
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
         if live is not None and live.server is not None:  # show the result, then keep serving the view
@@ -337,7 +345,7 @@ def run_recording_cmd(args: argparse.Namespace) -> int:
         rec = recording.read(args.file)
         topics = args.topics.split(",") if args.topics else None
         m = {"published": replay.replay(rec, args.speed, topics, args.loop, args.run_id, args.listen, args.connect,
-                                        args.wait_for)}
+                                        args.wait_for, args.credentials)}
     if rec.damaged:
         print(f"scc-net: {'error' if args.cmd == 'replay' and args.verify else 'warning'}: {args.file} is "
               f"{rec.truncated}", file=sys.stderr)

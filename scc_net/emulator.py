@@ -1,6 +1,7 @@
 """The launcher behind `scc-net run`: spawns every service as a process, runs, collects, shuts down.
 
-It listens on a loopback endpoint that every service connects to, waits until
+It is the run's Zenoh router: it listens on a loopback endpoint that every service
+connects to with its own credentials for the run (`scc_net.security`), waits until
 all services are ready (`scc_net.transport`), sends start, watches the truth,
 estimate, observation and codeword streams to compute the same metrics as
 `scc-net sim`, then sends stop and reaps every process (also on Ctrl-C or when a
@@ -15,7 +16,10 @@ import secrets
 import signal
 import socket
 import subprocess
+import shlex
+import shutil
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import wire
+from . import security, wire
 from .scenario import Scenario
 from .service import RunSpec, service_names
 from .sim import Rollout, metrics, slot_errors
@@ -46,7 +50,8 @@ def new_run_id(scheme: str, seed: int) -> str:
     return f"{time.strftime('%Y%m%d-%H%M%S')}-{scheme}-s{seed}-{secrets.token_hex(2)}"
 
 
-def commands(spec_path: Path, n_sensors: int, record: bool) -> dict[str, list[str]]:
+def commands(spec_path: Path, n_sensors: int, record: bool, keys: Path) -> dict[str, list[str]]:
+    """Each service's command line; `keys`: the folder of the run's credentials (`security.issue`)."""
     py = [sys.executable, "-m"]
     cmds = {"plant": py + ["services.plant"], "link": py + ["services.link"], "fusion": py + ["services.fusion"],
             "controller": py + ["services.controller"], "rate_agent": py + ["services.rate_agent"]}
@@ -54,7 +59,7 @@ def commands(spec_path: Path, n_sensors: int, record: bool) -> dict[str, list[st
         cmds[f"sensor-{s}"] = py + ["services.sensor", "--sensor", str(s)]
     if record:
         cmds["recorder"] = py + ["services.recorder"]
-    return {k: v + ["--spec", str(spec_path)] for k, v in cmds.items()}
+    return {k: v + ["--spec", str(spec_path), "--credentials", str(keys / f"{k}.json")] for k, v in cmds.items()}
 
 
 @dataclass
@@ -252,10 +257,14 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
     return out
 
 
-async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live=None) -> dict:
+async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live, keys: Path,
+                  external: list[str]) -> dict:
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
-    node = Node(spec.run_id, "launcher", listen=listen, connect=[])  # first: a port in use leaves no run folder
+    if unknown := sorted(set(external) - set(names)):
+        raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
+    creds = security.issue(spec.run_id, names, keys)
+    node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
     col = collector(scn, spec.slots, spec.mode == "realtime")
     inbox = node.inbox("**")
     procs: dict[str, subprocess.Popen] = {}
@@ -266,7 +275,10 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         spec_path = run_dir / "spec.json"
         spec.save(spec_path)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        for name, cmd in commands(spec_path, scn.S, spec.record is not None).items():
+        for name, cmd in commands(spec_path, scn.S, spec.record is not None, keys).items():
+            if name in external:  # started by the user, e.g. on another host (README: Several hosts)
+                print(f"scc-net: start {name}: {shlex.join(cmd)}", file=sys.stderr, flush=True)
+                continue
             f = open(log_dir / f"{name}.log", "w")
             logs.append(f)
             procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -288,6 +300,7 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
             await node.wait_ready(names, timeout=READY_TIMEOUT)
 
         await _first(ready(), watcher)
+        shutil.rmtree(keys)  # every session is open: the credentials need not outlive start-up on disk
         t0 = time.time() + START_MARGIN
         node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": t0}))
         end = t0 + (spec.slots + 2) * spec.period + REALTIME_GRACE  # realtime: every service is done by then
@@ -368,15 +381,19 @@ def _reap(procs: dict[str, subprocess.Popen], grace: float = 3.0) -> None:
         deadline = time.time() + 3.0
 
 
-def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True, live=None) -> dict:
+def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True, live=None,
+        external: list[str] | None = None) -> dict:
     """Run one emulation; returns the metrics dict (with `shim`, `run_id`, `run_dir`).
 
-    `live`: a `scc_net.rerun_live.LiveView` that gets every message as it arrives (`scc-net run --rerun`)."""
+    `live`: a `scc_net.rerun_live.LiveView` that gets every message as it arrives (`scc-net run --rerun`).
+    `external`: services the launcher does not start but waits for; it prints their command lines.
+    The run's credentials live in a private temporary folder, removed once every service is in."""
     run_dir = out_dir / spec.run_id
     listen = listen or [f"tcp/127.0.0.1:{free_port()}"]
     spec.connect = spec.connect or listen
     t0 = time.time()
-    out = asyncio.run(_launch(spec, run_dir, listen, progress, live))
+    with tempfile.TemporaryDirectory(prefix="scc-net-keys-", ignore_cleanup_errors=True) as keys:  # mode 0700
+        out = asyncio.run(_launch(spec, run_dir, listen, progress, live, Path(keys), external or []))
     out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3),
                recording=spec.record)
     return out

@@ -2,8 +2,11 @@
 
 - `replay` republishes recorded wire bytes onto Zenoh with the recorded timing
   (rosbag-style), acting as the run's launcher, so a new fusion or controller
-  (`python -m services.fusion --spec SPEC --standalone --connect EP`) can run
-  against recorded sensor traffic.
+  (`python -m services.fusion --spec SPEC --credentials KEYS/fusion.json --standalone
+  --connect EP`) can run against recorded sensor traffic. As the launcher it is the
+  router: it issues the replayed run's credentials (`scc_net.security`) into a folder
+  (`--credentials DIR`, or a temporary one, named on stderr) or reuses those there,
+  and after its last message routes on until the services have gone quiet.
 - `verify` re-decodes the recorded admitted codewords through the run's codecs,
   Kalman filter and controller, offline, and checks every decoded ŷ, estimate,
   covariance and control against the record, bit for bit.
@@ -14,19 +17,22 @@
 from __future__ import annotations
 
 import asyncio
+import sys
+import tempfile
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from . import wire
+from . import security, wire
 from .emulator import _ingest, collector, summarize
 from .fusion import FusionCentre
 from .plant import mv
 from .recording import Recording, Stream
 from .rng import initial_state
-from .service import RunSpec
+from .service import RunSpec, service_names
 from .sim import System, control_law
 from .transport import Node
 
@@ -40,6 +46,7 @@ def _spec(rec: Source) -> RunSpec:
 
 _PER_SLOT = ("plant/noise", "rate/grant", "fusion/estimate", "controller/u")
 VERIFY_LAG = 64  # slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores)
+QUIET_S = 2.0  # replay routes on after its last message until the run has been this quiet: services caught up
 
 
 def verify(rec: Source) -> dict:
@@ -155,8 +162,14 @@ def info(rec: Source) -> dict:
 
 
 async def _replay(rec: Recording, speed: float, topics: list[str] | None, loop: bool, run_id: str,
-                  listen: list[str], connect: list[str], wait_for: list[str]) -> int:
-    node = Node(run_id, "launcher", listen=listen, connect=connect)
+                  listen: list[str], connect: list[str], wait_for: list[str], keys: Path) -> int:
+    names = service_names(_spec(rec).scn().S, record=True)
+    if (keys / f"{security.LAUNCHER}.json").exists():
+        creds = security.load_launcher(keys, run_id, names)
+    else:
+        creds = security.issue(run_id, names, keys)
+    node = Node(run_id, "launcher", creds, listen=listen, connect=connect)
+    traffic = node.inbox("**")  # what the services send: as their router, replay stays until they are done
     try:
         await node.announce([], timeout=1.0)
         if wait_for:
@@ -177,14 +190,26 @@ async def _replay(rec: Recording, speed: float, topics: list[str] | None, loop: 
                 node.put(r.topic, data)
                 sent += 1
             if not loop:
-                return sent
+                while True:
+                    try:
+                        await asyncio.wait_for(traffic.get(), QUIET_S)
+                    except asyncio.TimeoutError:
+                        return sent
     finally:
         node.close()
 
 
 def replay(rec: Recording, speed: float = 1.0, topics: list[str] | None = None, loop: bool = False,
            run_id: str | None = None, listen: list[str] | None = None, connect: list[str] | None = None,
-           wait_for: list[str] | None = None) -> int:
-    """Publish the recording; returns the number of messages sent."""
-    return asyncio.run(_replay(rec, speed, topics, loop, run_id or rec.spec["run_id"],
-                               listen or ["tcp/127.0.0.1:7447"], connect or [], wait_for or []))
+           wait_for: list[str] | None = None, credentials: Path | None = None) -> int:
+    """Publish the recording; returns the number of messages sent.
+
+    `credentials`: the folder of the services' credentials for the run, filled if it has none; by default a
+    temporary one, removed at the end."""
+    args = (rec, speed, topics, loop, run_id or rec.spec["run_id"], listen or ["tcp/127.0.0.1:7447"], connect or [],
+            wait_for or [])
+    if credentials is not None:
+        return asyncio.run(_replay(*args, credentials))
+    with tempfile.TemporaryDirectory(prefix="scc-net-keys-") as keys:
+        print(f"scc-net: credentials for --standalone services: {keys}/<service>.json", file=sys.stderr, flush=True)
+        return asyncio.run(_replay(*args, Path(keys)))

@@ -3,7 +3,7 @@
 A service is `setup(ctx) -> run`: `setup` builds its models and declares every
 inbox it will read (before the node announces itself, so no early message is
 missed), `run` is the async slot loop. `serve(name, setup)` parses the command
-line (--spec FILE [--sensor s] [--listen EP] [--connect EP]), opens the Zenoh
+line (--spec FILE --credentials FILE [--sensor s] [--connect EP]), opens the Zenoh
 node, calls setup, announces, waits for the launcher's start, runs, and exits on
 the launcher's stop, SIGTERM or SIGINT, undeclaring everything. It also exits on
 its own once the launcher's liveliness token has gone (`kill -9` of `scc-net run`),
@@ -28,6 +28,7 @@ import torch
 from . import wire
 from .rng import initial_state
 from .scenario import Scenario, parse
+from .security import Credentials, CredentialsError, load
 from .transport import Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
@@ -177,8 +178,8 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
     ap.add_argument("--spec", required=True, type=Path, help="run spec JSON written by `scc-net run`")
     if per_sensor:
         ap.add_argument("--sensor", required=True, type=int, help="sensor index s")
-    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                    help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
+    ap.add_argument("--credentials", required=True, type=Path, metavar="FILE",
+                    help="this service's credentials for the run (mode 0600), from the launcher or `replay`")
     ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (default: the launcher's, from the spec)")
     ap.add_argument("--standalone", action="store_true",
@@ -192,8 +193,12 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
                         format=f"%(asctime)s {spec.run_id} {node_name} %(levelname)s %(message)s")
     log = logging.getLogger(node_name)
     try:
-        asyncio.run(_main(node_name, setup, spec, sensor, args.listen or ["tcp/127.0.0.1:0"],
-                          args.connect or spec.connect, log, args.standalone))
+        credentials = load(args.credentials, spec.run_id, node_name)
+    except CredentialsError as e:
+        sys.exit(f"{node_name}: {e}")
+    try:
+        asyncio.run(_main(node_name, setup, spec, sensor, credentials, args.connect or spec.connect, log,
+                          args.standalone))
     except KeyboardInterrupt:
         pass
     except Exception:
@@ -201,11 +206,11 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
         sys.exit(1)
 
 
-async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, listen, connect, log,
-                standalone: bool = False) -> None:
+async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, credentials: Credentials, connect,
+                log, standalone: bool = False) -> None:
     """announce -> wait for start -> body -> wait for stop; a stop (ctl or signal) ends any phase at once."""
     scn = spec.scn()
-    node = Node(spec.run_id, name, listen=listen, connect=connect)
+    node = Node(spec.run_id, name, credentials, connect=connect)
     ctx = Context(spec, scn, node, log, sensor)
     ctl = node.inbox("ctl")
     body = setup(ctx)

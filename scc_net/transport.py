@@ -1,17 +1,19 @@
 """Zenoh transport for the emulator: one `Node` per process.
 
-Peer mode on explicit endpoints, multicast scouting off by default, so runs on
-one machine never leak onto a network (gossip stays on: since Zenoh 1.9 peers do
-not relay, and gossip is how peers that only know the launcher find each other).
+A star on explicit endpoints: the launcher is the run's router, the only node that
+listens, and every service is its client (`scc_net.security`: each session proves it
+holds the run's credentials, and the router lets each service publish only its own
+keys). Multicast scouting is off by default, so runs on one machine never leak onto a
+network.
 Zenoh has no async API: subscriber callbacks hand payload bytes to the asyncio
 loop with `call_soon_threadsafe`. Publishers block rather than drop under
 congestion, so lockstep runs lose nothing.
 
 Readiness: a node declares all its subscribers, then a liveliness token
 `alive/<name>`; once it has seen the `alive` tokens of every peer it expects, the
-subscribers of those peers are known to it (declarations travel before the token
-on the same link), and it declares `ready/<name>`. The launcher starts the run
-when every node is ready.
+subscribers of those peers are known to the router (declarations travel before the
+token on the same link), and it declares `ready/<name>`. The launcher starts the
+run when every node is ready.
 """
 from __future__ import annotations
 
@@ -23,7 +25,10 @@ from typing import Iterable
 
 import zenoh
 
+from .security import Credentials
+
 ROOT = "scc"
+CONNECT_TIMEOUT_MS = 30_000  # a client started before its router (replay's standalone services) keeps trying this long
 
 
 class TransportError(RuntimeError):
@@ -35,10 +40,20 @@ def _reason(e: Exception) -> str:
     return " ".join(re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(e)).split())
 
 
-def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False) -> zenoh.Config:
+def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
+                 multicast: bool = False) -> zenoh.Config:
+    """A router (the launcher's credentials) or a client session of the run under `prefix`."""
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("mode", '"router"' if credentials.router else '"client"')
     cfg.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
+    if credentials.router:
+        cfg.insert_json5("scouting/delay", "0")  # no one to scout for: open now, not after 500 ms
+    else:
+        cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
+                                                       "period_increase_factor": 2}))
+    for key, value in credentials.zenoh(prefix).items():
+        cfg.insert_json5(key, value)
     listen, connect = list(listen), list(connect)
     if listen:
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
@@ -54,13 +69,13 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multic
 class Node:
     """A service's session under scc/<run-id>/: publishers, asyncio inboxes, liveliness."""
 
-    def __init__(self, run_id: str, name: str, listen: Iterable[str] = ("tcp/127.0.0.1:0",),
+    def __init__(self, run_id: str, name: str, credentials: Credentials, listen: Iterable[str] = (),
                  connect: Iterable[str] = (), multicast: bool = False):
         self.run_id, self.name = run_id, name
         self.prefix = f"{ROOT}/{run_id}"
         listen, connect = list(listen), list(connect)
         try:
-            self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+            self.session = zenoh.open(zenoh_config(credentials, self.prefix, listen, connect, multicast))
         except zenoh.ZError as e:  # a port in use, a malformed endpoint: one line, not zenoh's traceback
             eps = ", ".join([f"listen {ep}" for ep in listen] + [f"connect {ep}" for ep in connect]) or "no endpoints"
             raise TransportError(f"{name}: cannot open a Zenoh session ({eps}): {_reason(e)}") from None

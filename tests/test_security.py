@@ -1,0 +1,207 @@
+"""Who may join a run and what each service may publish (issue 15, item 12; `scc_net.security`).
+
+The router and its clients are opened in this process (Zenoh sessions, no services): seconds.
+One real run is attacked from outside while it runs.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from scc_net import security, transport, wire
+from scc_net.cli import main
+from scc_net.emulator import free_port
+from scc_net.service import service_names
+from scc_net.transport import Node, TransportError
+
+from .conftest import cli_json
+
+RUN = "20990101-000000-test-s0-0000"
+SERVICES = service_names(2, record=True)
+# One key each service publishes on, and the launcher's.
+KEYS = {"plant": "plant/truth", "sensor-0": "sensor/0/tx", "sensor-1": "sensor/1/tx", "link": "link/rx/0",
+        "fusion": "fusion/estimate", "controller": "controller/u", "rate_agent": "rate/grant", "launcher": "ctl"}
+
+
+def _plain(mode: str, endpoint: str) -> zenoh.Config:
+    """A Zenoh session as anyone on this machine can open one, knowing only the endpoint (spec.json has it)."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return cfg
+
+
+async def _settle(seconds: float = 0.5) -> None:
+    await asyncio.sleep(seconds)
+
+
+def test_a_session_without_the_runs_credentials_connects_to_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(transport, "CONNECT_TIMEOUT_MS", 1000)  # how long a refused client keeps trying
+
+    async def go() -> tuple[list, list]:
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = Node(RUN, "launcher", security.issue(RUN, SERVICES, tmp_path), listen=[ep])
+        got = router.inbox("**")
+        wrong = security.Credentials(RUN, "sensor-0", "not-the-password")
+        with pytest.raises(TransportError, match=f"sensor-0: cannot open a Zenoh session \\(connect {ep}\\)"):
+            Node(RUN, "sensor-0", wrong, connect=[ep])
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(_plain("client", ep))
+        peer = zenoh.open(_plain("peer", ep))  # a peer opens anyway, and keeps trying in the background
+        heard = []
+        sub = peer.declare_subscriber(f"scc/{RUN}/**", lambda s: heard.append(s.payload.to_bytes()))
+        await _settle()
+        for key in KEYS.values():
+            peer.put(f"scc/{RUN}/{key}", b"forged")
+        router.put("ctl", b"secret")
+        await _settle()
+        sub.undeclare()
+        peer.close()
+        arrived = []
+        while not got.empty():
+            arrived.append(got.get_nowait()[0])
+        router.close()
+        return arrived, heard
+
+    arrived, heard = asyncio.run(go())
+    assert arrived == [f"scc/{RUN}/ctl"]  # the router's own message only
+    assert set(heard) == {b"forged"}  # its own puts, heard locally; never the router's
+
+
+def test_each_service_publishes_only_its_own_keys(tmp_path):
+    """Every service puts on every other's key: only its own arrive, at the router and at other services."""
+    async def go() -> tuple[set, set, set]:
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = Node(RUN, "launcher", security.issue(RUN, SERVICES, tmp_path), listen=[ep])
+        at_router = router.inbox("**")
+        nodes = {n: Node(RUN, n, security.load(tmp_path / f"{n}.json", RUN, n), connect=[ep]) for n in SERVICES}
+        at_recorder = nodes["recorder"].inbox("**")
+        tokens = set()
+        nodes["recorder"]._subs.append(nodes["recorder"].session.liveliness().declare_subscriber(
+            f"scc/{RUN}/alive/**", lambda s: tokens.add(str(s.key_expr).rsplit("/", 1)[1]), history=True))
+        await _settle()
+        for name, node in nodes.items():
+            for key in KEYS.values():
+                node.put(key, name.encode())
+            if name != "recorder":  # it listens: its own token it would see locally
+                node._tokens.append(node.session.liveliness().declare_token(node.key("alive/launcher")))  # forged
+        nodes["sensor-0"]._tokens.append(nodes["sensor-0"].session.liveliness().declare_token(
+            nodes["sensor-0"].key("alive/sensor-0")))  # its own
+        await _settle()
+
+        def drain(q: asyncio.Queue, me: str | None) -> set:
+            out = set()
+            while not q.empty():
+                key, data, _, _ = q.get_nowait()
+                if data.decode() != me:  # a session hears its own puts locally: not the router's doing
+                    out.add((key.split("/", 2)[2], data.decode()))
+            return out
+
+        heard = drain(at_router, None), drain(at_recorder, "recorder")
+        for node in (*nodes.values(), router):
+            node.close()
+        return *heard, tokens
+
+    at_router, at_recorder, tokens = asyncio.run(go())
+    own = {(key, name) for name, key in KEYS.items() if name in SERVICES}
+    assert at_router == own
+    assert at_recorder == own
+    assert tokens == {"sensor-0"}  # the forged alive/launcher tokens were dropped
+
+
+@pytest.mark.parametrize("damage,message", [
+    (lambda p: p.chmod(0o644), "credentials readable by others (mode 644); chmod 600 it"),
+    (lambda p: p.write_text("[]"), "not a credentials file"),
+    (lambda p: p.unlink(), "cannot read credentials"),
+])
+def test_a_bad_credentials_file_is_one_line_naming_it(tmp_path, damage, message):
+    security.issue(RUN, SERVICES, tmp_path)
+    path = tmp_path / "fusion.json"
+    damage(path)
+    with pytest.raises(security.CredentialsError, match="^" + re.escape(f"{path}: {message}")):
+        security.load(path, RUN, "fusion")
+
+
+def test_credentials_of_another_run_or_service_are_refused(tmp_path):
+    security.issue(RUN, SERVICES, tmp_path)
+    path = tmp_path / "fusion.json"
+    with pytest.raises(security.CredentialsError, match=f"{path}: credentials for run {RUN}, not other-run"):
+        security.load(path, "other-run", "fusion")
+    with pytest.raises(security.CredentialsError, match=f"{path}: credentials of fusion, not link"):
+        security.load(path, RUN, "link")
+    assert {p.stat().st_mode & 0o777 for p in tmp_path.iterdir()} == {0o600}
+
+
+def test_replay_with_another_runs_credentials_is_one_line(capsys, tmp_path):
+    sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
+    security.issue("another-run", SERVICES, tmp_path)
+    assert main(["replay", str(sample), "--speed", "0", "--credentials", str(tmp_path),
+                 "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"scc-net: error: {tmp_path / 'launcher.json'}: credentials for run another-run, not " \
+                  "20261213-183104-dpcm-s1-e265"
+
+
+def _attack(out: Path, keys: Path, done: threading.Event, sent: list[int]) -> None:
+    """What the issue did from another process: read the endpoint from spec.json, forge codewords and the
+    shim's verdicts for every slot, grants of r = 6 and a stop; and all but sensor-0's codewords again with
+    sensor-0's stolen credentials. `sent`: rounds of forgeries per session."""
+    while not done.is_set() and not (specs := list(out.glob("*/spec.json"))):
+        time.sleep(0.01)
+    if done.is_set():
+        return
+    spec = json.loads(specs[0].read_text())
+    prefix, ep = f"scc/{spec['run_id']}", spec["connect"][0]
+    sessions = [zenoh.open(_plain("peer", ep))]
+    while not done.is_set():
+        if len(sessions) == 1 and (stolen := list(keys.glob("*/sensor-0.json"))):
+            creds = json.loads(stolen[0].read_text())
+            cfg = _plain("client", ep)
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": creds["user"], "password": creds["password"]}))
+            sessions.append(zenoh.open(cfg))
+        for i, z in enumerate(sessions):
+            for t in range(spec["slots"]):
+                cw = wire.Codeword(t, 0, 1, b"\x80")
+                if i == 0:  # sensor-0's own key is its credentials' to use
+                    z.put(f"{prefix}/sensor/0/tx", wire.encode_codeword(cw))
+                z.put(f"{prefix}/link/rx/0", wire.encode_rx(cw, wire.RxStatus.ADMITTED, delivered=t))
+                z.put(f"{prefix}/rate/grant", wire.encode_grant(t, [6]))
+            z.put(f"{prefix}/ctl", wire.encode_json(0, {"cmd": "stop"}))
+            sent[i] += 1
+        time.sleep(0.02)
+    for z in sessions:
+        z.close()
+
+
+def test_a_run_attacked_from_outside_is_the_simulators(capsys, tmp_path, monkeypatch):
+    """Forged codewords, grants and stops, from a session with no credentials and from one with sensor-0's,
+    change nothing: the run equals `sim`, the shim saw nothing extra, and the credentials are gone after."""
+    keys = tmp_path / "tmp"
+    keys.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(keys))  # where the launcher puts the run's credentials
+    args = ["--scenario", "paper-single", "--scheme", "dpcm", "--rate", "2", "--slots", "25", "--seed", "3"]
+    done, sent = threading.Event(), [0, 0]
+    attacker = threading.Thread(target=_attack, args=(tmp_path, keys, done, sent))
+    attacker.start()
+    try:
+        emu = cli_json(capsys, "run", *args, "--out", str(tmp_path), "--no-record")
+    finally:
+        done.set()
+        attacker.join(30)
+    ref = cli_json(capsys, "sim", *args, "--episodes", "1")
+    assert min(sent) > 0
+    assert emu["codewords_sha256"] == ref["codewords_sha256"]
+    assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
+    assert emu["bits_per_sensor"] == ref["bits_per_sensor"]
+    shim = emu["shim"][0]
+    assert shim["malformed"] == shim["dropped"] == 0 and shim["header_bytes"] == 10 * 25
+    assert list(keys.iterdir()) == []
