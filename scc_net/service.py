@@ -32,7 +32,9 @@ from .security import Credentials, CredentialsError, load
 from .transport import Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
-LAUNCHER_GRACE = 1.0  # seconds the launcher's token may be gone (a lease lapse it recovers from) before we stop
+# Seconds the launcher's token may be gone before we stop: a service resumed after a stop longer than the
+# lease loses its sessions, and Zenoh reconnects at once or after 1 s, 3 s (measured: 6 ms, 1.01 s).
+LAUNCHER_GRACE = 4.0
 
 
 @dataclass

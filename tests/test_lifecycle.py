@@ -119,7 +119,7 @@ def test_sigterm_and_sighup_shut_the_run_down_like_ctrl_c(capsys, tmp_path, sig)
         pids = la.wait_ready()
         time.sleep(1.0)
         la.proc.send_signal(sig)  # to the launcher alone, as `kill PID` or a closed terminal does
-        rc, _, err = la.result(timeout=30)
+        rc, _, err = la.result(timeout=60)  # a few seconds; more on a loaded 2-core box
         assert rc == 130, err
         _wait_gone(pids.values(), 5.0)
     _assert_recording_closed(capsys, la.recording)
@@ -131,7 +131,7 @@ def test_services_exit_on_their_own_when_the_launcher_is_killed(capsys, tmp_path
         time.sleep(1.0)
         la.proc.kill()  # SIGKILL: no stop is ever sent; the launcher's liveliness token goes
         la.proc.wait()
-        gone = _wait_gone(pids.values(), 5.0)  # measured: about 1.1 s (the 1 s grace, then shutdown)
+        gone = _wait_gone(pids.values(), 10.0)  # measured: 4.2 s (the 4 s grace, then shutdown)
     print(f"services exited {gone:.2f} s after the launcher's kill -9")
     _assert_recording_closed(capsys, la.recording)
 
@@ -161,11 +161,24 @@ def test_a_sensor_and_controller_stopped_for_5_s_resume_and_the_run_completes(tm
     assert m["slots"] == slots and "silent" not in m
 
 
+def test_a_fusion_hung_to_the_end_is_reported_silent_with_the_others_counters(tmp_path):
+    slots = 40
+    with launcher(tmp_path, "--slots", str(slots), "--mode", "realtime") as la:
+        pids = la.wait_ready()
+        time.sleep(1.0)
+        os.kill(pids["fusion"], signal.SIGSTOP)  # never continued: the launcher's cleanup SIGKILLs it
+        rc, out, err = la.result(timeout=60)
+    assert rc == 0, err
+    m = json.loads(out)
+    assert m["silent"] == ["fusion"] and m["slots"] == slots
+    assert m["shim"][0]["admitted_bits"] > 0 and m["control_misses"] >= slots // 2  # no estimate: the plant coasts
+
+
 def test_a_service_that_exits_early_with_code_0_fails_the_run_naming_it(tmp_path):
     with launcher(tmp_path, "--slots", "100000") as la:
         pids = la.wait_ready()
         os.kill(pids["sensor-0"], signal.SIGTERM)  # a clean stop: exit code 0
-        rc, _, err = la.result(timeout=30)
+        rc, _, err = la.result(timeout=30)  # before: no error, and a 60 s stall
     assert rc == 2 and "service sensor-0 exited with code 0 before the end of the run" in err, err
 
 
