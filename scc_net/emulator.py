@@ -35,7 +35,9 @@ from .sim import Rollout, metrics, slot_errors
 from .transport import Node
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
-STALL_TIMEOUT = 60.0  # lockstep: seconds without any message before the run is declared stalled
+# Lockstep: seconds without any message before the run is declared stalled; below the services' own
+# LOCKSTEP_TIMEOUT, so the launcher names the service waited on before a waiting one gives up.
+STALL_TIMEOUT = 30.0
 REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 
