@@ -40,13 +40,17 @@ def _map(f: Callable[[torch.Tensor], torch.Tensor], out: Any) -> Any:
 def per_distinct_row(fn: Callable[..., Any], *xs: torch.Tensor) -> Any:
     """fn(*xs), with fn evaluated only on the distinct rows of xs (all (B, ...)); fn must be row-wise.
 
-    Falls back to fn(*xs) for B = 1, when most rows differ, or when an input needs a gradient."""
+    Falls back to fn(*xs) for B = 1, when no other row equals row 0 or most rows differ, or when an input
+    needs a gradient (every fallback gives the same bits, only slower when rows were shared after all)."""
     B = xs[0].shape[0]
     if B < 2 or any(x.requires_grad for x in xs):
         return fn(*xs)
     keys = [_bits(x) for x in xs]
-    if all(bool((k == k[:1]).all()) for k in keys):
+    like_first = torch.stack([(k == k[:1]).all(-1) for k in keys]).all(0)  # (B,) rows equal to row 0
+    if bool(like_first.all()):
         return _map(lambda o: o.expand(B, *o.shape[1:]), fn(*(x[:1] for x in xs)))
+    if int(like_first.sum()) < 2:  # row 0 shares with no other row: take that as no sharing (a cheap guess)
+        return fn(*xs)
     h = sum((k * _MIX[torch.arange(i, i + k.shape[1]) % _MIX.numel()]).sum(-1) for i, k in enumerate(keys))
     uniq, inv = torch.unique(h, return_inverse=True)  # h wraps modulo 2^64: a hash, checked below
     if uniq.numel() > B // 2:

@@ -39,8 +39,9 @@ class Zygote:
     """The launcher's handle on the zygote process: `start` forks a service, `code(pid)` is its exit code."""
 
     def __init__(self) -> None:
+        # Its own session: a Ctrl-C in the terminal is the launcher's to handle; the zygote ends with its pipe.
         self._proc = subprocess.Popen([sys.executable, "-m", "scc_net.spawn"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, text=True, bufsize=1)
+                                      stdout=subprocess.PIPE, text=True, bufsize=1, start_new_session=True)
         self._codes: dict[int, int] = {}
         self._pids: list[int] = []
         self._cv = threading.Condition()
@@ -73,7 +74,13 @@ class Zygote:
 
     def code(self, pid: int) -> int | None:
         with self._cv:
-            return self._codes.get(pid)
+            if pid in self._codes or self._proc.poll() is None:
+                return self._codes.get(pid)
+        try:  # the zygote is gone, and with it the exit codes of what it started
+            os.kill(pid, 0)
+            return None
+        except ProcessLookupError:
+            return 1  # ended, with an exit code nobody kept
 
     def close(self) -> None:
         """Close the pipe: the zygote exits (services it started are not touched)."""
@@ -156,9 +163,10 @@ def _child(req: dict) -> None:
 def _serve() -> None:
     import importlib
 
+    out = os.fdopen(os.dup(1), "w")  # the protocol's own copy: whatever an import prints goes to stderr
+    os.dup2(2, 1)
     for mod in PRELOAD:
         importlib.import_module(mod)
-    out = sys.stdout
     wake_r, wake_w = os.pipe()
     os.set_blocking(wake_w, False)
     signal.set_wakeup_fd(wake_w)
@@ -177,7 +185,8 @@ def _serve() -> None:
                 pid = os.fork()
                 if pid == 0:
                     sel.close()
-                    os.close(wake_r), os.close(wake_w)
+                    for fd in (wake_r, wake_w, out.fileno()):  # the child holds no end of the launcher's pipes
+                        os.close(fd)
                     _child(req)
                 out.write(json.dumps({"pid": pid}) + "\n")
                 out.flush()
