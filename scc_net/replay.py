@@ -134,7 +134,7 @@ def info(rec: Source) -> dict:
     scn = spec.scn()
     counts: Counter[str] = Counter()
     t_min, t_max = None, None
-    col = collector(scn, spec.slots)
+    col = collector(scn, spec.slots, spec.mode == "realtime")  # a realtime sensor skips slots it heard late
     stats = None
     for r in rec:
         counts[r.topic] += 1
