@@ -4,8 +4,10 @@ It is the run's Zenoh router: it listens on a loopback endpoint that every servi
 connects to with its own credentials for the run (`scc_net.security`), waits until
 all services are ready (`scc_net.transport`), sends start, watches the truth,
 estimate, observation and codeword streams to compute the same metrics as
-`scc-net sim`, then sends stop and reaps every process (also on Ctrl-C or when a
-service dies). Logs: <out>/<run-id>/logs/<service>.log, each line with the run id.
+`scc-net sim`, then sends stop and reaps every process (also on Ctrl-C, SIGTERM or
+SIGHUP, when a service exits early or a lockstep run stalls; killed outright, its
+services stop on their own). Logs: <out>/<run-id>/logs/<service>.log, each line
+with the run id.
 """
 from __future__ import annotations
 
@@ -13,11 +15,10 @@ import asyncio
 import hashlib
 import os
 import secrets
-import signal
-import socket
-import subprocess
 import shlex
 import shutil
+import signal
+import socket
 import sys
 import tempfile
 import time
@@ -32,6 +33,7 @@ from . import security, wire
 from .scenario import Scenario
 from .service import RunSpec, service_names
 from .sim import Rollout, metrics, slot_errors
+from .spawn import Service
 from .transport import Node
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
@@ -269,21 +271,18 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
     col = collector(scn, spec.slots, spec.mode == "realtime")
     inbox = node.inbox("**")
-    procs: dict[str, subprocess.Popen] = {}
-    logs = []
+    procs: dict[str, Service] = {}
     try:
         log_dir = run_dir / "logs"
         log_dir.mkdir(parents=True, exist_ok=True)
         spec_path = run_dir / "spec.json"
         spec.save(spec_path)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {"PYTHONUNBUFFERED": "1"}
         for name, cmd in commands(spec_path, scn.S, spec.record is not None, keys).items():
             if name in external:  # started by the user, e.g. on another host (README: Several hosts)
                 print(f"scc-net: start {name}: {shlex.join(cmd)}", file=sys.stderr, flush=True)
-                continue
-            f = open(log_dir / f"{name}.log", "w")
-            logs.append(f)
-            procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            else:
+                procs[name] = Service(cmd, log_dir / f"{name}.log", env)
 
         async def watch_children() -> None:
             """Every service stays until stop: one that exits before, with any code (0 too), fails the run."""
@@ -337,14 +336,13 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         node.put("ctl", wire.encode_json(0, {"cmd": "stop"}))
         _reap(procs)
         node.close()
-        for f in logs:
-            f.close()
     out = summarize(col, spec.seed)
     if silent := sorted(REPORTERS - set(col.stats)):
         out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
     out["shim"] = col.stats.get("link", {}).get("sensors")
     plant = col.stats.get("plant", {"control_misses": None, "loop_s": 0, "lateness_s": []})
     out["control_misses"] = plant["control_misses"]
+    out["started_at"] = t0 - START_MARGIN  # epoch seconds of the start command, where start-up ends (bench/emulator.py)
     out["slots_per_s"] = spec.slots / plant["loop_s"] if plant["loop_s"] > 0 else None
     if plant["lateness_s"]:
         late = np.array(plant["lateness_s"]) * 1e3
@@ -366,7 +364,7 @@ async def _first(main, watcher: asyncio.Task):
     return task.result()
 
 
-def _reap(procs: dict[str, subprocess.Popen], grace: float = 3.0) -> None:
+def _reap(procs: dict[str, Service], grace: float = 3.0) -> None:
     """Wait for services to exit after stop; SIGTERM, then SIGKILL their process groups."""
     deadline = time.time() + grace
     for sig in (None, signal.SIGTERM, signal.SIGKILL):
