@@ -162,13 +162,15 @@ def info(rec: Source) -> dict:
 
 
 async def _replay(rec: Recording, speed: float, topics: list[str] | None, loop: bool, run_id: str,
-                  listen: list[str], connect: list[str], wait_for: list[str], keys: Path) -> int:
+                  listen: list[str], connect: list[str], wait_for: list[str], keys: Path, say_keys: bool) -> int:
     names = service_names(_spec(rec).scn().S, record=True)
     if (keys / f"{security.LAUNCHER}.json").exists():
         creds = security.load_launcher(keys, run_id, names)
     else:
         creds = security.issue(run_id, names, keys)
     node = Node(run_id, "launcher", creds, listen=listen, connect=connect)
+    if say_keys:  # once the endpoint is open: a port in use stays a one-line error
+        print(f"scc-net: credentials for --standalone services: {keys}/<service>.json", file=sys.stderr, flush=True)
     traffic = node.inbox("**")  # what the services send: as their router, replay stays until they are done
     try:
         await node.announce([], timeout=1.0)
@@ -209,7 +211,6 @@ def replay(rec: Recording, speed: float = 1.0, topics: list[str] | None = None, 
     args = (rec, speed, topics, loop, run_id or rec.spec["run_id"], listen or ["tcp/127.0.0.1:7447"], connect or [],
             wait_for or [])
     if credentials is not None:
-        return asyncio.run(_replay(*args, credentials))
+        return asyncio.run(_replay(*args, credentials, say_keys=False))
     with tempfile.TemporaryDirectory(prefix="scc-net-keys-") as keys:
-        print(f"scc-net: credentials for --standalone services: {keys}/<service>.json", file=sys.stderr, flush=True)
-        return asyncio.run(_replay(*args, Path(keys)))
+        return asyncio.run(_replay(*args, Path(keys), say_keys=True))

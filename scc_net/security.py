@@ -3,10 +3,11 @@
 The launcher is the run's Zenoh router, and the only endpoint there is: the services are
 its clients and listen on nothing. It draws a password per service for this run, hands each
 service its own in a file only the user can read, and authenticates every session with
-Zenoh's user/password scheme (challenge-response: the password never crosses the link), so
-a session without the run's credentials connects to nothing. Every message a client sends
-enters the router, where Zenoh's access-control list lets each service put only under its
-own topics (`TOPICS`) and declare only its own liveliness tokens; anything else is dropped.
+Zenoh's user/password scheme (challenge-response: only an HMAC of the password keyed by the
+router's nonce crosses the link), so a session without the run's credentials connects to
+nothing. Every message a client sends enters the router, where Zenoh's access-control list
+lets each service put only under its own topics (`topics`) and declare only its own liveliness
+tokens; anything else is dropped.
 
 Why a star around the launcher rather than a mesh of peers: Zenoh learns a username only on
 the side that accepts a link, so only a node that accepts every link can filter by sender.

@@ -8,6 +8,8 @@ from __future__ import annotations
 import asyncio
 import json
 import re
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -19,7 +21,7 @@ import zenoh
 from scc_net import security, transport, wire
 from scc_net.cli import main
 from scc_net.emulator import free_port
-from scc_net.service import service_names
+from scc_net.service import RunSpec, service_names
 from scc_net.transport import Node, TransportError
 
 from .conftest import cli_json
@@ -205,3 +207,15 @@ def test_a_run_attacked_from_outside_is_the_simulators(capsys, tmp_path, monkeyp
     shim = emu["shim"][0]
     assert shim["malformed"] == shim["dropped"] == 0 and shim["header_bytes"] == 10 * 25
     assert list(keys.iterdir()) == []
+
+
+def test_a_service_with_a_bad_credentials_file_exits_naming_it(tmp_path):
+    spec = RunSpec(run_id=RUN, scenario={}, scheme="dpcm", policy=None, rate=2, budget=None, slots=1, seed=0)
+    spec.save(tmp_path / "spec.json")
+    security.issue(RUN, SERVICES, tmp_path)
+    (tmp_path / "fusion.json").chmod(0o640)
+    res = subprocess.run([sys.executable, "-m", "services.fusion", "--spec", str(tmp_path / "spec.json"),
+                          "--credentials", str(tmp_path / "fusion.json")], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines()[-1] == \
+        f"fusion: {tmp_path / 'fusion.json'}: credentials readable by others (mode 640); chmod 600 it"
