@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import json
 import re
-import subprocess
 import sys
 import tempfile
 import threading
@@ -16,12 +15,13 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import zenoh
 
 from scc_net import security, transport, wire
 from scc_net.cli import main
 from scc_net.emulator import free_port
-from scc_net.service import RunSpec, service_names
+from scc_net.service import RunSpec, serve, service_names
 from scc_net.transport import Node, TransportError
 
 from .conftest import cli_json
@@ -209,13 +209,18 @@ def test_a_run_attacked_from_outside_is_the_simulators(capsys, tmp_path, monkeyp
     assert list(keys.iterdir()) == []
 
 
-def test_a_service_with_a_bad_credentials_file_exits_naming_it(tmp_path):
+def test_a_service_with_a_bad_credentials_file_exits_naming_it(tmp_path, monkeypatch):
+    """`python -m services.fusion --credentials FILE` (its `serve`, in this process: no interpreter start)."""
     spec = RunSpec(run_id=RUN, scenario={}, scheme="dpcm", policy=None, rate=2, budget=None, slots=1, seed=0)
     spec.save(tmp_path / "spec.json")
     security.issue(RUN, SERVICES, tmp_path)
     (tmp_path / "fusion.json").chmod(0o640)
-    res = subprocess.run([sys.executable, "-m", "services.fusion", "--spec", str(tmp_path / "spec.json"),
-                          "--credentials", str(tmp_path / "fusion.json")], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 1
-    assert res.stderr.strip().splitlines()[-1] == \
-        f"fusion: {tmp_path / 'fusion.json'}: credentials readable by others (mode 640); chmod 600 it"
+    monkeypatch.setattr(sys, "argv", ["fusion", "--spec", str(tmp_path / "spec.json"),
+                                      "--credentials", str(tmp_path / "fusion.json")])
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(SystemExit) as e:
+            serve("fusion", lambda ctx: pytest.fail("set up without credentials"))
+    finally:
+        torch.set_num_threads(threads)  # serve sets a service's 1
+    assert e.value.code == f"fusion: {tmp_path / 'fusion.json'}: credentials readable by others (mode 640); chmod 600 it"
