@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from scc_net.cli import main
+
 from .conftest import cli_json
 
 REPO = Path(__file__).parents[1]
@@ -155,3 +157,12 @@ def test_realtime_misses_follow_a_tbf_rate_limit(tmp_path, hosts_needed):
     assert limited["deadline_misses"] >= 0.6 * slots, (m["shim"], stats)
     assert all(c["deadline_misses"] <= 0.2 * slots for c in free), m["shim"]
     assert int(re.search(r"overlimits (\d+)", stats)[1]) > 0, stats  # the limit was what held them
+
+
+def test_an_unknown_external_service_is_one_line(capsys, tmp_path):
+    assert main(["run", "--scenario", "paper-single", "--slots", "5", "--external", "sensor-3", "--out",
+                 str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("scc-net: error: --external sensor-3: not a service of this run (plant, sensor-0, link, fusion, "
+                   "controller, rate_agent, recorder)")
+    assert list(tmp_path.iterdir()) == []
