@@ -16,6 +16,8 @@ import pytest
 
 from scc_net.cli import main
 
+from .conftest import run_processes
+
 SLOTS = "25"
 
 
@@ -25,17 +27,8 @@ def _cli(capsys, *argv: str) -> dict:
 
 
 def _leftovers(run_id: str) -> list[str]:
-    """Command lines of live processes that belong to this run."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if run_id in cmd:
-                out.append(cmd)
-    return out
+    """What names each live process of this run (`conftest.run_processes`)."""
+    return list(run_processes(run_id).values())
 
 
 @pytest.mark.parametrize("preset,scheme,rate", [
