@@ -102,9 +102,11 @@ def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
 
 
 def test_killed_run_is_readable_up_to_the_kill(tmp_path):
+    # 100 ms slots (time scale 1): the services' chain fits a slot with room to spare on 2 cores (at 20 ms it
+    # does not, and a realtime service skips what it hears too late, so no slot would be complete).
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",
-         "--time-scale", "0.2", "--out", str(tmp_path), "--no-progress"],
+         "--time-scale", "1", "--out", str(tmp_path), "--no-progress"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.time() + 120

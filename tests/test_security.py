@@ -163,13 +163,20 @@ def _attack(out: Path, keys: Path, done: threading.Event, sent: list[int]) -> No
         return
     spec = json.loads(specs[0].read_text())
     prefix, ep = f"scc/{spec['run_id']}", spec["connect"][0]
+    creds = None
+    while not done.is_set() and creds is None:  # steal first: the file lives only while the services start
+        for f in keys.glob("*/sensor-0.json"):
+            try:
+                creds = json.loads(f.read_text())
+            except (OSError, ValueError):
+                pass  # being written, or already deleted
+        time.sleep(0.002)
     sessions = [zenoh.open(_plain("peer", ep))]
+    if creds is not None:
+        cfg = _plain("client", ep)
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": creds["user"], "password": creds["password"]}))
+        sessions.append(zenoh.open(cfg))
     while not done.is_set():
-        if len(sessions) == 1 and (stolen := list(keys.glob("*/sensor-0.json"))):
-            creds = json.loads(stolen[0].read_text())
-            cfg = _plain("client", ep)
-            cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": creds["user"], "password": creds["password"]}))
-            sessions.append(zenoh.open(cfg))
         for i, z in enumerate(sessions):
             for t in range(spec["slots"]):
                 cw = wire.Codeword(t, 0, 1, b"\x80")
