@@ -15,6 +15,8 @@ from scc_net.scenario import load
 from scc_net.sim import rollout
 from scc_net.spawn import Service
 
+from .conftest import cli_json
+
 
 def test_per_distinct_row_computes_each_distinct_row_once_and_changes_no_bit():
     g = torch.Generator().manual_seed(0)
@@ -100,3 +102,20 @@ def test_sdp_tables_are_solved_once_then_read_back_bit_for_bit_and_a_damaged_ent
     third = make_codec("sdp-dpcm", scn, 0)
     assert torch.equal(third.H, first.H) and entry.stat().st_size > 1000
     sdp_dpcm._tables.cache_clear()
+
+
+def test_sixty_four_sensors_run_on_one_machine_and_equal_the_simulator(capsys, tmp_path):
+    """69 processes of about 345 MB each never came up in 120 s; forked from the zygote they share their
+    pages (about 20 MB each of their own) and start in seconds."""
+    sensors = "\n".join(f'    {{ c_seed = {s + 1}, n_y = 20, sees = "{("ctl", "unctl")[s % 2]}", n_z = 1 }},'
+                        for s in range(64))
+    scn = tmp_path / "many.toml"
+    scn.write_text(f'name = "many"\ndescription = "64 sensors"\nslots = 500\ndt = 0.1\nprocess_noise = 1.0\n'
+                   f'sigma0 = 0.0001\nq_goal = 1.0\nr_goal = 1.0\nsensors = [\n{sensors}\n]\n\n[initial]\n'
+                   f'velocity = "fixed"\nv_ctl = [1.0, 0.0]\nv_unctl = [0.0, 1.0]\n\n[noise]\nmodel = "markov"\n'
+                   f'good = 1.0\nbad = 30.0\nstay = 0.9\n')
+    args = ["--scenario", str(scn), "--budget", "64", "--slots", "3"]
+    emu = cli_json(capsys, "run", *args, "--no-record", "--out", str(tmp_path))
+    ref = cli_json(capsys, "sim", *args, "--episodes", "1")
+    assert emu["codewords_sha256"] == ref["codewords_sha256"] and emu["lqr_cost"] == ref["lqr_cost"]
+    assert len(emu["shim"]) == 64 and all(c["admitted_bits"] == 3 for c in emu["shim"])
