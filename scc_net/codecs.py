@@ -58,10 +58,6 @@ class Codec:
     def unpack(self, data: bytes, r: int) -> np.ndarray:
         return unpack(data, self.n_z, r).astype(np.float64)
 
-    def plan_ahead(self, w: torch.Tensor, r: torch.Tensor, state: State) -> None:
-        """Do now the decoder's work that needs no codeword (W and r known, the codeword not yet here):
-        the emulator's fusion calls it while the sensors encode. Default: nothing to do."""
-
     def silence(self) -> torch.Tensor:
         """The q (1, width) a decoder is handed when nothing usable arrived (with r = 0)."""
         return torch.zeros(1, self.n_z, dtype=torch.float64)
@@ -221,19 +217,9 @@ class PredictiveCodec(Codec):
         hit = replayed(self, q, w, r, state)
         if hit is not None:
             return hit
-        slot = self.planned(w, r, state)
+        slot = self.prepare(w, r, state)
         d, nxt, _ = self.interpret(self.reconstruct(self.from_wire(q, slot), slot), w, r, state, slot)
         return d, nxt
-
-    def plan_ahead(self, w, r, state):
-        self._ahead = (state, w, r, self.prepare(w, r, state))
-
-    def planned(self, w: torch.Tensor, r: torch.Tensor, state: State) -> Slot:
-        """`prepare(w, r, state)`, taken from `plan_ahead` when that ran on these very inputs (a pure function)."""
-        ahead = getattr(self, "_ahead", None)
-        if ahead is not None and ahead[0] is state and torch.equal(ahead[1], w) and torch.equal(ahead[2], r):
-            return ahead[3]
-        return self.prepare(w, r, state)
 
 
 class Replica(NamedTuple):

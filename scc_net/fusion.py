@@ -57,10 +57,6 @@ class FusionCentre:
         self.var[t] = noise_variance(self.sys, torch.as_tensor(bad, dtype=torch.bool).unsqueeze(0))
         self.r[t] = np.asarray(r)
         self.current = Pending(*map(list, zip(*(self._nothing(s) for s in range(self.S)))), self.x_des)
-        for s, (codec, d) in enumerate(zip(self.sys.codecs, self.sys.delays)):  # before the codewords arrive
-            if (k := t - d) in self.r:
-                w = self.var[k][:, s : s + 1].expand(-1, codec.n_y)
-                codec.plan_ahead(w, torch.tensor([int(self.r[k][s])]), self.dec[s])
 
     def receive(self, s: int, cw: wire.Codeword, status: wire.RxStatus) -> tuple[int, bool, np.ndarray] | None:
         """Decode one link message; (origin slot, usable, ŷ) or None if it delivers nothing."""

@@ -108,15 +108,12 @@ class KalmanAided(nn.Module, Codec):
         if hit is not None:
             return hit
         bd, h = state
-        slot = self.base.planned(w, r, bd)
+        slot = self.base.prepare(w, r, bd)
         n = q.shape[-1] - self.n_z
         idx = self.base.from_wire(q[:, :n].detach(), slot) + q[:, n:]
         c_hat, h = self._reconstruct(idx, slot, w, r, h)
         d, nxt, _ = self.base.interpret(c_hat, w, r, bd, slot)
         return d, (nxt, h)
-
-    def plan_ahead(self, w, r, state):
-        self.base.plan_ahead(w, r, state[0])
 
     def bits(self, r):
         return self.base.bits(r)
