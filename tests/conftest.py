@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from scc_net.cli import main
 
@@ -42,6 +44,29 @@ def readme_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
     sys.modules.pop(module, None)
+
+
+@contextlib.contextmanager
+def copy_recording(src: Path, dst: Path):
+    """A copy of a recording's schemas, channels and metadata in dst; yields (messages, write): the source's
+    (channel, message) pairs in file order, and write(channel_id, message, data=None) to pass one on,
+    with other bytes if given. The copy is finished on leaving."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        summary = reader.get_summary()
+        sids = {sid: w.register_schema(x.name, x.encoding, x.data) for sid, x in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                for cid, c in summary.channels.items()}
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+
+        def write(channel_id: int, msg, data: bytes | None = None) -> None:
+            w.add_message(cids[channel_id], msg.log_time, msg.data if data is None else data, msg.publish_time)
+
+        yield ((ch, msg) for _, ch, msg in reader.iter_messages(log_time_order=False)), write
+        w.finish()
 
 
 def run_processes(run_id: str) -> dict[int, str]:

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer
 
 import tomllib
 
@@ -23,7 +22,7 @@ from scc_net.cli import main
 from scc_net.service import service_names
 from scc_net.transport import Node
 
-from .conftest import RECORDED_SLOTS, run_processes
+from .conftest import RECORDED_SLOTS, copy_recording, run_processes
 
 SLOTS = RECORDED_SLOTS
 
@@ -79,17 +78,8 @@ def test_verify_passes_then_fails_on_one_flipped_bit(run, tmp_path):
 
 def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
     """Copy a recording, flipping the last payload bit of one message."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start()
-        summary = reader.get_summary()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        for m in reader.iter_metadata():
-            w.add_metadata(m.name, m.metadata)
-        for _, ch, msg in reader.iter_messages(log_time_order=False):
+    with copy_recording(src, dst) as (messages, write):
+        for ch, msg in messages:
             data = msg.data
             body = json.loads(data)
             if ch.topic == topic and body["slot"] == slot:
@@ -97,8 +87,7 @@ def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
                 raw[-1] ^= 0x80  # the 1-bit codeword's only payload bit
                 body = recording.to_json(topic, bytes(raw), 4)
                 data = json.dumps(body).encode()
-            w.add_message(cids[ch.id], msg.log_time, data, msg.publish_time)
-        w.finish()
+            write(ch.id, msg, data)
 
 
 def test_killed_run_is_readable_up_to_the_kill(tmp_path):

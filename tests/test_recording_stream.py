@@ -9,14 +9,14 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from scc_net import recording, wire
 from scc_net.cli import main
 from scc_net.emulator import _ingest, collector, summarize
 from scc_net.scenario import dumps, load
 from scc_net.service import RunSpec
+
+from .conftest import copy_recording
 
 SAMPLE = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
 
@@ -51,30 +51,20 @@ def test_a_cut_tail_is_a_warning(capsys, tmp_path):
 def test_messages_out_of_order_across_publishers_still_verify(capsys, tmp_path):
     """The recorder hears publishers over separate links: a control can land after the next slots' truth."""
     late = tmp_path / "late.mcap"
-    with open(SAMPLE, "rb") as f, open(late, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start()
-        summary = reader.get_summary()
-        sids = {sid: w.register_schema(x.name, x.encoding, x.data) for sid, x in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        for m in reader.iter_metadata():
-            w.add_metadata(m.name, m.metadata)
+    with copy_recording(SAMPLE, late) as (messages, write):
         held = []  # (release after this truth slot, channel, message)
-        for _, ch, msg in reader.iter_messages(log_time_order=False):
+        for ch, msg in messages:
             if ch.topic == "controller/u":
                 held.append((json.loads(msg.data)["slot"] + 2, ch.id, msg))
                 continue
-            w.add_message(cids[ch.id], msg.log_time, msg.data, msg.publish_time)
+            write(ch.id, msg)
             if ch.topic == "plant/truth":
                 t = json.loads(msg.data)["slot"]
                 for item in [h for h in held if h[0] <= t]:
                     held.remove(item)
-                    w.add_message(cids[item[1]], item[2].log_time, item[2].data, item[2].publish_time)
+                    write(item[1], item[2])
         for _, cid, msg in held:
-            w.add_message(cids[cid], msg.log_time, msg.data, msg.publish_time)
-        w.finish()
+            write(cid, msg)
     rc, m, _ = _verify(capsys, late)
     assert rc == 0 and m["ok"] and m["slots_checked"] == 100, m
 
