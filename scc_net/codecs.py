@@ -253,6 +253,7 @@ def _same(a: Any, b: Any) -> bool:
 class DPCMPlan(NamedTuple):
     """dpcm's slot quantities that depend on (Σ̃, W, r) only, shared by both ends."""
 
+    bits: torch.Tensor  # (B, n_z) bits of each coefficient
     L: torch.Tensor  # Cholesky factor of S = C Σ̃ Cᵀ + W
     Li: torch.Tensor  # L⁻¹
     D: torch.Tensor  # (B, n_y, n_z) the coded directions
@@ -300,7 +301,8 @@ class DPCM(PredictiveCodec):
     def prepare(self, w, r, state):
         """Bases, precision and the local filter's covariances: functions of (Σ̃, W, r) alone, computed once
         per distinct row (`rows.per_distinct_row`); the data enters only in `coefficients` and `interpret`."""
-        return Slot(r.unsqueeze(-1).expand(-1, self.n_z), per_distinct_row(self._plan, state[1], w, r))
+        p = per_distinct_row(self._plan, state[1], w, r)
+        return Slot(p.bits, p)
 
     def _plan(self, P, w, r):
         PC = P @ self.C.T  # (B, 8, n_y)
@@ -324,7 +326,7 @@ class DPCM(PredictiveCodec):
         LD = L @ D
         w_hat = (L * L).sum(-1) - (LD * LD * (1.0 - self.mse[bits]).unsqueeze(-2)).sum(-1)
         P_post, gains = kf_info(P, [self.C], [prec], ["full"], [r > 0])
-        return DPCMPlan(L, Li, D, prec, w_hat, P_post, gains, kf_predict_cov(P_post, self.m))
+        return DPCMPlan(bits, L, Li, D, prec, w_hat, P_post, gains, kf_predict_cov(P_post, self.m))
 
     def coefficients(self, y, w, state, slot):
         p = slot.model

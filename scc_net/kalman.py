@@ -50,11 +50,12 @@ def kf_predict(
     return kf_predict_mean(x, u_ctl, x_des, m), kf_predict_cov(P, m)
 
 
-def _cov_of(d: Decoded) -> torch.Tensor:
-    """What the update's covariance takes from a decoder: M (state-space information), Λ, or diag Ŵ."""
+def _cov_of(d: Decoded) -> tuple[str, torch.Tensor]:
+    """What the update's covariance takes from a decoder, as (kind, tensor) for `kf_info`: ("state", M),
+    ("full", Λ) or ("diag", diag Ŵ)."""
     if d.state_info is not None:
-        return d.state_info[0]
-    return d.w_hat if d.precision is None else d.precision
+        return "state", d.state_info[0]
+    return ("diag", d.w_hat) if d.precision is None else ("full", d.precision)
 
 
 def kf_info(P_pred: torch.Tensor, C: Sequence[torch.Tensor], covs: Sequence[torch.Tensor], kinds: Sequence[str],
@@ -80,10 +81,10 @@ def kf_update_cov(
     P_pred: torch.Tensor, C: Sequence[torch.Tensor], meas: Sequence[Decoded], sent: Sequence[torch.Tensor]
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """(Σ_t|t, gain terms for `kf_update_mean`), computed once per distinct row (`rows.per_distinct_row`)."""
-    kinds = ["state" if d.state_info is not None else "diag" if d.precision is None else "full" for d in meas]
+    pairs = [_cov_of(d) for d in meas]
+    kinds, covs = [k for k, _ in pairs], [c for _, c in pairs]
     S = len(meas)
-    return per_distinct_row(lambda P, *rest: kf_info(P, C, rest[:S], kinds, rest[S:]),
-                            P_pred, *(_cov_of(d) for d in meas), *sent)
+    return per_distinct_row(lambda P, *rest: kf_info(P, C, rest[:S], kinds, rest[S:]), P_pred, *covs, *sent)
 
 
 def kf_update_mean(

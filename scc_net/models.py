@@ -132,10 +132,9 @@ def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple
     return codec, meta
 
 
-def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None,
-                sensors: list[int] | None = None) -> list[nn.Module]:
-    """The trained codecs of a learned scheme such as `gru-l3`, one per sensor (or per sensor in `sensors`)."""
-    return [load(model_path(models, scn.name, scheme, s), scn, s)[0] for s in (range(scn.S) if sensors is None else sensors)]
+def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[nn.Module]:
+    """One trained codec per sensor for a learned scheme such as `gru-l3`."""
+    return [load(model_path(models, scn.name, scheme, s), scn, s)[0] for s in range(scn.S)]
 
 
 def write_card(path: Path, card: dict[str, Any]) -> None:

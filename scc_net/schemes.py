@@ -17,7 +17,7 @@ from .classical import SCHEMES as CLASSICAL
 from .classical import make_codec
 from .codecs import Codec, Uncompressed
 from .diskcache import cached_arrays
-from .models import LEARNED_SCHEMES, load_scheme
+from .models import LEARNED_SCHEMES, load, model_path
 from .plugins import is_user_class, user_class
 from .policies import Fixed
 from .rng import draw_tapes
@@ -69,6 +69,6 @@ def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = No
         raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)}, "
                          "or package.module:ClassName)")
     if scheme in LEARNED_SCHEMES:
-        return load_scheme(scheme, scn, models, sensors=[s])[0]
+        return load(model_path(models, scn.name, scheme, s), scn, s)[0]
     kw = {"fit_data": pca_fit_data(scn)} if scheme == "pca" else {}
     return make_codec(scheme, scn, s, **kw)

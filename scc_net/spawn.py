@@ -82,15 +82,6 @@ class Zygote:
         except ProcessLookupError:
             return 1  # ended, with an exit code nobody kept
 
-    def close(self) -> None:
-        """Close the pipe: the zygote exits (services it started are not touched)."""
-        if self._proc.stdin and not self._proc.stdin.closed:
-            self._proc.stdin.close()
-        try:
-            self._proc.wait(5)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-
 
 _zygote: Zygote | None = None
 
