@@ -181,6 +181,14 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
     tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
     tc.add_argument("--no-progress", action="store_true")
+    rg = tr_sub.add_parser("regate", help="re-run a Kalman-aided checkpoint's per-rate gate, without retraining",
+                           description=(
+        "Re-run the per-rate gate of trained kgru / kae checkpoints with the current rule (corrections on at a rate "
+        "only for a paired held-out gain above 2 standard errors), on the held-out episodes their card names "
+        "(count and seed), without retraining: the weights stay. Each checkpoint is saved with its new gates, and "
+        "its card's gate and heldout_eval are replaced; the card keeps the old gate and this command under "
+        "`regated`. Example: scc-net train regate models/paper-single/kgru-l3/s0.pt"))
+    rg.add_argument("paths", nargs="+", type=Path, metavar="PATH", help="checkpoints (<models>/<scenario>/<scheme>/s<k>.pt)")
     from .ppo import add_train_rate_parser
     add_train_rate_parser(tr_sub)
 
@@ -363,8 +371,17 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     if args.train_cmd == "rate":
         from .ppo import cmd_train_rate
         return cmd_train_rate(args, argv)
+    if args.train_cmd == "regate":
+        from .train import regate
+        torch.set_num_threads(1)  # small nets: threads cost more than they give
+        for path in args.paths:
+            card = regate(path, argv=["train", "regate", str(path)])
+            print(json.dumps({"path": str(path), "on": [int(r) for r, g in card["gate"].items() if g["on"]],
+                              "before": None if card["regated"]["gate_before"] is None else
+                              [int(r) for r, g in card["regated"]["gate_before"].items() if g["on"]]}), flush=True)
+        return 0
     if args.train_cmd != "codec":
-        raise ValueError("train: expected `scc-net train codec ...` or `scc-net train rate ...` (see --help)")
+        raise ValueError("train: expected `scc-net train codec|regate|rate ...` (see --help)")
     if args.size == "small":
         torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,

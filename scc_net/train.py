@@ -16,8 +16,10 @@ serves every rate.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -28,6 +30,9 @@ from .policies import RatePolicy
 from .rng import draw_tapes
 from .scenario import MAX_BITS, Scenario
 from .sim import System, noise_variance, observation, reset, slot_noise, step
+
+if TYPE_CHECKING:
+    from .kalman_aided import KalmanAided
 
 LEVELS = ("L1", "L2", "L3")
 
@@ -138,6 +143,12 @@ def loop_loss(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int,
     """Mean of the level's per-slot loss over slots burn_in .. burn_in+slots−1 of closed-loop rollouts with the
     codec in the loop, backpropagated through time over those slots (the burn-in runs the same loop without
     gradient)."""
+    return episode_losses(level, codec, scn, seed, episodes, slots, r, first_episode, burn_in).mean()
+
+
+def episode_losses(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
+                   first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
+    """`loop_loss` per episode, (E,): the gate pairs two codecs episode by episode on the same noise."""
     sys_ = System(scn, [codec], budget=0.0)
     tapes = draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode)
     pol = PerEpisodeRate(r)
@@ -150,7 +161,7 @@ def loop_loss(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int,
             st, out = step(sys_, st, rr, noise)
         if t >= burn_in:
             cost = cost + {"L1": out.rec_err[:, 0], "L2": out.est_err, "L3": out.cost}[level]
-    return (cost / slots).mean()
+    return cost / slots
 
 
 def y_scale(data: Trajectories) -> float:
@@ -247,10 +258,19 @@ def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEE
     return out
 
 
-def gate_rates(codec, level: str, scn: Scenario, episodes: int) -> dict[str, dict]:
-    """Switch a Kalman-aided codec's corrections off at every rate where, on held-out closed-loop episodes
-    (`episodes` per rate, the same noise for both), they do not lower the level's loss below the skip path's.
-    So at each rate the shipped codec is at least as good as its classical code on those episodes."""
+GATE_SEMS = 2.0  # a rate's corrections go on only for a paired held-out gain above this many standard errors
+
+
+def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
+               seed: int = HELDOUT_SEED) -> dict[str, dict]:
+    """Switch a Kalman-aided codec's corrections on at a rate only where they lower the level's held-out
+    closed-loop loss significantly, and off (the skip path, bit for bit) elsewhere.
+
+    At each r, `episodes` held-out episodes run twice on the same noise, corrections off and on; the gain is
+    the mean over episodes of (skip path − corrected). On iff gain > 0 and gain > GATE_SEMS · its standard
+    error (of the paired difference): a mean that is merely lower let noise through (README, Kalman-aided
+    codecs). Returns, per r, both mean losses, the gain, its SEM and the decision.
+    """
     out = {}
     with torch.no_grad():
         for r in range(1, MAX_BITS + 1):
@@ -258,15 +278,66 @@ def gate_rates(codec, level: str, scn: Scenario, episodes: int) -> dict[str, dic
             loss = {}
             for on in (False, True):
                 codec.active[r] = on
-                loss[on] = float(loop_loss(level, codec, scn, HELDOUT_SEED, episodes, scn.slots, rates))
-            codec.active[r] = loss[True] < loss[False]
-            out[str(r)] = {"skip_path": loss[False], "corrected": loss[True], "on": bool(codec.active[r])}
+                loss[on] = episode_losses(level, codec, scn, seed, episodes, scn.slots, rates)
+            diff = loss[False] - loss[True]
+            gain = float(diff.mean())
+            sem = float(diff.std(correction=1) / math.sqrt(episodes)) if episodes > 1 else math.inf
+            codec.active[r] = gain > 0 and gain > GATE_SEMS * sem
+            out[str(r)] = {"skip_path": float(loss[False].mean()), "corrected": float(loss[True].mean()),
+                           "gain": gain, "gain_sem": sem, "on": bool(codec.active[r])}
     return out
+
+
+def _git_state() -> tuple[str | None, bool | None]:
+    """(HEAD, whether scc_net/ has uncommitted changes), for a card; (None, None) outside a git checkout."""
+    import subprocess
+    try:
+        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
+                                        check=True).stdout.strip()
+        return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no", "--", "scc_net"))
+    except (OSError, subprocess.CalledProcessError):
+        return None, None
+
+
+def regate(path: Path, argv: list[str] | None = None) -> dict:
+    """Re-run the per-rate gate of a trained Kalman-aided checkpoint without retraining (the weights stay),
+    on its card's held-out episodes (count and seed), and save the checkpoint with the new gates; the card's
+    `gate` and `heldout_eval` are replaced, the old gate is kept under `regated`, with the command and commit.
+    For checkpoints gated by an older rule, or trained before gates existed (corrections on everywhere)."""
+    import json
+
+    from . import models
+    from .scenario import load
+
+    path = Path(path)
+    card_path = path.with_suffix(".json")
+    if not card_path.is_file():
+        raise ValueError(f"{path}: no card {card_path.name} beside it (regate needs its held-out episodes)")
+    card = json.loads(card_path.read_text())
+    if card.get("arch") not in models.KALMAN_AIDED:
+        raise ValueError(f"{path}: a {card.get('arch')} codec; only {', '.join(models.KALMAN_AIDED)} have gates")
+    full = load(card["config"]["scenario"])
+    codec, meta = models.load(path, full, card["sensor"])
+    scn = training_scenario(full, card["sensor"])
+    episodes, seed = card["config"]["heldout"], card["heldout_eval"]["seed"]
+    before = card.get("gate")
+    gate = gate_rates(codec, card["level"], scn, episodes, seed)
+    models.save(path, codec, meta)
+    commit, dirty = _git_state()
+    card["gate"] = gate
+    card["heldout_eval"] = {"episodes": episodes, "seed": seed, "slots": scn.slots,
+                            "by_bits_per_slot": evaluate(codec, scn, episodes, seed)}
+    card["regated"] = {
+        "command": "scc-net " + " ".join(argv) if argv else None, "git_commit": commit, "git_dirty": dirty,
+        "rule": f"on iff the paired held-out gain > 0 and > {GATE_SEMS:g} SEM (train.gate_rates)",
+        "gate_before": before,  # None: trained before per-rate gates, corrections on at every rate
+    }
+    models.write_card(path, card)
+    return card
 
 
 def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[str] | None = None) -> dict:
     """Train one sensor's codec at one level; resumable from <out>/s<k>.ckpt, writes s<k>.pt + card + curve."""
-    import subprocess
     import time
 
     from tqdm import tqdm
@@ -387,13 +458,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         gate = gate_rates(codec, cfg.level, scn, cfg.heldout)
     codec.eval()
     models.save(path, codec, meta)
-    try:
-        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
-                                        check=True).stdout.strip()
-        commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", "scc_net"))
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None
+    commit, dirty = _git_state()
     card = {
         "scheme": scheme, **{k: meta[k] for k in ("scenario", "sensor", "arch", "size", "level", "n_y", "n_z")},
         **({"base": meta["base"]} if "base" in meta else {}),  # a Kalman-aided codec's skip path
@@ -406,7 +471,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         "final_heldout_loss": (best["heldout_loss"] if best is not None else curve[-1]["heldout_loss"] if curve
                                else (heldout_loss() if cfg.level != "L3" else None)),
         "shipped_step": best["step"] if best is not None else steps,  # the weights shipped: best held-out
-        "gate": gate,  # Kalman-aided: per rate, the level's held-out loss of the skip path and of the corrections
+        "gate": gate,  # Kalman-aided: per rate, the held-out losses of the skip path and the corrections, the paired gain
         "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
                          "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
         "note": note,

@@ -14,7 +14,7 @@ from scc_net.policies import Equal, Fixed
 from scc_net.rng import draw_tapes
 from scc_net.scenario import load
 from scc_net.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
-from scc_net.train import loop_loss, random_rates, training_scenario
+from scc_net.train import GATE_SEMS, loop_loss, random_rates, regate, training_scenario
 
 torch.set_num_threads(1)
 
@@ -63,6 +63,36 @@ def test_a_gate_that_is_off_is_the_skip_path_at_that_rate():
     classical = make_codec("sdp-dpcm", scn, 0)
     assert _run(scn, [codec], Fixed(2, 1), tapes, 40)[0] == _run(scn, [classical], Fixed(2, 1), tapes, 40)[0]
     assert _run(scn, [codec], Fixed(3, 1), tapes, 40)[0] != _run(scn, [classical], Fixed(3, 1), tapes, 40)[0]
+
+
+def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
+    """A held-out gain that is noise (the corrected mean is lower, but by less than 2 standard errors of the
+    paired difference) leaves the rate's corrections off, where the old rule `corrected < skip path` took it;
+    a clear gain switches them on. Per-episode losses are constructed: skip path ~ 100 ± 10, and per rate a
+    paired difference of a chosen mean plus noise of standard deviation exactly 1 (SEM 1/6 on 36 episodes)."""
+    from scc_net import train
+    E = 36
+    gen = torch.Generator().manual_seed(0)
+    skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)
+    noise = torch.randn(E, generator=gen, dtype=torch.float64)
+    noise = (noise - noise.mean()) / noise.std()
+    mean_gain = {1: 1.0, 2: 0.1, 3: -0.5, 4: 0.0, 5: 0.3, 6: 0.4}  # in SEMs: 6, 0.6, -3, 0, 1.8, 2.4
+    want_on = {1: True, 2: False, 3: False, 4: False, 5: False, 6: True}
+
+    def losses(level, codec, scn, seed, episodes, slots, r, first_episode=0, burn_in=0):
+        rate = int(r[0])
+        assert episodes == E and bool((r == rate).all()) and seed == train.HELDOUT_SEED
+        return skip - (mean_gain[rate] + noise) if codec.active[rate] else skip.clone()
+
+    monkeypatch.setattr(train, "episode_losses", losses)
+    scn = load("paper-single")
+    codec = KalmanAided(make_codec("sdp-dpcm", scn, 0))
+    gate = train.gate_rates(codec, "L3", scn, E)
+    for r, g in gate.items():
+        assert g["gain"] == pytest.approx(mean_gain[int(r)])
+        assert g["gain_sem"] == pytest.approx(1 / 6)
+        assert g["corrected"] < g["skip_path"] or mean_gain[int(r)] <= 0  # the old rule would take 2, 5 and 6
+        assert g["on"] == want_on[int(r)] == bool(codec.active[int(r)]), r
 
 
 @pytest.mark.parametrize("base", ["sdp-dpcm", "dpcm"])
@@ -143,8 +173,16 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     curve = [float(line.split(",")[2]) for line in
              (tmp_path / "m/short/kgru-l3/s0.curve.csv").read_text().splitlines()[1:]]
     assert card["final_heldout_loss"] == min(curve)
-    for g in card["gate"].values():  # corrections stay on only where they beat the skip path
-        assert g["on"] == (g["corrected"] < g["skip_path"])
+    for g in card["gate"].values():  # corrections stay on only where they beat the skip path significantly
+        assert g["gain"] == pytest.approx(g["skip_path"] - g["corrected"])
+        assert g["on"] == (g["gain"] > 0 and g["gain"] > GATE_SEMS * g["gain_sem"])
+    # Regating (no retraining) with the same rule on the card's episodes reproduces training's gate and says so.
+    before = dict(card["gate"])
+    back = regate(tmp_path / "m/short/kgru-l3/s0.pt", ["train", "regate", "s0.pt"])
+    assert back["gate"] == before and back["regated"]["gate_before"] == before
+    assert back["regated"]["command"] == "scc-net train regate s0.pt"
+    saved, _ = models.load(tmp_path / "m/short/kgru-l3/s0.pt", load(str(short)), 0)
+    assert [bool(saved.active[int(r)]) for r in before] == [g["on"] for g in before.values()]
     if card["shipped_step"] == 0:  # then the shipped codec is the skip path, bit for bit
         scn = load(str(short))
         codec, _ = models.load(tmp_path / "m/short/kgru-l3/s0.pt", scn, 0)
