@@ -91,7 +91,8 @@ def _parser() -> argparse.ArgumentParser:
                           "credentials file, is printed on stderr for you to start it, e.g. on another host "
                           "(repeatable)")
     run.add_argument("--fault", action="append", default=[], metavar="S=KIND",
-                     help="inject a sensor fault: garbage, over-budget or slow:SECONDS (repeatable)")
+                     help="inject a sensor fault: garbage, over-budget, slow:SECONDS (every codeword that late) or "
+                          "late:P (realtime: each codeword past its deadline with probability P) (repeatable)")
     run.add_argument("--over-budget", choices=("drop", "truncate"), default="drop",
                      help="link shim's action on over-budget codewords (truncate: prefix-decodable codecs only)")
     run.add_argument("--record", type=Path, default=None, metavar="PATH",
@@ -232,14 +233,15 @@ def parse_faults(specs: list[str], n_sensors: int) -> dict[str, str]:
     faults = {}
     for f in specs:
         s, _, kind = f.partition("=")
-        seconds = kind[5:] if kind.startswith("slow:") else None
+        name, _, value = kind.partition(":")
         try:
-            slow_ok = seconds is not None and math.isfinite(float(seconds)) and float(seconds) >= 0
+            number_ok = math.isfinite(float(value)) and float(value) >= 0 and (name != "late" or float(value) <= 1)
         except ValueError:
-            slow_ok = False
-        if not (s.isdigit() and int(s) < n_sensors and (kind in ("garbage", "over-budget") or slow_ok)):
-            raise ValueError(f"--fault {f!r}: expected S=garbage|over-budget|slow:SECONDS with S in "
-                             f"0..{n_sensors - 1} and SECONDS a non-negative number")
+            number_ok = False
+        if not (s.isdigit() and int(s) < n_sensors
+                and (kind in ("garbage", "over-budget") or name in ("slow", "late") and number_ok)):
+            raise ValueError(f"--fault {f!r}: expected S=garbage|over-budget|slow:SECONDS|late:P with S in "
+                             f"0..{n_sensors - 1}, SECONDS a non-negative number and P a probability")
         faults[str(int(s))] = kind
     return faults
 

@@ -34,6 +34,19 @@ def received_rate(codec: Codec, cw: wire.Codeword, status: wire.RxStatus, grante
     return cw.bits // codec.n_z
 
 
+def received(codec: Codec, cw: wire.Codeword, status: wire.RxStatus,
+             granted: int) -> tuple[int | None, torch.Tensor, bool]:
+    """(the rate the decoder runs at, None if nothing usable arrived; the q it is handed; whether the
+    payload failed to unpack). The link acknowledges this rate to the sensor, so the shim calls it too."""
+    rate = received_rate(codec, cw, status, granted)
+    if rate is None or not codec.n_z:
+        return rate, codec.silence(), False
+    try:
+        return rate, torch.as_tensor(codec.unpack(cw.payload, rate)).reshape(1, -1), False
+    except ValueError:
+        return None, codec.silence(), True
+
+
 class FusionCentre:
     def __init__(self, scn: Scenario, scheme: str, x0: torch.Tensor, models: str | None = None):
         self.sys = System(scn, codecs_for(scheme, scn, models), budget=0.0)
@@ -63,14 +76,8 @@ class FusionCentre:
         if cw.slot == wire.NO_SLOT:
             return None
         codec, k = self.sys.codecs[s], cw.slot
-        rate = received_rate(codec, cw, status, int(self.r[k][s]))
-        q = codec.silence()
-        if rate is not None and codec.n_z:
-            try:
-                q = torch.as_tensor(codec.unpack(cw.payload, rate)).reshape(1, -1)
-            except ValueError:
-                rate = None
-                self.undecodable += 1
+        rate, q, bad = received(codec, cw, status, int(self.r[k][s]))
+        self.undecodable += bad
         w = self.var[k][:, s : s + 1].expand(-1, codec.n_y)
         rt = torch.tensor([rate or 0])
         d, self.dec[s] = codec.decode(q, w, rt, self.dec[s])

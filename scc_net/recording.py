@@ -66,6 +66,7 @@ SCHEMAS: dict[str, dict] = {
     "scc.Decoded": _schema("scc.Decoded", {"sensor": {"type": "integer"}, "sent": {"type": "boolean"},
                                            "y_hat": _VEC}),
     "scc.Control": _schema("scc.Control", {"u": _VEC}),
+    "scc.Ack": _schema("scc.Ack", {"sensor": {"type": "integer"}, "rate": {"type": "integer"}}),
     "scc.Json": _schema("scc.Json", {"body": {"type": "object"}}),
 }
 
@@ -83,6 +84,8 @@ def schema_of(topic: str) -> str:
         return "scc.Codeword"
     if topic.startswith("link/rx/"):
         return "scc.Rx"
+    if topic.startswith("link/ack/"):
+        return "scc.Ack"
     return "scc.Json"
 
 
@@ -118,6 +121,9 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
             cw, status, delivered = wire.decode_rx(data)
             out.update(slot=delivered, sensor=cw.sensor, origin_slot=-1 if cw.slot == wire.NO_SLOT else cw.slot,
                        bits=cw.bits, status=status.name, payload=base64.b64encode(cw.payload).decode())
+        elif kind == "scc.Ack":
+            out["slot"], s, rate = wire.decode_ack(data)
+            out.update(sensor=s, rate=rate)
         elif kind == "scc.Estimate":
             out["slot"], v = wire.decode_floats(data, wire.T.ESTIMATE)
             out.update(x_hat=v[:8].tolist(), Sigma=v[8:72].reshape(8, 8).tolist(), sent=(v[72:] > 0).tolist())

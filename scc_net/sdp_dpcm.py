@@ -238,6 +238,9 @@ class SDPDPCM(PredictiveCodec):
             out[:, j] += torch.where(valid, bit << (bits[:, j] - 1 - k).clamp(min=0), 0)
         return out.to(torch.float64)
 
+    def silence(self):
+        return torch.zeros(1, self.width, dtype=torch.float64)  # the wire's full bit row, all zero
+
     def pack(self, q, r):
         rows = np.rint(q).astype(np.uint8)
         return [np.packbits(row[: self.n_z * k]).tobytes() for row, k in zip(rows, np.asarray(r))]

@@ -53,7 +53,7 @@ class RunSpec:
     time_scale: float = 1.0  # realtime: slot period = dt * time_scale seconds
     deadline: float = 0.5  # realtime: fraction of the period a codeword has to cross the link
     connect: list[str] = field(default_factory=list)
-    faults: dict[str, str] = field(default_factory=dict)  # sensor index -> garbage | over-budget | slow:SECONDS
+    faults: dict[str, str] = field(default_factory=dict)  # sensor index -> garbage | over-budget | slow:SECONDS | late:P
     over_budget: str = "drop"  # drop | truncate (prefix-decodable codecs only)
     record: str | None = None  # MCAP path: the recorder service runs when set
     models: str | None = None  # checkpoint folder of the learned schemes (None: the shipped models/)

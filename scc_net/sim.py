@@ -84,7 +84,8 @@ class SlotNoise(NamedTuple):
     v: torch.Tensor  # (B, 8) process noise
     n: list[torch.Tensor]  # per sensor (B, n_y) standard normal
     bad: torch.Tensor  # (B, S) bool
-    lost: torch.Tensor  # (B, S) bool: the link loses this slot's codeword
+    lost: torch.Tensor  # (B, S) bool: the link loses this slot's codeword (and acknowledges the loss)
+    in_flight: torch.Tensor | None = None  # (B, S) bool: the codeword would arrive after the episode
 
 
 class SlotOut(NamedTuple):
@@ -177,10 +178,16 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
     for s, codec in enumerate(sys_.codecs):
         r_s = r[:, s]
         q, e = codec.encode(ys[s], ws[s], r_s, st.enc[s])
-        r_rx = torch.where(noise.lost[:, s], torch.zeros_like(r_s), r_s)  # what the decoder gets
+        lost = noise.lost[:, s]
+        r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)  # what the decoder gets
+        if lost.any():  # the link's acknowledgement: the encoder moves on as its decoder does, from r = 0
+            e = codec.encode(ys[s], ws[s], r_rx, st.enc[s])[1]
+        if noise.in_flight is not None:
+            lost = lost | noise.in_flight[:, s]
+            r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)
         d, dd = codec.decode(q, ws[s], r_rx, st.dec[s])
         enc.append(e), dec.append(dd), meas.append(d), qs.append(q)
-        sent.append(codec.sent(r_s) & ~noise.lost[:, s])
+        sent.append(codec.sent(r_s) & ~lost)
         bits.append(codec.bits(r_s))
     x_hat, P, oldest = fuse_window(sys_, st.x_prior, st.P_prior, st.window, Pending(meas, sent, st.x_des))
     u = control_law(sys_, x_hat, st.x_des)
@@ -202,14 +209,12 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
 
 def slot_noise(tapes: Tapes, t: int, in_flight: np.ndarray | None = None) -> SlotNoise:
     """Slot t's randomness; `in_flight` (S,) bool marks links whose codeword would arrive after the episode."""
-    lost = torch.as_tensor(tapes.lost[:, t])
-    if in_flight is not None:
-        lost = lost | torch.as_tensor(in_flight)
     return SlotNoise(
         v=torch.as_tensor(tapes.v[:, t]),
         n=[torch.as_tensor(n[:, t]) for n in tapes.n],
         bad=torch.as_tensor(tapes.bad[:, t]),
-        lost=lost,
+        lost=torch.as_tensor(tapes.lost[:, t]),
+        in_flight=None if in_flight is None else torch.as_tensor(in_flight).expand(tapes.lost.shape[0], -1),
     )
 
 

@@ -42,6 +42,7 @@ class T(IntEnum):
     CONTROL = 7  # controller -> plant, fusion: u_ctl,t
     TRUTH = 8  # plant -> launcher/recorder only: x_t, x_des,t, J_t
     JSON = 9  # control plane and counters
+    ACK = 12  # link -> sensor: the rate its decoder runs at for that slot's codeword (0: nothing usable)
 
 
 class RxStatus(IntEnum):
@@ -137,6 +138,23 @@ def decode_rx(data: bytes) -> tuple[Codeword, RxStatus, int]:
     except ValueError:
         raise WireError(f"unknown rx status {status}") from None
     return Codeword(origin, sensor, bits, bytes(body[_RX.size:])), status, delivered
+
+
+_ACK = struct.Struct(">HB")  # sensor, rate
+ACK_BYTES = HEADER_BYTES + _ACK.size  # 9, counted with the shim's header bytes
+
+
+def encode_ack(slot: int, sensor: int, rate: int) -> bytes:
+    """The link-layer acknowledgement of sensor s's slot-t codeword: what its decoder will decode it at."""
+    return header(T.ACK, slot) + _ACK.pack(sensor, rate)
+
+
+def decode_ack(data: bytes) -> tuple[int, int, int]:
+    slot, body = _expect(data, T.ACK)
+    if len(body) != _ACK.size:
+        raise WireError(f"ack body of {len(body)} bytes, expected {_ACK.size}")
+    sensor, rate = _ACK.unpack_from(body)
+    return slot, sensor, rate
 
 
 # ---------------------------------------------------------------- numeric messages

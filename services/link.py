@@ -11,13 +11,17 @@ link with a delay of d slots delivers slot t's codeword in slot t + d. In realti
 within `deadline` x period of its slot's start, else it counts as nothing sent; it is judged against its
 own slot's grant, which may come after it (the shim waits for the grant up to the end of the next slot).
 Exactly one `link/rx/<s>` message per sensor and slot goes to fusion, so fusion
-never waits on a dead sensor.
+never waits on a dead sensor. With it goes one `link/ack/<s>` to the sensor: the rate its decoder
+will decode that slot's codeword at (0 when nothing usable gets through), so that a stateful
+encoder whose codeword was lost, late, dropped or truncated moves on exactly as its decoder does.
+Its bytes count with the header bytes.
 """
 from __future__ import annotations
 
 import torch
 
 from scc_net import wire
+from scc_net.fusion import received
 from scc_net.rng import link_losses
 from scc_net.schemes import codecs_for
 from scc_net.service import Context, serve
@@ -85,6 +89,8 @@ def setup(ctx: Context):
                     if key:
                         st[key] += 1
                 pipes[s].append((cw, status))
+                node.put(f"link/ack/{s}", wire.encode_ack(t, s, received(codec, cw, status, int(r[s]))[0] or 0))
+                st["header_bytes"] += wire.ACK_BYTES
                 # Deliver what is due now (slot t - d_s), or a placeholder while the pipe fills.
                 if pipes[s][0][0].slot + delays[s] == t:
                     node.put(f"link/rx/{s}", wire.encode_rx(*pipes[s].pop(0), delivered=t))

@@ -2,16 +2,27 @@
 
 Fault injection for tests and what-if runs (`faults` in the run spec):
 `garbage` sends random bytes, `over-budget` declares and sends 8 bits more than
-granted, `slow:SECONDS` sleeps before every send.
+granted, `slow:SECONDS` sleeps before every send, `late:P` (realtime) holds each codeword past its
+deadline with probability P (seeded).
 
-In realtime a slot whose observation or grant has not come by the codeword's
-deadline is skipped (nothing sent, the shim counts a deadline miss), so a sensor
-that was stopped or cut off resumes with the current slot instead of waiting
-forever for messages that were never delivered to it.
+The link acknowledges every slot (`link/ack/<s>`: the rate the decoder will decode that slot's
+codeword at, 0 when nothing usable got through). A predictive encoder holds a replica of its
+decoder, so before it codes slot t it waits for slot t-1's acknowledgement and, if the codeword
+was lost, late, dropped or cut, re-runs that slot at the acknowledged rate: encoder and decoder
+stay in step whatever the link did.
+
+In realtime a slot whose observation, grant or previous acknowledgement has not come by the
+codeword's deadline is skipped (nothing sent, the shim counts a deadline miss, the decoder runs
+at r = 0, and so does the encoder, once the acknowledgement it waits on has come), so a sensor
+that was stopped or cut off resumes with the current slot instead of waiting forever for
+messages that were never delivered to it. A slot whose observation never came is coded at r = 0
+with the last observation received: exact for dpcm, whose r = 0 step reads neither y nor W.
 """
 from __future__ import annotations
 
 import asyncio
+import time
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -22,27 +33,58 @@ from scc_net.schemes import codec_for
 from scc_net.service import Context, as_batch, serve, warm_up
 
 
+class Sent(NamedTuple):
+    """A slot's codeword as sent, with the encoder states before and after it."""
+
+    slot: int
+    y: torch.Tensor
+    w: torch.Tensor
+    r: int
+    before: Any
+    after: Any
+
+
 def setup(ctx: Context):
     spec, scn, s = ctx.spec, ctx.scn, ctx.sensor
     codec = codec_for(spec.scheme, scn, s, spec.models)
     warm_up(codec, ctx.x0())
-    obs, grants = ctx.inbox(f"plant/obs/{s}"), ctx.inbox("rate/grant")
+    obs, grants, acks = ctx.inbox(f"plant/obs/{s}"), ctx.inbox("rate/grant"), ctx.inbox(f"link/ack/{s}")
     fault = spec.faults.get(str(s), "")
     junk = stream(spec.seed, f"fault/{s}")
     var = {False: scn.noise.good, True: scn.noise.bad}
+    silent = torch.tensor([0])
+
+    def settle(sent: Sent, rate: int, since: list) -> Any:
+        """The encoder state after the acknowledged slot and the silent slots `since` it."""
+        state = sent.after if rate == sent.r else codec.encode(sent.y, sent.w, torch.tensor([rate]), sent.before)[1]
+        for y, w in since:
+            state = codec.encode(y, w, silent, state)[1]
+        return state
 
     async def run() -> None:
         state, _ = codec.init_state(ctx.x0())
+        y = torch.zeros(1, codec.n_y, dtype=torch.float64)  # only until the first observation comes
+        w = torch.full((1, codec.n_y), var[False], dtype=torch.float64)
+        sent: Sent | None = None  # the last codeword sent, until the link acknowledges it
+        since: list = []  # (y, W) of the slots after it that sent nothing
         for t in range(spec.slots):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
             got, grant = await obs.get(t, deadline), await grants.get(t, deadline)
-            if got is None or grant is None:
+            if got is not None:
+                _, _, bad, y_t = wire.decode_obs(got[0])
+                y, w = as_batch(y_t), torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
+            if sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
+                state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
+            if sent is not None or got is None or grant is None:  # nothing goes out: the decoder runs at r = 0
+                if sent is None:
+                    state = codec.encode(y, w, silent, state)[1]
+                else:
+                    since.append((y, w))
                 continue
-            _, _, bad, y = wire.decode_obs(got[0])
             r = int(wire.decode_grant(grant[0], scn.S)[1][s])
             rt = torch.tensor([r])
-            w = torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
-            q, state = codec.encode(as_batch(y), w, rt, state)
+            q, after = codec.encode(y, w, rt, state)
+            sent, state = Sent(t, y, w, r, state, after), after
             payload = codec.pack(q.detach().numpy(), np.array([r]))[0]
             bits = int(codec.bits(rt)[0])
             msg = wire.encode_codeword(wire.Codeword(t, s, bits, payload))
@@ -52,6 +94,8 @@ def setup(ctx: Context):
                 msg = wire.encode_codeword(wire.Codeword(t, s, bits + 8, payload + b"\x00"))  # well-formed, 8 bits over
             elif fault.startswith("slow:"):
                 await asyncio.sleep(float(fault[5:]))
+            elif fault.startswith("late:") and deadline is not None and junk.random() < float(fault[5:]):
+                await asyncio.sleep(max(0.0, deadline - time.time()) + 0.1 * spec.period)  # past its deadline
             ctx.node.put(f"sensor/{s}/tx", msg)
 
     return run

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from scc_net import wire
 from scc_net.cli import main
 
 from .conftest import run_processes
@@ -51,21 +52,28 @@ def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
     for c in emu["shim"]:
         assert c["dropped"] == c["malformed"] == c["deadline_misses"] == 0
         assert c["offered_bits"] == c["admitted_bits"]
-        assert c["header_bytes"] == 10 * int(SLOTS)
+        assert c["header_bytes"] == (wire.CODEWORD_HEADER_BYTES + wire.ACK_BYTES) * int(SLOTS)  # codeword + ack
     assert not _leftovers(emu["run_id"])
     logs = Path(emu["run_dir"]) / "logs"
     assert emu["run_id"] in (logs / "fusion.log").read_text()
 
 
-def test_impaired_links_match_simulator(capsys, tmp_path):
-    """Seeded Bernoulli and Gilbert-Elliott loss and delays: the link service and fusion do what the simulator does."""
+def lossy_scenario(folder: Path) -> Path:
+    """paper-multi with Bernoulli loss and a 2-slot delay on sensor 0, Gilbert-Elliott loss and a 1-slot delay on 2."""
     text = (Path(__file__).parents[1] / "scc_net/presets/paper-multi.toml").read_text()
     text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3, delay = 2 }\n', 1)
     text = text.replace('sees = "unctl"\nn_z = 1\n',
                         'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5, delay = 1 }\n', 1)
-    path = tmp_path / "lossy.toml"
+    path = folder / "lossy.toml"
     path.write_text(text)
-    args = ["--scenario", str(path), "--scheme", "dpcm", "--budget", "8", "--slots", SLOTS]
+    return path
+
+
+@pytest.mark.parametrize("scheme", ["dpcm", "sdp-dpcm", "kgru-l3"])
+def test_impaired_links_match_simulator(capsys, tmp_path, scheme):
+    """Seeded Bernoulli and Gilbert-Elliott loss and delays: the link service and fusion do what the simulator does,
+    and each encoder re-runs a lost slot on the link's acknowledgement as the simulator's does."""
+    args = ["--scenario", str(lossy_scenario(tmp_path)), "--scheme", scheme, "--budget", "8", "--slots", SLOTS]
     emu = _cli(capsys, "run", *args, "--out", str(tmp_path))
     ref = _cli(capsys, "sim", *args, "--episodes", "1")
     lost = [c["lost"] for c in emu["shim"]]
@@ -96,6 +104,17 @@ def test_realtime_counts_deadline_misses(capsys, tmp_path):
     assert slow["deadline_misses"] == 20 and slow["admitted_bits"] == 0
     assert m["shim"][0]["deadline_misses"] <= 2  # the others keep up (a loaded CI box may miss one)
     assert m["wall_s"] >= 20 * 0.05
+
+
+def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
+    """Issue 15, item 13: a dpcm codeword that misses its deadline used to put encoder and decoder out of step
+    for the rest of the run (LQR cost 3124 against 77 here). The link's acknowledgement keeps them in step."""
+    args = ["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "8", "--slots", "200"]
+    m = _cli(capsys, "run", *args, "--mode", "realtime", "--time-scale", "0.5", "--fault", "0=late:0.2",
+             "--no-record", "--out", str(tmp_path))
+    ref = _cli(capsys, "sim", *args, "--episodes", "1", "--no-paired")
+    assert m["shim"][0]["deadline_misses"] >= 20
+    assert m["lqr_cost"] < 3 * ref["lqr_cost"] and m["est_mse"] < 3 * ref["est_mse"]
 
 
 def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):

@@ -64,7 +64,8 @@ def test_bad_budget_is_refused_before_anything_runs(capsys, tmp_path, cmd, budge
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("fault", ["1=slow:abc", "1=slow:nan", "1=slow:-1", "1=slow:", "x=garbage", "9=garbage"])
+@pytest.mark.parametrize("fault", ["1=slow:abc", "1=slow:nan", "1=slow:-1", "1=slow:", "x=garbage", "9=garbage",
+                                   "1=late:2", "1=late:-0.1", "1=garbage:1"])
 def test_bad_fault_is_refused(capsys, tmp_path, fault):
     _error(capsys, ["run", "--budget", "4", "--fault", fault, "--out", str(tmp_path), *QUICK], "--fault", fault)
     assert not list(tmp_path.iterdir())

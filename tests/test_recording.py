@@ -108,13 +108,15 @@ def test_killed_run_is_readable_up_to_the_kill(tmp_path):
             time.sleep(0.5)
         assert path, "the run never recorded"
         run_id = path.parent.name
-        # Kill every process of the run at once, recorder included: no clean shutdown.
-        for pid in run_processes(run_id):
+        # Kill every process of the run at once, recorder included: no clean shutdown. The launcher goes first:
+        # it would see the first killed service and stop the rest cleanly while this loop is still going.
+        services = run_processes(run_id)
+        os.killpg(proc.pid, signal.SIGKILL)
+        for pid in services:
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-        os.killpg(proc.pid, signal.SIGKILL)
     finally:
         proc.wait(timeout=30)
     rec = recording.read(path)

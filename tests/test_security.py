@@ -212,7 +212,7 @@ def test_a_run_attacked_from_outside_is_the_simulators(capsys, tmp_path, monkeyp
     assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
     assert emu["bits_per_sensor"] == ref["bits_per_sensor"]
     shim = emu["shim"][0]
-    assert shim["malformed"] == shim["dropped"] == 0 and shim["header_bytes"] == 10 * 25
+    assert shim["malformed"] == shim["dropped"] == 0 and shim["header_bytes"] == (wire.CODEWORD_HEADER_BYTES + wire.ACK_BYTES) * 25
     assert list(keys.iterdir()) == []
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import tomllib
 
 import control
 import numpy as np
@@ -231,6 +232,22 @@ def test_dpcm_rate_zero_is_silent(single):
     m = sim.metrics(ro, 2, 20)
     assert m["bits_per_slot"] == 0 and all(len(w) == 0 for w in ro.codewords)
     assert m["rec_mse"] == pytest.approx(float((ro.traj["y"] ** 2).mean()), rel=1e-12)
+
+
+@pytest.mark.parametrize("scheme", ["dpcm", "sdp-dpcm"])
+def test_lost_codewords_leave_the_codec_in_step(multi, scheme):
+    """A predictive encoder re-runs a lost slot at r = 0 (the link's acknowledgement), as its decoder does. Without
+    that, encoder and decoder drift apart for good: dpcm's cost was 59 522 here against 94 on a lossless link."""
+    text = scenario.preset_text("paper-multi")
+    lossy = scenario.parse(tomllib.loads(text.replace('sees = "ctl"\nn_z = 1\n',
+                                                      'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3 }\n', 1)))
+    T = 300
+    cost = {}
+    for scn in (multi, lossy):
+        system, pol = assemble.build(scn, scheme, budget=8.0)
+        ro = sim.rollout(system, pol, rng.draw_tapes(scn, 3, 4, T), T)
+        cost[scn is lossy] = float(ro.cost.mean())
+    assert cost[True] < 1.5 * cost[False]
 
 
 def test_uc_none_nocontrol(single):
