@@ -3,6 +3,9 @@
     .venv/bin/scc-net run --scenario paper-multi --slots 300 --budget 6 --json --no-progress
     .venv/bin/python docs/make_screenshot.py recordings/<run-id>/run.mcap [--out docs/rerun-view.png]
 
+The README's screenshot is the default 1280x800 window; `--size 1000x650` shows the smallest window
+the layout is made for (`rerun_convert.SMALL_PANEL_HEIGHT`), `--size 1920x1080` a full HD screen.
+
 Needs Debian's `chromium` (apt-get install chromium) and `playwright` (the `test` extra:
 .venv/bin/pip install -e '.[test]'; no `playwright install`: the system browser is used). Everything
 stays on 127.0.0.1: `scc_net.rerun_server.WebServer` serves the viewer and the data, as

@@ -104,16 +104,29 @@ class RunInfo:
 
 
 Bounds = tuple[tuple[float, float], tuple[float, float]]
-COLUMN_SHARES = (5, 4)  # left (per sensor) : right (per run)
-# Right column: queue, cost, error. A time series labels its y axis only at steps of a power of ten
-# that lie over 20 points apart (egui_plot), so a short plot of 0..70 keeps only "0": the cost and
-# the error get about 250 points of an 800-point window, which labels any range.
-SERIES_SHARES = (2, 4, 4)
+# Three columns: the plane; the channel (bits per sensor, the rate agent's virtual queue, the noise
+# states); the outcome (the LQR cost, the estimation error). Side by side, every panel shares the
+# window's height with at most two others, so all of them stay readable down to a 1000x650 window
+# (tests/test_viewer_browser.py checks it there and at 1920x1080).
+COLUMN_SHARES = (4, 3, 3)
+# Right column: cost and error, half each. A time series labels its y axis only at steps of a power
+# of ten that lie over about 30 points apart (egui_plot), so a short plot of 0..60 keeps only "0":
+# half of a 650-point window's column (over 240 points of plot) labels ranges up to 7.5 x 10^k.
+SERIES_SHARES = (1, 1)
+# Points of panel height in the smallest window meant to be read (1000x650, less the top bar and the
+# collapsed time panel). A state timeline draws each lane at a fixed 40 points, under a 60-point head,
+# so the middle column's shares are these points: the noise strips get what their lanes take there.
+SMALL_PANEL_HEIGHT = 580
+NOISE_HEAD, NOISE_LANE = 60, 40
+QUEUE_H = 130  # the queue's plot: labels for a flat 0 (its usual state: -1, 0, 1)
+BITS_MIN = 160  # the bits plot's legend (a line per sensor, 4 here) and its axes
 
 
-def left_shares(S: int) -> tuple[float, float, float]:
-    """Heights of the plane, the bits and the noise strips (a lane per sensor) in the left column."""
-    return 8.0, 4.0, 0.8 + 1.1 * S
+def channel_shares(S: int) -> tuple[float, float, float]:
+    """Heights of the bits, the queue and the noise strips in the middle column: the strips and the
+    queue get the points they need in the smallest window, the bits the rest (at least BITS_MIN)."""
+    noise = NOISE_HEAD + NOISE_LANE * S
+    return float(max(SMALL_PANEL_HEIGHT - noise - QUEUE_H, BITS_MIN)), float(QUEUE_H), float(noise)
 
 
 def positions(states: np.ndarray) -> np.ndarray:
@@ -135,8 +148,8 @@ def plane_bounds(points: np.ndarray) -> Bounds | None:
 
 
 def blueprint(S: int, bounds: Bounds | None = None):
-    """The layout: the plane, the bits and the noise states (left); the queue, the cost and the estimation
-    error (right), each tall enough that its y axis keeps its labels (see SERIES_SHARES).
+    """The layout: the plane (left); the bits, the queue and the noise states (middle); the cost and the
+    estimation error (right), tall enough that their y axes keep their labels (see SERIES_SHARES).
 
     bounds (see `plane_bounds`) frame every path whole; without them (a live run, until it ends)
     the view fits what has arrived."""
@@ -145,7 +158,7 @@ def blueprint(S: int, bounds: Bounds | None = None):
     trail = rrb.VisibleTimeRanges(timeline="slot", start=rrb.TimeRangeBoundary.infinite(),
                                   end=rrb.TimeRangeBoundary.cursor_relative(seq=0))
     plane = rrb.Spatial2DView(
-        name="plane: ctl blue, unctl red; true (full), estimate (light), desired (dark)",
+        name="ctl blue, unctl red; estimate light, desired dark",
         origin="/", contents=["+ /plane/**"],
         overrides={f"/plane/{v}/{k}": trail for v in VEHICLES for k in KINDS},
         visual_bounds=None if bounds is None else rrb.VisualBounds2D(x_range=bounds[0], y_range=bounds[1]),
@@ -153,18 +166,18 @@ def blueprint(S: int, bounds: Bounds | None = None):
     legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
     hidden = rrb.PlotLegend(visible=False)
     bits = rrb.TimeSeriesView(
-        name=f"bits per slot, last {BITS_WINDOW} slots: granted (lines), admitted (dots)", origin="/bits",
+        name="bits granted, dots admitted", origin="/bits",
         plot_legend=legend, time_ranges=rrb.VisibleTimeRange(
             "slot", start=rrb.TimeRangeBoundary.cursor_relative(seq=-BITS_WINDOW),
             end=rrb.TimeRangeBoundary.cursor_relative(seq=0)))
+    queue = rrb.TimeSeriesView(name="virtual queue V", origin="/queue", plot_legend=hidden)
     series = [
-        rrb.TimeSeriesView(name="virtual queue V", origin="/queue", plot_legend=hidden),
         rrb.TimeSeriesView(name="LQR cost J_t", origin="/cost", plot_legend=hidden),
-        rrb.TimeSeriesView(name="estimation error |x - x_hat|^2 / 8", origin="/error", plot_legend=hidden),
+        rrb.TimeSeriesView(name="estimation error |x-x_hat|^2/8", origin="/error", plot_legend=hidden),
     ]
     noise = rrb.StateTimelineView(name="noise state per sensor", origin="/noise")
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(plane, bits, noise, row_shares=list(left_shares(S))),
+        rrb.Horizontal(plane, rrb.Vertical(bits, queue, noise, row_shares=list(channel_shares(S))),
                        rrb.Vertical(*series, row_shares=list(SERIES_SHARES)), column_shares=list(COLUMN_SHARES)),
         rrb.TimePanel(timeline="slot", state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
