@@ -267,6 +267,7 @@ def run_sim(args: argparse.Namespace) -> dict:
         cost=torch.cat([p.cost for p in parts]), est=torch.cat([p.est for p in parts]),
         rec=torch.cat([p.rec for p in parts]), bits=torch.cat([p.bits for p in parts]),
         codewords=[w for p in parts for w in p.codewords], traj=None,
+        downlink=torch.cat([p.downlink for p in parts]) if scn.downlink else None,
     )
     out = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget,
            **metrics(ro, args.seed, slots)}

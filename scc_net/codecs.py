@@ -31,6 +31,9 @@ class Codec:
 
     always_sends = False  # True: sends every slot whatever r is (uc)
     prefix_decodable = False  # True: a truncated codeword still decodes (its leading elements)
+    # With the scenario's downlink: "stateless" (nothing to change), "prior" (codes against the fusion's
+    # prior, `prior_state`), None (cannot run with a downlink: refused by name).
+    downlink: str | None = None
 
     def __init__(self, n_y: int, n_z: int):
         self.n_y, self.n_z = n_y, n_z
@@ -62,11 +65,16 @@ class Codec:
         """The q (1, width) a decoder is handed when nothing usable arrived (with r = 0)."""
         return torch.zeros(1, self.n_z, dtype=torch.float64)
 
+    def prior_state(self, x: torch.Tensor, P: torch.Tensor, x_des: torch.Tensor) -> tuple[State, State]:
+        """(encoder, decoder) state that codes against the fusion's prior x̂_t|t-1, Σ_t|t-1 (downlink "prior")."""
+        raise NotImplementedError
+
 
 class Uncompressed(Codec):
     """`uc`: y as float64, unconstrained (64 N_y bits per slot, every slot)."""
 
     always_sends = True
+    downlink = "stateless"
 
     def __init__(self, n_y: int):
         super().__init__(n_y, n_y)
@@ -94,6 +102,8 @@ class Uncompressed(Codec):
 
 class Silent(Codec):
     """`none`: nothing is ever sent; the filter runs on prediction alone."""
+
+    downlink = "stateless"
 
     def __init__(self, n_y: int):
         super().__init__(n_y, 0)
@@ -124,6 +134,8 @@ class PCA(Codec):
     Ŵ is the reconstruction-error covariance on the fitting data (discarded
     components plus quantization error), handed to the filter as a full precision.
     """
+
+    downlink = "stateless"
 
     def __init__(self, Y: np.ndarray, n_z: int):
         super().__init__(Y.shape[1], n_z)
@@ -293,9 +305,15 @@ class DPCM(PredictiveCodec):
         theta[:4, :4] = plant.theta / np.trace(plant.theta)
         self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8)
 
+    downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
+
     def init_state(self, x0):
         P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(x0.shape[0], 8, 8)
         s = (x0, P0, x0)  # local prior x̃_t|t-1, Σ̃_t|t-1, desired state x_des,t
+        return s, s
+
+    def prior_state(self, x, P, x_des):
+        s = (x, P, x_des)
         return s, s
 
     def prepare(self, w, r, state):

@@ -340,6 +340,8 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     if silent := sorted(REPORTERS - set(col.stats)):
         out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
     out["shim"] = col.stats.get("link", {}).get("sensors")
+    if "downlink_bits" in col.stats.get("fusion", {}):
+        out["downlink_bits_per_slot"] = col.stats["fusion"]["downlink_bits"] / spec.slots
     plant = col.stats.get("plant", {"control_misses": None, "loop_s": 0, "lateness_s": []})
     out["control_misses"] = plant["control_misses"]
     out["started_at"] = t0 - START_MARGIN  # epoch seconds of the start command, where start-up ends (bench/emulator.py)

@@ -67,6 +67,9 @@ class FusionCentre:
 
     def begin(self, t: int, bad: np.ndarray, r: np.ndarray) -> None:
         self.t = t
+        if self.sys.scn.downlink:  # the codes run against this prior (the sensors' replicas reach the same)
+            self.dec = [c.prior_state(self.x_prior, self.P_prior, self.x_des)[1] if c.downlink == "prior" else d
+                        for c, d in zip(self.sys.codecs, self.dec)]
         self.var[t] = noise_variance(self.sys, torch.as_tensor(bad, dtype=torch.bool).unsqueeze(0))
         self.r[t] = np.asarray(r)
         self.current = Pending(*map(list, zip(*(self._nothing(s) for s in range(self.S)))), self.x_des)
@@ -90,6 +93,15 @@ class FusionCentre:
         """(x̂_t, Σ_t|t, which sensors counted this slot)."""
         x_hat, P, self._oldest = fuse_window(self.sys, self.x_prior, self.P_prior, self.window, self.current)
         return x_hat[0].numpy(), P[0].numpy(), np.array([float(m) for m in self.current.sent])
+
+    def replay(self, downlink: bytes) -> None:
+        """Run one slot from the fusion's `fusion/downlink` message: a sensor's replica, one slot behind it."""
+        t, bad, r, u, rx = wire.decode_downlink(downlink, self.S)
+        self.begin(t, bad, r)
+        for s, (cw, status) in enumerate(rx):
+            self.receive(s, cw, status)
+        self.estimate()
+        self.end(u)
 
     def end(self, u: np.ndarray) -> None:
         u = torch.as_tensor(u, dtype=torch.float64).reshape(1, -1)

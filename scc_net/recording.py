@@ -67,6 +67,9 @@ SCHEMAS: dict[str, dict] = {
                                            "y_hat": _VEC}),
     "scc.Control": _schema("scc.Control", {"u": _VEC}),
     "scc.Ack": _schema("scc.Ack", {"sensor": {"type": "integer"}, "rate": {"type": "integer"}}),
+    "scc.Downlink": _schema("scc.Downlink", {"bad": {"type": "array", "items": {"type": "boolean"}},
+                                             "r": {"type": "array", "items": {"type": "integer"}}, "u": _VEC,
+                                             "status": {"type": "array", "items": {"type": "string"}}}),
     "scc.Json": _schema("scc.Json", {"body": {"type": "object"}}),
 }
 
@@ -75,7 +78,7 @@ def schema_of(topic: str) -> str:
     """The schema name of a topic (relative to scc/<run-id>/)."""
     fixed = {"plant/truth": "scc.Truth", "plant/noise": "scc.Noise", "rate/grant": "scc.Grant",
              "rate/queue": "scc.Queue", "fusion/estimate": "scc.Estimate", "fusion/decoded": "scc.Decoded",
-             "controller/u": "scc.Control"}
+             "controller/u": "scc.Control", "fusion/downlink": "scc.Downlink"}
     if topic in fixed:
         return fixed[topic]
     if topic.startswith("plant/obs/"):
@@ -124,6 +127,9 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
         elif kind == "scc.Ack":
             out["slot"], s, rate = wire.decode_ack(data)
             out.update(sensor=s, rate=rate)
+        elif kind == "scc.Downlink":
+            out["slot"], bad, r, u, rx = wire.decode_downlink(data, n_sensors)
+            out.update(bad=bad.tolist(), r=r.tolist(), u=u.tolist(), status=[st.name for _, st in rx])
         elif kind == "scc.Estimate":
             out["slot"], v = wire.decode_floats(data, wire.T.ESTIMATE)
             out.update(x_hat=v[:8].tolist(), Sigma=v[8:72].reshape(8, 8).tolist(), sent=(v[72:] > 0).tolist())

@@ -80,6 +80,9 @@ class Scenario:
     noise: Noise
     sensors: tuple[Sensor, ...]
     source: dict = field(repr=False, compare=False)  # the parsed TOML, for `dumps`
+    # The fusion tells the sensors each slot what it decoded, so predictive codes code against its own prior
+    # and the multi-sensor fusion is exact (`codecs.Codec.downlink`); off in the paper.
+    downlink: bool = False
 
     @property
     def S(self) -> int:
@@ -258,7 +261,8 @@ def parse(doc: dict) -> Scenario:
     """Validate a parsed TOML document into a Scenario."""
     _no_extra(
         doc,
-        {"name", "description", "slots", "dt", "process_noise", "sigma0", "q_goal", "r_goal", "initial", "noise", "sensors"},
+        {"name", "description", "slots", "dt", "process_noise", "sigma0", "q_goal", "r_goal", "initial", "noise", "sensors",
+         "downlink"},
         "",
     )
     name = _take(doc, "name", "", str, "custom")
@@ -290,9 +294,15 @@ def parse(doc: dict) -> Scenario:
         raise ScenarioError("sensors: expected at least one [[sensors]] table")
     sensors = tuple(_parse_sensor(s, i) for i, s in enumerate(raw_sensors))
     noise = _parse_noise(_take(doc, "noise", "", dict), len(sensors))
+    downlink = _take(doc, "downlink", "", bool, False)
+    delayed = [i for i, s in enumerate(sensors) if s.link.delay]
+    if downlink and delayed:
+        raise ScenarioError(f"downlink: needs links without delay (the fusion's prior is each slot's), but "
+                            f"sensors[{delayed[0]}].link.delay = {sensors[delayed[0]].link.delay}")
     return Scenario(
         name=name, slots=slots, dt=dt, process_noise=q, sigma0=sigma0, q_goal=q_goal, r_goal=r_goal,
         velocity=velocity, v_ctl=v_ctl, v_unctl=v_unctl, noise=noise, sensors=sensors, source=doc,
+        downlink=downlink,
     )
 
 

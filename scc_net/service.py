@@ -109,11 +109,13 @@ class Inbox:
                 raise TimeoutError(f"no message on {self.suffix} for slot {slot} within {LOCKSTEP_TIMEOUT:.0f} s") from None
             return None
 
-    async def get(self, slot: int, deadline: float | None = None) -> tuple[bytes, float] | None:
+    async def get(self, slot: int, deadline: float | None = None,
+                  late_ok: bool = False) -> tuple[bytes, float] | None:
         """The next message for `slot`, or None if none arrived by `deadline` (wall clock).
 
         A message is judged by its arrival time, not by when this service gets
-        round to reading it. An unparseable message, or one for a slot outside the run, counts as the
+        round to reading it (unless `late_ok`: one that came after the deadline, but before this read, is
+        still handed out). An unparseable message, or one for a slot outside the run, counts as the
         current slot's.
         """
         while True:
@@ -136,7 +138,7 @@ class Inbox:
                 if s < slot:
                     self.stale += 1
                     continue
-            if deadline is not None and t_rx > deadline:
+            if deadline is not None and t_rx > deadline and not late_ok:
                 self.stale += 1
                 return None
             return data, t_rx

@@ -55,6 +55,11 @@ class System:
         self.good, self.bad = self.scn.noise.good, self.scn.noise.bad
         self.delays = [s.link.delay for s in self.scn.sensors]
         self.D = max(self.delays)
+        if self.scn.downlink:
+            for s, c in enumerate(self.codecs):
+                if c.downlink is None:
+                    raise ValueError(f"sensor {s}: {type(c).__name__} cannot run with the scenario's downlink "
+                                     "(dpcm codes against the fusion's prior; uc, none and pca are stateless)")
 
 
 class SimState(NamedTuple):
@@ -155,6 +160,12 @@ def advance_window(sys_: System, x_prior, P_prior, window: tuple, current: Pendi
     return x_p, P_p, window[1:]
 
 
+def downlink_bits(bits: torch.Tensor, sent: torch.Tensor) -> torch.Tensor:
+    """(B,) bits of a slot's downlink: per sensor its noise state and whether its codeword counted, the payloads
+    that counted, and u_t as two float64. The sensors already hear the grant. (The wire message is longer.)"""
+    return 2 * bits.shape[-1] + (bits * sent).sum(-1) + 128
+
+
 def queue_step(V: torch.Tensor, bits: torch.Tensor, budget: float) -> torch.Tensor:
     """V_t+1 = V_t + Σ_s R_t^s − R."""
     return V + bits.sum(-1).to(V.dtype) - budget
@@ -177,15 +188,18 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
     enc, dec, meas, sent, qs, bits = [], [], [], [], [], []
     for s, codec in enumerate(sys_.codecs):
         r_s = r[:, s]
-        q, e = codec.encode(ys[s], ws[s], r_s, st.enc[s])
+        st_enc, st_dec = st.enc[s], st.dec[s]
+        if sys_.scn.downlink and codec.downlink == "prior":  # both ends code against the fusion's prior
+            st_enc, st_dec = codec.prior_state(st.x_prior, st.P_prior, st.x_des)
+        q, e = codec.encode(ys[s], ws[s], r_s, st_enc)
         lost = noise.lost[:, s]
         r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)  # what the decoder gets
         if lost.any():  # the link's acknowledgement: the encoder moves on as its decoder does, from r = 0
-            e = codec.encode(ys[s], ws[s], r_rx, st.enc[s])[1]
+            e = codec.encode(ys[s], ws[s], r_rx, st_enc)[1]
         if noise.in_flight is not None:
             lost = lost | noise.in_flight[:, s]
             r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)
-        d, dd = codec.decode(q, ws[s], r_rx, st.dec[s])
+        d, dd = codec.decode(q, ws[s], r_rx, st_dec)
         enc.append(e), dec.append(dd), meas.append(d), qs.append(q)
         sent.append(codec.sent(r_s) & ~lost)
         bits.append(codec.bits(r_s))
@@ -235,6 +249,7 @@ class Rollout:
     bits: torch.Tensor  # (E, S) mean bits per slot
     codewords: list[bytes] | None  # per episode, every codeword in slot, sensor order
     traj: dict[str, np.ndarray] | None
+    downlink: torch.Tensor | None = None  # (E,) mean downlink bits per slot (scenario downlink)
 
 
 def rollout(
@@ -258,6 +273,7 @@ def rollout(
         est = x0.new_zeros(E)
         rec = x0.new_zeros(E, sys_.scn.S)
         bits = x0.new_zeros(E, sys_.scn.S)
+        down = x0.new_zeros(E)
         per_slot: list[np.ndarray] = []  # (E,) object arrays: slot t's codewords of each episode, sensors joined
         traj: dict[str, list] = {k: [] for k in TRAJ_KEYS} if record else {}
         it = range(slots)
@@ -275,6 +291,7 @@ def rollout(
             est = est + out.est_err
             rec = rec + out.rec_err
             bits = bits + out.bits.to(DTYPE)
+            down = down + downlink_bits(out.bits, out.sent).to(DTYPE)
             if hash_codewords:
                 rn = r.numpy()
                 joined = np.full(E, b"", dtype=object)
@@ -290,6 +307,7 @@ def rollout(
         cost=cost / slots, est=est / slots, rec=rec / slots, bits=bits / slots,
         codewords=[b"".join(col[e] for col in per_slot) for e in range(E)] if hash_codewords else None,
         traj={k: np.stack(v, 1) for k, v in traj.items()} if record else None,
+        downlink=down / slots if sys_.scn.downlink else None,
     )
 
 
@@ -325,4 +343,6 @@ def metrics(ro: Rollout, seed: int, slots: int) -> dict[str, Any]:
         "slots": slots,
         "seed": seed,
     }
+    if ro.downlink is not None:
+        out["downlink_bits_per_slot"] = float(ro.downlink.mean())
     return out

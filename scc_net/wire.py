@@ -43,6 +43,7 @@ class T(IntEnum):
     TRUTH = 8  # plant -> launcher/recorder only: x_t, x_des,t, J_t
     JSON = 9  # control plane and counters
     ACK = 12  # link -> sensor: the rate its decoder runs at for that slot's codeword (0: nothing usable)
+    DOWNLINK = 13  # fusion -> sensors (scenario downlink): what the fusion used in a slot, to replicate it
 
 
 class RxStatus(IntEnum):
@@ -155,6 +156,45 @@ def decode_ack(data: bytes) -> tuple[int, int, int]:
         raise WireError(f"ack body of {len(body)} bytes, expected {_ACK.size}")
     sensor, rate = _ACK.unpack_from(body)
     return slot, sensor, rate
+
+
+_DL = struct.Struct(">HIHBH")  # per sensor: sensor, origin slot, bits, status, payload bytes
+
+
+def encode_downlink(slot: int, bad: np.ndarray, r: np.ndarray, u: np.ndarray,
+                    rx: list[tuple[Codeword, RxStatus]]) -> bytes:
+    """Everything the fusion took in slot t (noise states, grant, control, each sensor's link message), so that
+    a sensor's replica of it reaches the same prior bit for bit."""
+    body = [bytes(np.asarray(bad, dtype=np.uint8)), bytes(np.asarray(r, dtype=np.uint8)), f8(u)]
+    body += [_DL.pack(cw.sensor, cw.slot, cw.bits, int(st), len(cw.payload)) + cw.payload for cw, st in rx]
+    return header(T.DOWNLINK, slot) + b"".join(body)
+
+
+def decode_downlink(data: bytes, n_sensors: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
+                                                          list[tuple[Codeword, RxStatus]]]:
+    slot, body = _expect(data, T.DOWNLINK)
+    head = 2 * n_sensors + 16
+    if len(body) < head:
+        raise WireError(f"downlink body of {len(body)} bytes is shorter than its {head}-byte head")
+    bad = np.frombuffer(body[:n_sensors], dtype=np.uint8).astype(bool)
+    r = np.frombuffer(body[n_sensors:2 * n_sensors], dtype=np.uint8).astype(np.int64)
+    u, at, rx = floats(body[2 * n_sensors:head], 2), head, []
+    for _ in range(n_sensors):
+        if len(body) < at + _DL.size:
+            raise WireError("downlink truncated in its link messages")
+        sensor, origin, bits, status, n = _DL.unpack_from(body, at)
+        at += _DL.size
+        if len(body) < at + n:
+            raise WireError("downlink truncated in a payload")
+        try:
+            status = RxStatus(status)
+        except ValueError:
+            raise WireError(f"unknown rx status {status}") from None
+        rx.append((Codeword(origin, sensor, bits, bytes(body[at:at + n])), status))
+        at += n
+    if at != len(body):
+        raise WireError(f"downlink of {len(body)} bytes has {len(body) - at} bytes after its last link message")
+    return slot, bad, r, u, rx
 
 
 # ---------------------------------------------------------------- numeric messages

@@ -17,6 +17,9 @@ at r = 0, and so does the encoder, once the acknowledgement it waits on has come
 that was stopped or cut off resumes with the current slot instead of waiting forever for
 messages that were never delivered to it. A slot whose observation never came is coded at r = 0
 with the last observation received: exact for dpcm, whose r = 0 step reads neither y nor W.
+
+With the scenario's downlink the sensor instead runs a replica of the fusion centre from
+`fusion/downlink` (one slot behind it) and codes against its prior, which is the fusion's own.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 from scc_net import wire
+from scc_net.fusion import FusionCentre
 from scc_net.rng import stream
 from scc_net.schemes import codec_for
 from scc_net.service import Context, as_batch, serve, warm_up
@@ -61,6 +65,18 @@ def setup(ctx: Context):
             state = codec.encode(y, w, silent, state)[1]
         return state
 
+    fusion = FusionCentre(scn, spec.scheme, ctx.x0(), spec.models) if scn.downlink else None
+    downlinks = ctx.inbox("fusion/downlink") if fusion is not None else None
+
+    async def catch_up(t: int, deadline: float | None) -> bool:
+        """Bring the fusion replica to slot t's prior from the downlink; False if a message is not in yet."""
+        while fusion.t < t - 1:
+            got = await downlinks.get(fusion.t + 1, deadline, late_ok=True)
+            if got is None:
+                return False
+            fusion.replay(got[0])
+        return True
+
     async def run() -> None:
         state, _ = codec.init_state(ctx.x0())
         y = torch.zeros(1, codec.n_y, dtype=torch.float64)  # only until the first observation comes
@@ -73,7 +89,12 @@ def setup(ctx: Context):
             if got is not None:
                 _, _, bad, y_t = wire.decode_obs(got[0])
                 y, w = as_batch(y_t), torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
-            if sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
+            if fusion is not None:  # the downlink: code against the fusion's own prior, no acknowledgement needed
+                if not await catch_up(t, deadline) or got is None or grant is None:
+                    continue
+                if codec.downlink == "prior":
+                    state = codec.prior_state(fusion.x_prior, fusion.P_prior, fusion.x_des)[0]
+            elif sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
                 state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
             if sent is not None or got is None or grant is None:  # nothing goes out: the decoder runs at r = 0
                 if sent is None:
@@ -84,7 +105,8 @@ def setup(ctx: Context):
             r = int(wire.decode_grant(grant[0], scn.S)[1][s])
             rt = torch.tensor([r])
             q, after = codec.encode(y, w, rt, state)
-            sent, state = Sent(t, y, w, r, state, after), after
+            if fusion is None:
+                sent, state = Sent(t, y, w, r, state, after), after
             payload = codec.pack(q.detach().numpy(), np.array([r]))[0]
             bits = int(codec.bits(rt)[0])
             msg = wire.encode_codeword(wire.Codeword(t, s, bits, payload))

@@ -20,7 +20,8 @@ from services.link import admit
 
 MULTI = load("paper-multi")
 S = MULTI.S
-TOPICS = ["plant/truth", "plant/noise", "plant/obs/1", "rate/grant", "rate/queue", "sensor/2/tx", "link/rx/2", "link/ack/2",
+TOPICS = ["plant/truth", "plant/noise", "plant/obs/1", "rate/grant", "rate/queue", "sensor/2/tx", "link/rx/2",
+          "link/ack/2", "fusion/downlink",
           "fusion/estimate", "fusion/decoded", "controller/u", "link/stats", "ctl"]
 
 # Random bytes rarely pass the version check, so most inputs carry a valid header of any type, then
@@ -33,6 +34,7 @@ hostile = st.one_of(st.binary(max_size=64), st.builds(bytes.__add__, _header, st
 
 DECODERS = [
     wire.parse_header, wire.decode_codeword, wire.decode_rx, wire.decode_obs, wire.decode_json, wire.decode_ack,
+    lambda d: wire.decode_downlink(d, S),
     lambda d: wire.decode_grant(d, S),
     lambda d: wire.decode_flags(d, wire.T.NOISE),
     lambda d: wire.decode_floats(d, wire.T.TRUTH),
