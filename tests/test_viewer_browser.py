@@ -58,16 +58,15 @@ Rect = tuple[int, int, int, int]  # top, bottom, left, right
 def _view_rects(node, rect: Rect, out: dict[str, Rect]) -> dict[str, Rect]:
     """Each view's rectangle (by origin), splitting rect along the blueprint's containers and shares,
     so the cut follows whatever layout `rerun_convert.blueprint` builds."""
-    contents = getattr(node, "contents", None)
-    if contents is None or isinstance(node, rrb.View):
+    if isinstance(node, rrb.View):
         out[str(node.origin)] = rect
         return out
     across = isinstance(node, rrb.Horizontal)
-    shares = np.array((node.column_shares if across else node.row_shares) or [1] * len(contents), dtype=float)
+    shares = np.array((node.column_shares if across else node.row_shares) or [1] * len(node.contents), dtype=float)
     top, bottom, left, right = rect
     lo, hi = (left, right) if across else (top, bottom)
     edges = (lo + (hi - lo) * np.concatenate([[0], np.cumsum(shares) / shares.sum()])).astype(int)
-    for child, a, b in zip(contents, edges[:-1], edges[1:]):
+    for child, a, b in zip(node.contents, edges[:-1], edges[1:]):
         _view_rects(child, (top, bottom, int(a), int(b)) if across else (int(a), int(b), left, right), out)
     return out
 
