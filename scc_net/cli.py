@@ -86,6 +86,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="launcher's Zenoh endpoint (default tcp/127.0.0.1:<free port>)")
     run.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                      help="endpoint the services connect to (default: the launcher's)")
+    run.add_argument("--zenohd", type=Path, default=None, metavar="FILE",
+                     help="write the run's router configuration to FILE (and its passwords to FILE.users, both "
+                          "mode 0600) for you to start `zenohd -c FILE` on the --connect endpoint; the launcher "
+                          "then joins that router like the services, instead of being the router itself")
     run.add_argument("--external", action="append", default=[], metavar="SERVICE",
                      help="do not start this service (e.g. sensor-0), wait for it: its command line, with its "
                           "credentials file, is printed on stderr for you to start it, e.g. on another host "
@@ -328,7 +332,8 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
         if live.server is not None:
             print(f"rerun: {live.url}", file=sys.stderr, flush=True)
     try:
-        out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live, external=args.external)
+        out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live, external=args.external,
+                  zenohd=args.zenohd)
         m = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget, **out}
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
         if live is not None and live.server is not None:  # show the result, then keep serving the view

@@ -34,7 +34,7 @@ from .scenario import Scenario
 from .service import RunSpec, service_names
 from .sim import Rollout, metrics, slot_errors
 from .spawn import Service
-from .transport import Node
+from .transport import ROOT, Node
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
 # Lockstep: seconds without any message before the run is declared stalled; below the services' own
@@ -42,6 +42,7 @@ READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a wh
 STALL_TIMEOUT = 30.0
 REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
+ROUTER_WAIT_S = 300  # --zenohd: how long the launcher waits for the user to start the run's router
 
 
 def free_port() -> int:
@@ -262,13 +263,19 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
 
 
 async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live, keys: Path,
-                  external: list[str]) -> dict:
+                  external: list[str], zenohd: Path | None = None) -> dict:
     scn = spec.scn()
     names = service_names(scn.S, spec.record is not None)
     if unknown := sorted(set(external) - set(names)):
         raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
     creds = security.issue(spec.run_id, names, keys)
-    node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
+    if zenohd is None:
+        node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
+    else:  # the user's router enforces the run's rules; the launcher is one more of its clients
+        client = security.router_config(creds, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
+        print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
+              f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
+        node = Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
     col = collector(scn, spec.slots, spec.mode == "realtime")
     inbox = node.inbox("**")
     procs: dict[str, Service] = {}
@@ -384,18 +391,22 @@ def _reap(procs: dict[str, Service], grace: float = 3.0) -> None:
 
 
 def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress: bool = True, live=None,
-        external: list[str] | None = None) -> dict:
+        external: list[str] | None = None, zenohd: Path | None = None) -> dict:
     """Run one emulation; returns the metrics dict (with `shim`, `run_id`, `run_dir`).
 
     `live`: a `scc_net.rerun_live.LiveView` that gets every message as it arrives (`scc-net run --rerun`).
     `external`: services the launcher does not start but waits for; it prints their command lines.
-    The run's credentials live in a private temporary folder, removed once every service is in."""
+    The run's credentials live in a private temporary folder, removed once every service is in.
+    `zenohd`: write a router configuration there (`security.router_config`) for the user's `zenohd` on the
+    `spec.connect` endpoints, and join that router instead of being the run's router."""
     run_dir = out_dir / spec.run_id
+    if zenohd is not None and (listen or not spec.connect):
+        raise ValueError("--zenohd: takes --connect ENDPOINT (where the router listens) and no --listen")
     listen = listen or [f"tcp/127.0.0.1:{free_port()}"]
     spec.connect = spec.connect or listen
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="scc-net-keys-", ignore_cleanup_errors=True) as keys:  # mode 0700
-        out = asyncio.run(_launch(spec, run_dir, listen, progress, live, Path(keys), external or []))
+        out = asyncio.run(_launch(spec, run_dir, listen, progress, live, Path(keys), external or [], zenohd))
     out.update(run_id=spec.run_id, run_dir=str(run_dir), mode=spec.mode, wall_s=round(time.time() - t0, 3),
                recording=spec.record)
     return out

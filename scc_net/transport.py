@@ -41,7 +41,7 @@ def _reason(e: Exception) -> str:
 
 
 def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
-                 multicast: bool = False) -> zenoh.Config:
+                 multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
     """A router (the launcher's credentials) or a client session of the run under `prefix`."""
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"router"' if credentials.router else '"client"')
@@ -49,7 +49,7 @@ def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = 
     if credentials.router:
         cfg.insert_json5("scouting/delay", "0")  # no one to scout for: open now, not after 500 ms
     else:
-        cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        cfg.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
         cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
                                                        "period_increase_factor": 2}))
     for key, value in credentials.zenoh(prefix).items():
@@ -70,12 +70,13 @@ class Node:
     """A service's session under scc/<run-id>/: publishers, asyncio inboxes, liveliness."""
 
     def __init__(self, run_id: str, name: str, credentials: Credentials, listen: Iterable[str] = (),
-                 connect: Iterable[str] = (), multicast: bool = False):
+                 connect: Iterable[str] = (), multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS):
         self.run_id, self.name = run_id, name
         self.prefix = f"{ROOT}/{run_id}"
         listen, connect = list(listen), list(connect)
         try:
-            self.session = zenoh.open(zenoh_config(credentials, self.prefix, listen, connect, multicast))
+            self.session = zenoh.open(zenoh_config(credentials, self.prefix, listen, connect, multicast,
+                                                   connect_timeout_ms))
         except zenoh.ZError as e:  # a port in use, a malformed endpoint: one line, not zenoh's traceback
             eps = ", ".join([f"listen {ep}" for ep in listen] + [f"connect {ep}" for ep in connect]) or "no endpoints"
             raise TransportError(f"{name}: cannot open a Zenoh session ({eps}): {_reason(e)}") from None

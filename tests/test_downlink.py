@@ -10,7 +10,6 @@ import torch
 
 from scc_net import assemble, recording, replay, rng, scenario, sim
 from scc_net.scenario import ScenarioError
-from scc_net.sim import System
 
 from .conftest import cli_json
 

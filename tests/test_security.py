@@ -79,13 +79,27 @@ def test_a_session_without_the_runs_credentials_connects_to_nothing(tmp_path, mo
     assert set(heard) == {b"forged"}  # its own puts, heard locally; never the router's
 
 
-def test_each_service_publishes_only_its_own_keys(tmp_path):
-    """Every service puts on every other's key: only its own arrive, at the router and at other services."""
+def zenohd_stand_in(config: Path) -> zenoh.Session:
+    """What `zenohd -c FILE` runs (zenohd is not installed here): a Zenoh router opened from that very file."""
+    return zenoh.open(zenoh.Config.from_file(str(config)))
+
+
+@pytest.mark.parametrize("router", ["launcher", "zenohd"])
+def test_each_service_publishes_only_its_own_keys(tmp_path, router):
+    """Every service puts on every other's key: only its own arrive, at the launcher and at other services,
+    whether the launcher is the router or a client of a `zenohd` run from `security.router_config`."""
     async def go() -> tuple[set, set, set]:
         ep = f"tcp/127.0.0.1:{free_port()}"
-        router = Node(RUN, "launcher", security.issue(RUN, SERVICES, tmp_path), listen=[ep])
-        at_router = router.inbox("**")
-        nodes = {n: Node(RUN, n, security.load(tmp_path / f"{n}.json", RUN, n), connect=[ep]) for n in SERVICES}
+        creds, zenohd = security.issue(RUN, SERVICES, tmp_path / "keys"), None
+        if router == "launcher":
+            launcher = Node(RUN, "launcher", creds, listen=[ep])
+        else:
+            client = security.router_config(creds, f"scc/{RUN}", [ep], tmp_path / "zenohd.json5")
+            zenohd = zenohd_stand_in(tmp_path / "zenohd.json5")
+            launcher = Node(RUN, "launcher", client, connect=[ep])
+        at_router = launcher.inbox("**")
+        nodes = {n: Node(RUN, n, security.load(tmp_path / "keys" / f"{n}.json", RUN, n), connect=[ep])
+                 for n in SERVICES}
         at_recorder = nodes["recorder"].inbox("**")
         tokens = set()
         nodes["recorder"]._subs.append(nodes["recorder"].session.liveliness().declare_subscriber(
@@ -109,8 +123,10 @@ def test_each_service_publishes_only_its_own_keys(tmp_path):
             return out
 
         heard = drain(at_router, None), drain(at_recorder, "recorder")
-        for node in (*nodes.values(), router):
+        for node in (*nodes.values(), launcher):
             node.close()
+        if zenohd is not None:
+            zenohd.close()
         return *heard, tokens
 
     at_router, at_recorder, tokens = asyncio.run(go())
@@ -214,6 +230,54 @@ def test_a_run_attacked_from_outside_is_the_simulators(capsys, tmp_path, monkeyp
     shim = emu["shim"][0]
     assert shim["malformed"] == shim["dropped"] == 0 and shim["header_bytes"] == (wire.CODEWORD_HEADER_BYTES + wire.ACK_BYTES) * 25
     assert list(keys.iterdir()) == []
+
+
+def test_a_run_through_a_zenohd_is_the_simulators(capsys, tmp_path):
+    """`run --zenohd FILE --connect EP`: the launcher writes the router's configuration (0600) and waits; the
+    router started from it carries the whole run, which equals `sim`, and lets no one without the run's
+    credentials in."""
+    ep, config = f"tcp/127.0.0.1:{free_port()}", tmp_path / "zenohd.json5"
+    done, box = threading.Event(), {}
+
+    def start_router() -> None:
+        while not done.is_set() and not Path(f"{config}.users").exists():
+            time.sleep(0.05)
+        if not done.is_set():
+            box["router"] = zenohd_stand_in(config)
+            while not done.is_set() and not (specs := list(tmp_path.glob("*/spec.json"))):
+                time.sleep(0.05)  # written once the launcher is in
+            if done.is_set():
+                return
+            run_id = json.loads(specs[0].read_text())["run_id"]
+            outsider = zenoh.open(_plain("peer", ep))  # a client without credentials is not even let open
+            while not done.is_set():
+                for t in range(25):
+                    outsider.put(f"scc/{run_id}/rate/grant", wire.encode_grant(t, [6]))
+                time.sleep(0.01)
+            outsider.close()
+
+    thread = threading.Thread(target=start_router)
+    thread.start()
+    args = ["--scenario", "paper-single", "--scheme", "dpcm", "--rate", "2", "--slots", "25", "--seed", "3"]
+    try:
+        emu = cli_json(capsys, "run", *args, "--out", str(tmp_path), "--no-record", "--zenohd", str(config),
+                       "--connect", ep)
+    finally:
+        done.set()
+        thread.join(30)
+        if "router" in box:
+            box["router"].close()
+    ref = cli_json(capsys, "sim", *args, "--episodes", "1")
+    assert emu["codewords_sha256"] == ref["codewords_sha256"]
+    assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
+    assert config.stat().st_mode & 0o777 == 0o600 and Path(f"{config}.users").stat().st_mode & 0o777 == 0o600
+    assert json.loads(config.read_text())["access_control"]["default_permission"] == "deny"
+
+
+def test_zenohd_without_connect_is_refused(capsys, tmp_path):
+    assert main(["run", "--slots", "5", "--budget", "4", "--zenohd", str(tmp_path / "z.json5"),
+                 "--out", str(tmp_path)]) == 2
+    assert "--zenohd: takes --connect ENDPOINT" in capsys.readouterr().err
 
 
 def test_a_service_with_a_bad_credentials_file_exits_naming_it(tmp_path, monkeypatch):
