@@ -4,8 +4,8 @@ Prints, for each codec family and level, episode-slots per second of gradient (b
 time, the burn-in excluded from the numerator) with the shipped settings: the paper's GRU-AE
 (`gru`, batch 64 at L1/L2 offline, 32 at L3 (and 256, to show what batching alone buys), 100-slot
 window after a 200-slot burn-in) and the
-Kalman-aided kGRU-AE (`kgru`, closed loop at every level, batch 128 and 256, 100-slot window after a
-50-slot burn-in), one thread; and the codec inference time per slot at B = 1 (encoder + decoder, no
+Kalman-aided kGRU-AE (`kgru`, closed loop at every level, batch 128 and 256, and 512 and 1024 at L3 to show
+where batching stops paying, 100-slot window after a 50-slot burn-in), one thread; and the codec inference time per slot at B = 1 (encoder + decoder, no
 gradient), which bounds a learned-codec emulator's slot rate.
 """
 from __future__ import annotations
@@ -63,7 +63,7 @@ def main() -> None:
         torch.manual_seed(0)
         meta = models.meta_for(load("paper-single"), 0, "kgru", "small", level, 1.0)
         codec = models.build_codec(meta, scn, 0).train()
-        for B in (KA_BATCH, 2 * KA_BATCH):
+        for B in (KA_BATCH, 2 * KA_BATCH, *((4 * KA_BATCH, 8 * KA_BATCH) if level == "L3" else ())):
             s = _time(codec, level, scn, None, B, 50, a.steps, gen)
             print(f"| kgru ({meta['base']}) | small | {level} | {B} | {s:.2f} | {B * WINDOW / s:.0f} |", flush=True)
     print("\n| codec | params | inference ms/slot (B = 1, enc + dec) | slots/s bound |\n|---|---|---|---|")
