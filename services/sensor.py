@@ -85,17 +85,21 @@ def setup(ctx: Context):
         since: list = []  # (y, W) of the slots after it that sent nothing
         for t in range(spec.slots):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
+            # Last slot's downlink or acknowledgement first: it comes before this slot's observation, and
+            # working on it while that is on its way keeps it off the slot's critical path.
+            if fusion is not None:  # the downlink: code against the fusion's own prior, no acknowledgement needed
+                caught_up = await catch_up(t, deadline)
+            elif sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
+                state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
             got, grant = await obs.get(t, deadline), await grants.get(t, deadline)
             if got is not None:
                 _, _, bad, y_t = wire.decode_obs(got[0])
                 y, w = as_batch(y_t), torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
-            if fusion is not None:  # the downlink: code against the fusion's own prior, no acknowledgement needed
-                if not await catch_up(t, deadline) or got is None or grant is None:
+            if fusion is not None:
+                if not caught_up or got is None or grant is None:
                     continue
                 if codec.downlink == "prior":
                     state = codec.prior_state(fusion.x_prior, fusion.P_prior, fusion.x_des)[0]
-            elif sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
-                state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
             if sent is not None or got is None or grant is None:  # nothing goes out: the decoder runs at r = 0
                 if sent is None:
                     state = codec.encode(y, w, silent, state)[1]
