@@ -34,7 +34,7 @@ from .scenario import Scenario
 from .service import RunSpec, service_names
 from .sim import Rollout, metrics, slot_errors
 from .spawn import Service
-from .transport import ROOT, Node
+from .transport import ROOT, Node, write_router_config
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
 # Lockstep: seconds without any message before the run is declared stalled; below the services' own
@@ -272,7 +272,8 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     if zenohd is None:
         node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
     else:  # the user's router enforces the run's rules; the launcher is one more of its clients
-        client = security.router_config(creds, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
+        router, client = security.hand_over(creds, Path(f"{zenohd}.users"))
+        write_router_config(router, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
         print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
               f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
         node = Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
@@ -397,8 +398,8 @@ def run(spec: RunSpec, out_dir: Path, listen: list[str] | None = None, progress:
     `live`: a `scc_net.rerun_live.LiveView` that gets every message as it arrives (`scc-net run --rerun`).
     `external`: services the launcher does not start but waits for; it prints their command lines.
     The run's credentials live in a private temporary folder, removed once every service is in.
-    `zenohd`: write a router configuration there (`security.router_config`) for the user's `zenohd` on the
-    `spec.connect` endpoints, and join that router instead of being the run's router."""
+    `zenohd`: write the run's router configuration there (`transport.write_router_config`) for the user's
+    `zenohd` on the `spec.connect` endpoints, and join that router instead of being the run's router."""
     run_dir = out_dir / spec.run_id
     if zenohd is not None and (listen or not spec.connect):
         raise ValueError("--zenohd: takes --connect ENDPOINT (where the router listens) and no --listen")

@@ -11,8 +11,8 @@ tokens; anything else is dropped.
 
 Why a star around the launcher rather than a mesh of peers: Zenoh learns a username only on
 the side that accepts a link, so only a node that accepts every link can filter by sender.
-`router_config` moves that router out of the launcher into a `zenohd` of the user's, with the
-same passwords and rules; the launcher is then one more client.
+`hand_over` moves that router out of the launcher into a `zenohd` of the user's, with the
+same passwords and rules (`transport.write_router_config`); the launcher is then one more client.
 """
 from __future__ import annotations
 
@@ -86,7 +86,7 @@ def access_control(prefix: str, users: Iterable[str]) -> dict:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
     """Create `path` readable and writable by the user only (never briefly wider)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -100,31 +100,19 @@ def issue(run_id: str, services: Iterable[str], folder: Path) -> Credentials:
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     passwords = {name: secrets.token_urlsafe(24) for name in [LAUNCHER, *services]}
     for name, password in passwords.items():
-        _write_private(folder / f"{name}.json", json.dumps({"run_id": run_id, "user": name, "password": password}))
-    _write_private(folder / DICTIONARY, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
+        write_private(folder / f"{name}.json", json.dumps({"run_id": run_id, "user": name, "password": password}))
+    write_private(folder / DICTIONARY, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
     return Credentials(run_id, LAUNCHER, passwords[LAUNCHER], tuple(services), str(folder / DICTIONARY))
 
 
-def router_config(launcher: Credentials, prefix: str, listen: list[str], path: Path) -> Credentials:
-    """Write a `zenohd` configuration for this run to `path` (and its user:password dictionary to
-    `<path>.users`), both mode 0600: a router on `listen` that checks the run's passwords and enforces
-    its access-control list, the launcher included, which then joins it as a client like the services.
-    Returns the launcher's client credentials."""
-    users = _write_dictionary(launcher, Path(f"{path}.users"))
-    cfg = {"mode": "router", "listen": {"endpoints": listen}, "scouting": {"multicast": {"enabled": False}},
-           "transport": {"auth": {"usrpwd": {"user": "zenohd", "password": secrets.token_urlsafe(24),
-                                             "dictionary_file": str(users)}},
-                         "link": {"tx": {"lease": 1000}}},
-           "timestamping": {"enabled": True},
-           "access_control": access_control(prefix, [LAUNCHER, *launcher.users])}
-    _write_private(path, json.dumps(cfg, indent=1))
-    return Credentials(launcher.run_id, launcher.user, launcher.password)
-
-
-def _write_dictionary(launcher: Credentials, path: Path) -> Path:
-    """A copy of the launcher's user:password dictionary at `path`, for a router of its own."""
-    _write_private(path, Path(launcher.dictionary).read_text())
-    return path.resolve()
+def hand_over(launcher: Credentials, dictionary: Path) -> tuple[Credentials, Credentials]:
+    """The run's router moved out of the launcher into a `zenohd` of the user's: (that router's credentials,
+    checking the run's passwords, copied to `dictionary` (0600), with the launcher among the users its
+    access-control list names; the launcher's credentials as one more of its clients)."""
+    write_private(dictionary, Path(launcher.dictionary).read_text())
+    router = Credentials(launcher.run_id, launcher.user, launcher.password, (LAUNCHER, *launcher.users),
+                         str(dictionary.resolve()))
+    return router, Credentials(launcher.run_id, launcher.user, launcher.password)
 
 
 def load(path: Path, run_id: str, user: str | None = None) -> Credentials:

@@ -21,11 +21,12 @@ import asyncio
 import json
 import re
 import time
+from pathlib import Path
 from typing import Iterable
 
 import zenoh
 
-from .security import Credentials
+from .security import Credentials, write_private
 
 ROOT = "scc"
 CONNECT_TIMEOUT_MS = 30_000  # a client started before its router (replay's standalone services) keeps trying this long
@@ -64,6 +65,11 @@ def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = 
     # Every sample carries its publisher's clock (HLC): the recorder's publish_time.
     cfg.insert_json5("timestamping/enabled", "true")
     return cfg
+
+
+def write_router_config(router: Credentials, prefix: str, listen: list[str], path: Path) -> None:
+    """The very configuration the launcher would run the run's router with, for `zenohd -c path` (mode 0600)."""
+    write_private(path, str(zenoh_config(router, prefix, listen=listen)))
 
 
 class Node:

@@ -22,7 +22,7 @@ from scc_net import security, transport, wire
 from scc_net.cli import main
 from scc_net.emulator import free_port
 from scc_net.service import RunSpec, serve, service_names
-from scc_net.transport import Node, TransportError
+from scc_net.transport import Node, TransportError, write_router_config
 
 from .conftest import cli_json
 
@@ -87,14 +87,15 @@ def zenohd_stand_in(config: Path) -> zenoh.Session:
 @pytest.mark.parametrize("router", ["launcher", "zenohd"])
 def test_each_service_publishes_only_its_own_keys(tmp_path, router):
     """Every service puts on every other's key: only its own arrive, at the launcher and at other services,
-    whether the launcher is the router or a client of a `zenohd` run from `security.router_config`."""
+    whether the launcher is the router or a client of a `zenohd` run from `transport.write_router_config`."""
     async def go() -> tuple[set, set, set]:
         ep = f"tcp/127.0.0.1:{free_port()}"
         creds, zenohd = security.issue(RUN, SERVICES, tmp_path / "keys"), None
         if router == "launcher":
             launcher = Node(RUN, "launcher", creds, listen=[ep])
         else:
-            client = security.router_config(creds, f"scc/{RUN}", [ep], tmp_path / "zenohd.json5")
+            router_creds, client = security.hand_over(creds, tmp_path / "zenohd.json5.users")
+            write_router_config(router_creds, f"scc/{RUN}", [ep], tmp_path / "zenohd.json5")
             zenohd = zenohd_stand_in(tmp_path / "zenohd.json5")
             launcher = Node(RUN, "launcher", client, connect=[ep])
         at_router = launcher.inbox("**")
