@@ -193,12 +193,11 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
             st_enc, st_dec = codec.prior_state(st.x_prior, st.P_prior, st.x_des)
         q, e = codec.encode(ys[s], ws[s], r_s, st_enc)
         lost = noise.lost[:, s]
-        r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)  # what the decoder gets
         if lost.any():  # the link's acknowledgement: the encoder moves on as its decoder does, from r = 0
-            e = codec.encode(ys[s], ws[s], r_rx, st_enc)[1]
-        if noise.in_flight is not None:
+            e = codec.encode(ys[s], ws[s], torch.where(lost, torch.zeros_like(r_s), r_s), st_enc)[1]
+        if noise.in_flight is not None:  # admitted (and acknowledged so), but arriving after the episode
             lost = lost | noise.in_flight[:, s]
-            r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)
+        r_rx = torch.where(lost, torch.zeros_like(r_s), r_s)  # what the decoder gets
         d, dd = codec.decode(q, ws[s], r_rx, st_dec)
         enc.append(e), dec.append(dd), meas.append(d), qs.append(q)
         sent.append(codec.sent(r_s) & ~lost)
