@@ -16,7 +16,7 @@ from .sim import System
 
 def resolve_policy(
     scn: Scenario, policy: str | None, rate: int | None, budget: float | None,
-    models: Path | str | None = None, horizon: int | None = None,
+    models: Path | str | None = None, horizon: int | None = None, codecs: list | None = None,
 ) -> tuple[RatePolicy, float]:
     """The rate policy and the budget R its virtual queue is measured against.
 
@@ -36,7 +36,7 @@ def resolve_policy(
         else:
             pol = load_policy(policy, scn, budget, models, horizon)
     else:
-        pol = make_policy(policy, scn, rate, budget, horizon)
+        pol = make_policy(policy, scn, rate, budget, horizon, codecs)
     if budget is None:
         budget = float(sum(s.n_z for s in scn.sensors) * rate) if rate is not None else 0.0
     return pol, float(budget)
@@ -45,5 +45,6 @@ def resolve_policy(
 def build(scn: Scenario, scheme: str, policy: str | None = None, rate: int | None = None,
           budget: float | None = None, models: Path | str | None = None,
           horizon: int | None = None) -> tuple[System, RatePolicy]:
-    pol, R = resolve_policy(scn, policy, rate, budget, models, horizon)
-    return System(scn, codecs_for(scheme, scn, models), budget=R, control=scheme != "no-control"), pol
+    codecs = codecs_for(scheme, scn, models)
+    pol, R = resolve_policy(scn, policy, rate, budget, models, horizon, codecs)
+    return System(scn, codecs, budget=R, control=scheme != "no-control"), pol

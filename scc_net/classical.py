@@ -1,4 +1,4 @@
-"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|sdp-dpcm` builds for one sensor."""
+"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc|sdp-dpcm` builds for one sensor."""
 from __future__ import annotations
 
 from typing import Any
@@ -7,7 +7,7 @@ from .codecs import DPCM, PCA, Codec, Silent, Uncompressed
 from .scenario import Scenario
 from .sdp_dpcm import SDPDPCM
 
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "sdp-dpcm")
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "sdp-dpcm")
 
 
 def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
@@ -17,8 +17,8 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return Uncompressed(sen.n_y)
     if scheme == "none":
         return Silent(sen.n_y)
-    if scheme == "dpcm":
-        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
+    if scheme in ("dpcm", "dpcm-alloc"):
+        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, allocate=scheme == "dpcm-alloc")
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
     if scheme == "sdp-dpcm":

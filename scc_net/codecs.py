@@ -19,7 +19,8 @@ import torch
 
 from .kalman import Decoded, kf_info, kf_predict_cov, kf_predict_mean, kf_update_mean
 from .plant import Plant, lqr_control, mv
-from .quantize import gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_rows, unpack
+from .quantize import (allocate_bits, from_bit_row, gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize,
+                       midrise_reconstruct, pack_bit_rows, pack_rows, to_bit_row, unpack, unpack_bit_row)
 from .rows import per_distinct_row
 from .scenario import MAX_BITS
 
@@ -68,6 +69,12 @@ class Codec:
     def prior_state(self, x: torch.Tensor, P: torch.Tensor, x_des: torch.Tensor) -> tuple[State, State]:
         """(encoder, decoder) state that codes against the fusion's prior x̂_t|t-1, Σ_t|t-1 (downlink "prior")."""
         raise NotImplementedError
+
+    def rate_information(self, w: torch.Tensor, P: torch.Tensor) -> torch.Tensor | None:
+        """(MAX_BITS + 1, B, 8, 8): the Fisher information about x that r = 0..MAX_BITS bits of this code give,
+        coded against the prior covariance P (B, 8, 8) with noise diag W (B, n_y). The greedy allocator scores
+        bits with it; None: it models the code as dpcm's."""
+        return None
 
 
 class Uncompressed(Codec):
@@ -292,13 +299,19 @@ class DPCM(PredictiveCodec):
     projected measurement, Λ = L⁻ᵀ D (I − M + δ_r I)⁻¹ Dᵀ L⁻¹ (rank N_z), M = Dᵀ L⁻¹ C Σ̃ Cᵀ L⁻ᵀ D.
     """
 
-    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1):
+    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1,
+                 allocate: bool = False):
         super().__init__(C.shape[0], n_z)
         self.C = torch.as_tensor(C)
         self.m = plant.t
         self.sigma0 = sigma0
         self.steps, self.mse = gauss_tables(MAX_BITS)
         self.eye_y = torch.eye(self.n_y, dtype=torch.float64)
+        # `dpcm-alloc`: the slot's N_z r bits go to the top n_c directions by `allocate_bits` (at most
+        # MAX_BITS each), not r to each of the top N_z; the wire is then a bit row (`to_bit_row`).
+        self.allocate = allocate
+        self.n_c = min(self.n_y, 8, n_z * MAX_BITS) if allocate else n_z
+        self.width = n_z * MAX_BITS
         # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
         # vehicle plus a small MSE term so the other directions still get refined.
         theta = np.zeros((8, 8))
@@ -322,23 +335,48 @@ class DPCM(PredictiveCodec):
         p = per_distinct_row(self._plan, state[1], w, r)
         return Slot(p.bits, p)
 
-    def _plan(self, P, w, r):
+    def _basis(self, P, w):
+        """(L, L⁻¹, D (B, n_y, n_c), their weights λ (B, n_c)): the whitening and the coded directions, from Σ̃, W."""
         PC = P @ self.C.T  # (B, 8, n_y)
         CPC = self.C @ PC
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
         Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
         G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
-        _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
-        D = U[:, :, -self.n_z:]
+        lam, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
+        D, lam = U[:, :, -self.n_c:], lam[:, -self.n_c:]
+        if self.allocate:
+            D, lam = D.flip(-1), lam.flip(-1).clamp(min=0.0)  # strongest first
         # Eigenvectors have no sign of their own, and LAPACK builds pick differently: fix each
         # column's largest entry positive, so the bitstream is the same on every machine.
         D = D * torch.sign(torch.gather(D, -2, D.abs().argmax(dim=-2, keepdim=True)))
-        H = D.transpose(-1, -2) @ (Li @ self.C)  # c = H (x − x̃) + noise
-        M = H @ P @ H.transpose(-1, -2)  # signal part of c's covariance
-        bits = r.unsqueeze(-1).expand(-1, self.n_z)
+        return L, Li, D, lam
+
+    def _bits(self, lam, r):
+        """(B, n_c) bits per direction: r each (dpcm), or N_z r split by the directions' weights (dpcm-alloc).
+        λ_j is what coefficient j removes from the Θ̄-weighted error when sent exactly (the coefficients are
+        independent), and (1 − δ_b) the share an b-bit quantizer keeps."""
+        if not self.allocate:
+            return r.unsqueeze(-1).expand(-1, self.n_z)
+        return allocate_bits(lam, self.n_z * r, 1.0 - self.mse)
+
+    def _sent(self, D, bits):
+        """D with the directions that get no bits zeroed (dpcm-alloc): they measure nothing."""
+        return D * (bits > 0).unsqueeze(-2) if self.allocate else D
+
+    def _projection(self, P, Li, D, bits):
+        """(H, M, R_m) of the sent directions D: c = H (x − x̃) + noise, M the signal part of c's covariance,
+        R_m its noise given the state (projected W plus quantization)."""
+        H = D.transpose(-1, -2) @ (Li @ self.C)
+        M = H @ P @ H.transpose(-1, -2)
         delta = torch.diag_embed(self.mse[bits])
-        R_m = torch.eye(self.n_z, dtype=w.dtype) - M + delta  # noise of c given the state: projected W plus quantization
-        LiT_D = Li.transpose(-1, -2) @ D
+        return H, M, torch.eye(self.n_c, dtype=P.dtype) - M + delta
+
+    def _plan(self, P, w, r):
+        L, Li, D, lam = self._basis(P, w)
+        bits = self._bits(lam, r)
+        Ds = self._sent(D, bits)
+        H, M, R_m = self._projection(P, Li, Ds, bits)
+        LiT_D = Li.transpose(-1, -2) @ Ds
         prec = LiT_D @ torch.linalg.solve(R_m, LiT_D.transpose(-1, -2))
         # diag Ŵ: covariance of y − ŷ, L[I − D diag(1 − δ_r) Dᵀ]Lᵀ = S − (LD) diag(1 − δ_r) (LD)ᵀ, for the record.
         LD = L @ D
@@ -358,3 +396,30 @@ class DPCM(PredictiveCodec):
         x_post = kf_update_mean(x, p.P_post, [self.C], [out], [r > 0], p.gains)
         u = lqr_control(x_post, x_des, self.m["K"])
         return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None
+
+    def rate_information(self, w, P):
+        if not self.allocate:
+            return None  # the rate policies' own model is this code's (`policies.Greedy`)
+        _, Li, D, lam = self._basis(P, w)
+        J = [torch.zeros(P.shape[0], 8, 8, dtype=P.dtype)]
+        for r in range(1, MAX_BITS + 1):
+            bits = self._bits(lam, torch.full((P.shape[0],), r))
+            H, _, R_m = self._projection(P, Li, self._sent(D, bits), bits)
+            J.append(H.transpose(-1, -2) @ torch.linalg.solve(R_m, H))
+        return torch.stack(J)
+
+    # ---- the wire: r bits per coefficient (dpcm, `Codec.pack`), or a bit row of N_z r bits (dpcm-alloc)
+    def to_wire(self, idx, slot):
+        return to_bit_row(idx, slot.bits, self.width, MAX_BITS) if self.allocate else idx
+
+    def from_wire(self, q, slot):
+        return from_bit_row(q, slot.bits, MAX_BITS) if self.allocate else q
+
+    def silence(self):
+        return torch.zeros(1, self.width, dtype=torch.float64) if self.allocate else super().silence()
+
+    def pack(self, q, r):
+        return pack_bit_rows(q, self.n_z * np.asarray(r)) if self.allocate else super().pack(q, r)
+
+    def unpack(self, data, r):
+        return unpack_bit_row(data, self.n_z * r, self.width) if self.allocate else super().unpack(data, r)

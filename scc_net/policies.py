@@ -127,12 +127,13 @@ class Greedy(RatePolicy):
     """
 
     def __init__(self, level: str, scn: Scenario, budget: float | torch.Tensor, beta: float, horizon: int,
-                 lookahead: bool = False):
+                 lookahead: bool = False, codecs: list | None = None):
         from .quantize import gauss_tables
 
         # budget: one R, or one per episode of the batch (the rate environment draws R per episode)
         self.level, self.budget, self.beta, self.T = level, torch.as_tensor(budget, dtype=torch.float64), beta, horizon
         self.lookahead = lookahead and level != "L1"
+        self.codecs = codecs  # a code with its own `rate_information` (dpcm-alloc) is scored by it (L2, L3)
         plant = scn.plant()
         self.m = plant.t
         self.C = [torch.as_tensor(s.C, dtype=torch.float64) for s in scn.sensors]
@@ -190,12 +191,18 @@ class Greedy(RatePolicy):
         J += [H.transpose(-1, -2) @ torch.linalg.solve(eye - M + self.delta[r] * eye, H) for r in range(1, MAX_BITS + 1)]
         return torch.stack(J)
 
+    def _code_information(self, s: int, w: torch.Tensor, P: torch.Tensor, H: torch.Tensor, M: torch.Tensor):
+        """What r = 0..6 bits on sensor s are worth: its code's own model where it has one, else dpcm's."""
+        own = getattr(self.codecs[s], "rate_information", None) if self.codecs else None
+        J = own(w.unsqueeze(-1).expand(-1, self.C[s].shape[0]), P) if own is not None else None
+        return self._information(H, M) if J is None else J
+
     def act(self, obs, state):
         x, P = self._prior(obs)
         w = torch.where(obs.bad, torch.tensor(self.bad, dtype=torch.float64), torch.tensor(self.good, dtype=torch.float64))
         models = [self._sensor_model(s, w[:, s], x, P) for s in range(len(self.C))]
         if self.level != "L1":
-            models = [self._information(H, M) for H, M, *_ in models]
+            models = [self._code_information(s, w[:, s], P, H, M) for s, (H, M, *_) in enumerate(models)]
         info0 = torch.linalg.inv(P)
         B, S = obs.V.shape[0], len(self.C)
         r = torch.zeros(B, S, dtype=torch.int64)
@@ -243,8 +250,9 @@ POLICIES = ("fixed", "equal", "greedy-l1", "greedy-l2", "greedy-l3")  # trained 
 
 
 def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None,
-                horizon: int | None = None) -> RatePolicy:
-    """fixed, equal and greedy-l*; trained agents and users' classes are loaded by `assemble.resolve_policy`."""
+                horizon: int | None = None, codecs: list | None = None) -> RatePolicy:
+    """fixed, equal and greedy-l*; trained agents and users' classes are loaded by `assemble.resolve_policy`.
+    greedy scores bits with the codecs' own model where they have one (`Codec.rate_information`)."""
     n_z = [s.n_z for s in scn.sensors]
     if name == "fixed":
         if rate is None:
@@ -256,6 +264,6 @@ def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None
         return Equal(budget, n_z)
     if name.startswith("greedy-l"):
         level = "L" + name[-1]
-        return Greedy(level, scn, budget, BETA[level], horizon or scn.slots)
+        return Greedy(level, scn, budget, BETA[level], horizon or scn.slots, codecs=codecs)
     raise ValueError(f"policy: unknown {name!r} (expected one of {', '.join(POLICIES)}, a trained agent "
                      "ppo-…/bc-… in --models, or package.module:ClassName)")

@@ -150,3 +150,53 @@ def unpack(data: bytes, n_z: int, r: int) -> np.ndarray:
         raise ValueError("codeword padding bits are not zero")
     b = bits[:n_bits].reshape(n_z, r).astype(np.int64)
     return (b << np.arange(r - 1, -1, -1)).sum(axis=1)
+
+
+# ---------------------------------------------------------------- bit rows: directions of varying bits
+
+
+def to_bit_row(idx: torch.Tensor, bits: torch.Tensor, width: int, cap: int) -> torch.Tensor:
+    """(B, J) indices of bits (B, J) each (at most `cap`) -> the (B, width) 0/1 row (float64) that holds them
+    one after another, MSB first, zero padded: the wire of a code whose directions get different bits."""
+    B = idx.shape[0]
+    k = torch.arange(cap)
+    b = bits.unsqueeze(-1)
+    pos = (torch.cumsum(bits, -1) - bits).unsqueeze(-1) + k
+    bit = (idx.long().unsqueeze(-1) >> (b - 1 - k).clamp(min=0)) & 1
+    row = torch.zeros(B, width, dtype=torch.int64)
+    row.scatter_add_(1, pos.clamp(max=width - 1).reshape(B, -1), torch.where(k < b, bit, 0).reshape(B, -1))
+    return row.to(torch.float64)
+
+
+def from_bit_row(q: torch.Tensor, bits: torch.Tensor, cap: int) -> torch.Tensor:
+    """Inverse of `to_bit_row`: the (B, J) indices (float64) of a (B, width) bit row."""
+    B, J = bits.shape
+    k = torch.arange(cap)
+    b = bits.unsqueeze(-1)
+    pos = ((torch.cumsum(bits, -1) - bits).unsqueeze(-1) + k).clamp(max=q.shape[1] - 1)
+    bit = q.long().gather(1, pos.reshape(B, -1)).reshape(B, J, cap)
+    return torch.where(k < b, bit << (b - 1 - k).clamp(min=0), 0).sum(-1).to(torch.float64)
+
+
+def pack_bit_rows(q: np.ndarray, n_bits: np.ndarray) -> list[bytes]:
+    """Each bit row's first n_bits bits -> bytes, MSB first, zero padded."""
+    rows = np.rint(q).astype(np.uint8)
+    return [np.packbits(row[:k]).tobytes() for row, k in zip(rows, np.asarray(n_bits))]
+
+
+def unpack_bit_row(data: bytes, n_bits: int, width: int) -> np.ndarray:
+    """Inverse of `pack_bit_rows` for one row, back to its full width; rejects a wrong length or non-zero padding."""
+    bits = unpack(data, n_bits, 1).astype(np.float64)
+    return np.concatenate([bits[:n_bits], np.zeros(width - n_bits)])
+
+
+def allocate_bits(lam: torch.Tensor, total: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+    """(B, J) integer bits per direction, summing to min(total, J·cap): each bit to the direction where it adds
+    most to Σ_j λ_j g(b_j) (g concave: the greedy choice is optimal). lam (B, J) ≥ 0, total (B,), gain (cap + 1,),
+    g(0) = 0. Ties go to the lower direction, then the lower bit: both ends of a code get the same split."""
+    B, J = lam.shape
+    cap = gain.shape[0] - 1
+    marginal = (lam.unsqueeze(-1) * (gain[1:] - gain[:-1])).reshape(B, -1)  # (B, J·cap), j major
+    order = torch.argsort(marginal, dim=-1, descending=True, stable=True)
+    rank = torch.empty_like(order).scatter_(1, order, torch.arange(J * cap).expand(B, -1))
+    return (rank < total.unsqueeze(-1)).reshape(B, J, cap).sum(-1)

@@ -36,7 +36,7 @@ from .codecs import PredictiveCodec, Slot
 from .diskcache import cached_arrays
 from .kalman import Decoded
 from .plant import Plant, lqr_control, mv
-from .quantize import gauss_tables, unpack
+from .quantize import from_bit_row, gauss_tables, pack_bit_rows, to_bit_row, unpack_bit_row
 from .rows import per_distinct_row
 from .scenario import MAX_BITS
 
@@ -209,42 +209,18 @@ class SDPDPCM(PredictiveCodec):
         m = self.m
         return mv(m["F"], xf) + mv(m["G"], u) + mv(m["H"], state[1][3]), shared_next
 
+    # ---- the codeword: per-direction indices <-> a zero-padded bit row of width N_z·6, MSB first
     def to_wire(self, idx, slot):
-        return self._to_bits(idx, slot.bits)
+        return to_bit_row(idx, slot.bits, self.width, MAX_DIR_BITS)
 
     def from_wire(self, q, slot):
-        return self._from_bits(q, slot.bits)
-
-    # ---- the codeword: per-direction indices <-> a zero-padded bit row of width N_z·6, MSB first
-    def _positions(self, bits: torch.Tensor):
-        """(direction j, bit k, position in the row, valid) for every bit slot; `valid` where k < bits_j."""
-        offset = torch.cumsum(bits, -1) - bits
-        for j in range(self.n_z):
-            for k in range(MAX_DIR_BITS):
-                yield j, k, (offset[:, j] + k).clamp(max=self.width - 1), k < bits[:, j]
-
-    def _to_bits(self, idx: torch.Tensor, bits: torch.Tensor) -> torch.Tensor:
-        row = torch.zeros(idx.shape[0], self.width, dtype=torch.int64)
-        ii = idx.long()
-        for j, k, pos, valid in self._positions(bits):
-            bit = (ii[:, j] >> (bits[:, j] - 1 - k).clamp(min=0)) & 1
-            row.scatter_add_(1, pos.unsqueeze(-1), torch.where(valid, bit, 0).unsqueeze(-1))
-        return row.to(torch.float64)
-
-    def _from_bits(self, q: torch.Tensor, bits: torch.Tensor) -> torch.Tensor:
-        qi, out = q.long(), torch.zeros(bits.shape, dtype=torch.int64)
-        for j, k, pos, valid in self._positions(bits):
-            bit = qi.gather(1, pos.unsqueeze(-1)).squeeze(-1)
-            out[:, j] += torch.where(valid, bit << (bits[:, j] - 1 - k).clamp(min=0), 0)
-        return out.to(torch.float64)
+        return from_bit_row(q, slot.bits, MAX_DIR_BITS)
 
     def silence(self):
         return torch.zeros(1, self.width, dtype=torch.float64)  # the wire's full bit row, all zero
 
     def pack(self, q, r):
-        rows = np.rint(q).astype(np.uint8)
-        return [np.packbits(row[: self.n_z * k]).tobytes() for row, k in zip(rows, np.asarray(r))]
+        return pack_bit_rows(q, self.n_z * np.asarray(r))
 
     def unpack(self, data, r):
-        bits = unpack(data, self.n_z * r, 1).astype(np.float64)  # checks the length and zero padding
-        return np.concatenate([bits[: self.n_z * r], np.zeros(self.width - self.n_z * r)])
+        return unpack_bit_row(data, self.n_z * r, self.width)  # checks the length and zero padding

@@ -26,12 +26,13 @@ def two_sensors(downlink: bool = True) -> scenario.Scenario:
     return scenario.parse(doc)
 
 
-def test_fusion_equals_a_centralized_kalman_filter():
-    """Each slot: stack the sensors' projections H_s = D_sᵀ L_s⁻¹ C_s, their noise I − M_s + δ_r I and their
-    dequantized coefficients ĉ_s, run one textbook Kalman filter on them from x_0, and land on the fusion's x̂_t
-    and Σ_t|t to 1e-8."""
+@pytest.mark.parametrize("scheme", ["dpcm", "dpcm-alloc"])
+def test_fusion_equals_a_centralized_kalman_filter(scheme):
+    """Each slot: stack the sensors' projections H_s = D_sᵀ L_s⁻¹ C_s (the directions that got bits), their noise
+    I − M_s + diag δ_b and their dequantized coefficients ĉ_s, run one textbook Kalman filter on them from x_0, and
+    land on the fusion's x̂_t and Σ_t|t to 1e-8."""
     scn = two_sensors()
-    sys_, _ = assemble.build(scn, "dpcm", budget=4.0)
+    sys_, _ = assemble.build(scn, scheme, budget=4.0)
     T, B = 40, 1
     tapes = rng.draw_tapes(scn, 5, B, T)
     st = sim.reset(sys_, torch.as_tensor(tapes.x0))
@@ -48,10 +49,11 @@ def test_fusion_equals_a_centralized_kalman_filter():
             q, _ = codec.encode(ys[s], ws[s], r[:, s], enc)
             slot = codec.prepare(ws[s], r[:, s], enc)
             p = slot.model
-            H.append((p.D.transpose(-1, -2) @ p.Li @ codec.C)[0].numpy())
+            sent = slot.bits[0] > 0
+            H.append((p.D.transpose(-1, -2) @ p.Li @ codec.C)[0][sent].numpy())
             M = H[-1] @ P @ H[-1].T
-            R.append(np.eye(codec.n_z) - M + np.diag(codec.mse[slot.bits[0]].numpy()))
-            z.append(codec.reconstruct(codec.from_wire(q, slot), slot)[0].numpy())
+            R.append(np.eye(len(M)) - M + np.diag(codec.mse[slot.bits[0][sent]].numpy()))
+            z.append(codec.reconstruct(codec.from_wire(q, slot), slot)[0][sent].numpy())
         H, z = np.concatenate(H), np.concatenate(z)
         Rb = np.zeros((len(z), len(z)))
         i = 0
@@ -96,7 +98,8 @@ def test_a_downlink_with_delayed_links_is_refused_by_key():
         scenario.parse(doc)
 
 
-def test_emulator_equals_simulator_with_the_downlink(capsys, tmp_path):
+@pytest.mark.parametrize("scheme", ["dpcm", "dpcm-alloc"])
+def test_emulator_equals_simulator_with_the_downlink(capsys, tmp_path, scheme):
     """Lockstep, with loss on sensor 0: each sensor's fusion replica, fed `fusion/downlink`, reaches the fusion's
     prior bit for bit, so the codewords, costs and downlink bits are the simulator's; the recording verifies."""
     doc = tomllib.loads(scenario.preset_text("paper-multi"))
@@ -104,7 +107,7 @@ def test_emulator_equals_simulator_with_the_downlink(capsys, tmp_path):
     doc["sensors"][0]["link"] = {"loss": "bernoulli", "p": 0.3}
     path = tmp_path / "downlink.toml"
     path.write_text(scenario.dumps(scenario.parse(doc)))
-    args = ["--scenario", str(path), "--scheme", "dpcm", "--policy", "greedy-l3", "--budget", "4", "--slots", "25"]
+    args = ["--scenario", str(path), "--scheme", scheme, "--policy", "greedy-l3", "--budget", "4", "--slots", "25"]
     emu = cli_json(capsys, "run", *args, "--out", str(tmp_path), "--record", str(tmp_path / "run.mcap"))
     ref = cli_json(capsys, "sim", *args, "--episodes", "1", "--no-paired")
     assert emu["shim"][0]["lost"] > 0

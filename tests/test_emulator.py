@@ -37,6 +37,7 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-multi", "kgru-l3", ["--policy", "ppo-l3", "--budget", "4"]),  # the main job: agent (and its teacher) as in sim
     ("paper-multi", "gru-l3", ["--policy", "greedy-l3", "--budget", "4"]),  # a shipped learned codec
     ("paper-single", "sdp-dpcm", ["--rate", "2"]),
+    ("paper-multi", "dpcm-alloc", ["--policy", "greedy-l3", "--budget", "4"]),  # greedy scores with the code's model
     ("paper-single", "kgru-l3", ["--rate", "2"]),  # Kalman-aided: the fusion decodes from the bytes alone
     ("paper-multi", "kgru-l3", ["--budget", "6"]),
 ])

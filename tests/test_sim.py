@@ -69,7 +69,8 @@ def test_tapes_of_an_episode_do_not_depend_on_the_batch(single):
     assert np.allclose(np.linalg.norm(batch.x0[:, 2:4], axis=1), 1.0)  # unit speed
 
 
-@pytest.mark.parametrize("preset,scheme", [("paper-multi", "dpcm"), ("paper-multi", "pca"), ("paper-single", "uc")])
+@pytest.mark.parametrize("preset,scheme", [("paper-multi", "dpcm"), ("paper-multi", "pca"), ("paper-single", "uc"),
+                                           ("paper-single", "dpcm-alloc")])
 def test_batched_equals_one_at_a_time(preset, scheme):
     scn = scenario.load(preset)
     slots = 30
@@ -234,7 +235,7 @@ def test_dpcm_rate_zero_is_silent(single):
     assert m["rec_mse"] == pytest.approx(float((ro.traj["y"] ** 2).mean()), rel=1e-12)
 
 
-@pytest.mark.parametrize("scheme", ["dpcm", "sdp-dpcm"])
+@pytest.mark.parametrize("scheme", ["dpcm", "dpcm-alloc", "sdp-dpcm"])
 def test_lost_codewords_leave_the_codec_in_step(multi, scheme):
     """A predictive encoder re-runs a lost slot at r = 0 (the link's acknowledgement), as its decoder does. Without
     that, encoder and decoder drift apart for good: dpcm's cost was 59 522 here against 94 on a lossless link."""

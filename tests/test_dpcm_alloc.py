@@ -1,0 +1,83 @@
+"""`dpcm-alloc` (issue 13, item 3): dpcm whose slot of N_z r bits is split over its best directions by their
+weights, not r bits to each of the top N_z. Its allocation, its wire and its rate model."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from scc_net import assemble, quantize, rng, scenario, sim
+from scc_net.classical import make_codec
+from scc_net.scenario import MAX_BITS
+
+torch.set_num_threads(1)
+GAIN = 1.0 - quantize.gauss_tables(MAX_BITS)[1]  # g(b) = 1 − δ_b: what a b-bit coefficient keeps
+
+
+@settings(max_examples=60, deadline=None)
+@given(lam=st.lists(st.floats(0.0, 10.0), min_size=1, max_size=4), total=st.integers(0, 10))
+def test_allocate_bits_is_the_best_split(lam, total):
+    """The greedy split maximizes Σ λ_j g(b_j) over every split of min(total, J·cap) bits (brute force)."""
+    got = quantize.allocate_bits(torch.tensor([lam], dtype=torch.float64), torch.tensor([total]), GAIN)[0]
+    J, cap = len(lam), MAX_BITS
+    assert int(got.sum()) == min(total, J * cap) and int(got.max()) <= cap
+    score = lambda b: sum(l * float(GAIN[k]) for l, k in zip(lam, b))  # noqa: E731
+    best = max(score(b) for b in itertools.product(range(cap + 1), repeat=J) if sum(b) == min(total, J * cap))
+    assert score(got.tolist()) == pytest.approx(best, rel=1e-12, abs=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data(), J=st.integers(1, 6))
+def test_bit_rows_round_trip_and_reject_damage(data, J):
+    width = 6
+    bits = data.draw(st.lists(st.integers(0, MAX_BITS), min_size=J, max_size=J).filter(lambda b: sum(b) <= width))
+    idx = [data.draw(st.integers(0, (1 << b) - 1)) for b in bits]
+    b_t, i_t = torch.tensor([bits]), torch.tensor([idx], dtype=torch.float64)
+    row = quantize.to_bit_row(i_t, b_t, width, MAX_BITS)
+    assert "".join(str(int(v)) for v in row[0]) == "".join(format(v, f"0{b}b") for v, b in zip(idx, bits) if b) \
+        + "0" * (width - sum(bits))
+    assert torch.equal(quantize.from_bit_row(row, b_t, MAX_BITS), i_t)
+    n = sum(bits)
+    (wire,) = quantize.pack_bit_rows(row.numpy(), np.array([n]))
+    np.testing.assert_array_equal(quantize.unpack_bit_row(wire, n, width), row[0].numpy())
+    with pytest.raises(ValueError):
+        quantize.unpack_bit_row(wire + b"\x00", n, width)
+    if n % 8:
+        with pytest.raises(ValueError, match="padding"):
+            quantize.unpack_bit_row(wire[:-1] + bytes([wire[-1] | 1]), n, width)
+
+
+@pytest.mark.parametrize("preset", ["paper-single", "paper-multi"])
+def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(preset):
+    """N_z r bits a slot, over at most min(n_y, 8, 6 N_z) directions; and `rate_information` (what greedy scores)
+    is exactly the information the decoder hands the fusion, Cᵀ Λ C, for every r."""
+    scn = scenario.load(preset)
+    codec = make_codec("dpcm-alloc", scn, 0)
+    B = 5
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(B, 8, 8, generator=g, dtype=torch.float64)
+    P = A @ A.transpose(-1, -2) / 8 + 0.1 * torch.eye(8, dtype=torch.float64)
+    w = torch.full((B, codec.n_y), 1.0, dtype=torch.float64)
+    J = codec.rate_information(w, P)
+    assert J.shape == (MAX_BITS + 1, B, 8, 8) and not J[0].any()
+    for r in range(MAX_BITS + 1):
+        rr = torch.full((B,), r)
+        slot = codec.prepare(w, rr, (P[:, 0], P, P[:, 0]))
+        assert slot.bits.shape == (B, codec.n_c) and (slot.bits.sum(-1) == codec.n_z * r).all()
+        if r:
+            torch.testing.assert_close(codec.C.T @ slot.model.prec @ codec.C, J[r], rtol=1e-9, atol=1e-12)
+
+
+def test_dpcm_alloc_runs_where_dpcm_runs():
+    """It codes against the fusion's prior with the scenario's downlink, like dpcm, and keeps dpcm's wire size."""
+    doc_scn = scenario.load("paper-multi")
+    codec = make_codec("dpcm-alloc", doc_scn, 0)
+    assert codec.downlink == "prior" and codec.silence().shape == (1, codec.n_z * MAX_BITS)
+    system, pol = assemble.build(doc_scn, "dpcm-alloc", policy="greedy-l3", budget=4.0)
+    ro = sim.rollout(system, pol, rng.draw_tapes(doc_scn, 2, 2, 20), 20)
+    assert all(len(w) > 0 for w in ro.codewords)
+    assert (ro.bits.sum(-1) * 20 <= 4.0 * 20 + 0.01 * 4.0 * doc_scn.slots + 1e-9).all()  # the guard's slack
