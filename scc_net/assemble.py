@@ -34,7 +34,7 @@ def resolve_policy(
         if is_user_class(policy):
             pol = user_class(policy, RatePolicy, "policy")(scn, float(budget), horizon or scn.slots)
         else:
-            pol = load_policy(policy, scn, budget, models, horizon)
+            pol = load_policy(policy, scn, budget, models, horizon, codecs)
     else:
         pol = make_policy(policy, scn, rate, budget, horizon, codecs)
     if budget is None:

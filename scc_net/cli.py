@@ -25,6 +25,7 @@ from .policies import POLICIES
 from .rng import draw_tapes
 from .scenario import PRESETS, ScenarioError, dumps, load
 from .assemble import build
+from .models import SKIP_SCHEMES
 from .schemes import SCHEMES
 from .sim import Rollout, metrics, rollout
 
@@ -168,7 +169,7 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--steps", type=int, default=None, metavar="N", help="optimizer steps (default: L1 300, L2 200, L3 300)")
     tc.add_argument("--batch", type=int, default=64, metavar="B", help="episodes per step (default: %(default)s)")
     tc.add_argument("--slots", type=int, default=100, metavar="T", help="slots per training rollout (default: %(default)s)")
-    tc.add_argument("--base", choices=("dpcm", "sdp-dpcm"), default=None,
+    tc.add_argument("--base", choices=SKIP_SCHEMES, default=None,
                     help="kgru/kae: the classical code they start from (default: the better one for the level, "
                          "sdp-dpcm for L3 with one sensor, else dpcm)")
     tc.add_argument("--rates", default=None, metavar="r,r,...",

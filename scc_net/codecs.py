@@ -191,6 +191,11 @@ class PredictiveCodec(Codec):
     steps: torch.Tensor  # quantizer step by bits, `gauss_tables`
     mse: torch.Tensor  # its relative MSE δ_b
 
+    @property
+    def n_c(self) -> int:
+        """Coefficients a slot (each with its own bits in `Slot.bits`): N_z unless the code splits its bits."""
+        return self.n_z
+
     def shared(self, state: State) -> State:
         """The decoder replica's state inside the encoder's."""
         return state
@@ -297,6 +302,12 @@ class DPCM(PredictiveCodec):
       c = Dᵀ L⁻¹ ν  (unit variance), quantized with the Gaussian-optimal step.
     The decoder hands the filter ŷ = C x̃ + L D ĉ with the exact precision of that
     projected measurement, Λ = L⁻ᵀ D (I − M + δ_r I)⁻¹ Dᵀ L⁻¹ (rank N_z), M = Dᵀ L⁻¹ C Σ̃ Cᵀ L⁻ᵀ D.
+
+    `dpcm-alloc` (allocate=True) keeps all of that but spends the slot's N_z r bits on the top
+    n_c = min(n_y, 8, 6 N_z) directions, b_j bits each, by `quantize.allocate_bits` on the
+    eigenvalues λ_j (what coefficient j removes from the Θ̄-weighted error; the whitened
+    coefficients are independent, so these add): N_z = 1 no longer means one number a slot.
+    Directions without bits drop out of D in Λ; δ_r becomes diag δ_b.
     """
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1,
@@ -310,7 +321,6 @@ class DPCM(PredictiveCodec):
         # `dpcm-alloc`: the slot's N_z r bits go to the top n_c directions by `allocate_bits` (at most
         # MAX_BITS each), not r to each of the top N_z; the wire is then a bit row (`to_bit_row`).
         self.allocate = allocate
-        self.n_c = min(self.n_y, 8, n_z * MAX_BITS) if allocate else n_z
         self.width = n_z * MAX_BITS
         # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
         # vehicle plus a small MSE term so the other directions still get refined.
@@ -319,6 +329,10 @@ class DPCM(PredictiveCodec):
         self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8)
 
     downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
+
+    @property
+    def n_c(self) -> int:
+        return min(self.n_y, 8, self.n_z * MAX_BITS) if self.allocate else self.n_z
 
     def init_state(self, x0):
         P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(x0.shape[0], 8, 8)

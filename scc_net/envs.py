@@ -122,7 +122,7 @@ class RateVectorEnv(VectorEnv):
         self.R = torch.as_tensor(self.budgets[pick])
         self.sys.budget = self.R  # the virtual queue runs against each episode's own R
         if self.teacher is not None:
-            self._teacher = make_teacher(self.teacher, self.level, self.scn, self.R, self.T)
+            self._teacher = make_teacher(self.teacher, self.level, self.scn, self.R, self.T, self.sys.codecs)
             self._teacher_state = self._teacher.init_state(E)
         self.state = sim.reset(self.sys, torch.as_tensor(self.tapes.x0, dtype=sim.DTYPE))
         self._done = False

@@ -67,8 +67,9 @@ class KalmanAided(nn.Module, Codec):
         if size not in SIZES:
             raise ValueError(f"size: expected one of {', '.join(SIZES)}, got {size!r}")
         self.base, self.size, self.recurrent = base, size, recurrent
-        self.enc_net = Corrector(base.n_z, SIZES[size], recurrent)
-        self.dec_net = Corrector(base.n_z, SIZES[size], recurrent)
+        self.n_c = base.n_c  # coefficients a slot: N_z, or dpcm-alloc's directions
+        self.enc_net = Corrector(self.n_c, SIZES[size], recurrent)
+        self.dec_net = Corrector(self.n_c, SIZES[size], recurrent)
         self.register_buffer("active", torch.ones(MAX_BITS + 1, dtype=torch.bool))  # r -> corrections on
         self.double()
         self.replica: Replica | None = None
@@ -109,7 +110,7 @@ class KalmanAided(nn.Module, Codec):
             return hit
         bd, h = state
         slot = self.base.prepare(w, r, bd)
-        n = q.shape[-1] - self.n_z
+        n = q.shape[-1] - self.n_c
         idx = self.base.from_wire(q[:, :n].detach(), slot) + q[:, n:]
         c_hat, h = self._reconstruct(idx, slot, w, r, h)
         d, nxt, _ = self.base.interpret(c_hat, w, r, bd, slot)
@@ -119,10 +120,10 @@ class KalmanAided(nn.Module, Codec):
         return self.base.bits(r)
 
     def pack(self, q, r):
-        return self.base.pack(q[:, : -self.n_z], r)
+        return self.base.pack(q[:, : -self.n_c], r)
 
     def unpack(self, data, r):
-        return np.concatenate([self.base.unpack(data, r), np.zeros(self.n_z)])
+        return np.concatenate([self.base.unpack(data, r), np.zeros(self.n_c)])
 
     def silence(self):
-        return torch.cat([self.base.silence(), torch.zeros(1, self.n_z, dtype=torch.float64)], -1)  # + carrier
+        return torch.cat([self.base.silence(), torch.zeros(1, self.n_c, dtype=torch.float64)], -1)  # + carrier

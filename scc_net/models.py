@@ -43,7 +43,7 @@ def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
 
 
-SKIP_SCHEMES = ("dpcm", "sdp-dpcm")
+SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "sdp-dpcm")
 
 
 def skip_scheme(scn: Scenario, level: str) -> str:

@@ -237,10 +237,11 @@ class Greedy(RatePolicy):
 TEACHERS = ("greedy", "equal")  # the classical allocators a learned agent may start from (`ppo`, --init)
 
 
-def make_teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int) -> RatePolicy:
+def make_teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int,
+                 codecs: list | None = None) -> RatePolicy:
     """The level's greedy allocator, or equal allocation: what a cloned agent copies and sees as its proposal."""
     if name == "greedy":
-        return Greedy(level, scn, budget, BETA[level], horizon)
+        return Greedy(level, scn, budget, BETA[level], horizon, codecs=codecs)
     if name == "equal":
         return Equal(budget, [s.n_z for s in scn.sensors])
     raise ValueError(f"teacher: expected one of {', '.join(TEACHERS)}, got {name!r}")

@@ -146,11 +146,11 @@ class PPOPolicy(RatePolicy):
     """
 
     def __init__(self, agent: Agent, level: str, budget: float | torch.Tensor, horizon: int, scn: Scenario,
-                 teacher_name: str | None = None):
+                 teacher_name: str | None = None, codecs: list | None = None):
         self.agent, self.level, self.R, self.T = agent, level, torch.as_tensor(budget, dtype=torch.float64), horizon
         self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
-        self.teacher = make_teacher(teacher_name, level, scn, self.R, horizon) if teacher_name else None
+        self.teacher = make_teacher(teacher_name, level, scn, self.R, horizon, codecs) if teacher_name else None
 
     def init_state(self, batch):
         taught = self.teacher.init_state(batch) if self.teacher is not None else None
@@ -196,9 +196,10 @@ def load_agent(path: Path, scn: Scenario | None = None) -> tuple[Agent, dict]:
 
 
 def load_policy(name: str, scn: Scenario, budget: float, models: Path | str | None = None,
-                horizon: int | None = None) -> PPOPolicy:
+                horizon: int | None = None, codecs: list | None = None) -> PPOPolicy:
+    """A shipped agent; its teacher (if any) scores bits with `codecs`' own model where they have one."""
     agent, meta = load_agent(agent_path(models, scn.name, name), scn)
-    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, scn, meta.get("teacher"))
+    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, scn, meta.get("teacher"), codecs)
 
 
 def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, ...] | None = None
@@ -212,8 +213,8 @@ def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, 
     budgets = tuple(budgets or cfg.budgets)
     T, n = cfg.horizon or scn.slots, cfg.eval_episodes
     R = torch.tensor(budgets, dtype=torch.float64).repeat_interleave(n)
-    pol = PPOPolicy(agent, cfg.level, R, T, scn, teacher_of(cfg))
     sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=R)
+    pol = PPOPolicy(agent, cfg.level, R, T, scn, teacher_of(cfg), sys_.codecs)
     ro = run_heldout(sys_, pol, len(R), HELDOUT_SEED, T)
     loss = {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[cfg.level]
     bits = ro.bits.sum(-1)

@@ -29,13 +29,14 @@ from .assemble import build
 from .sim import evaluate as run_heldout
 
 SCENARIO = "paper-single"
-RATED = ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
+RATED = ("pca", "dpcm", "dpcm-alloc", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
 COMPRESSED = RATED
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
 # paper-multi: every sensor's codec of one scheme in the four-sensor loop, `equal` allocation.
 MULTI = "paper-multi"
-MULTI_SCHEMES = ("dpcm", "sdp-dpcm", "gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
+MULTI_SCHEMES = ("dpcm", "dpcm-alloc", "sdp-dpcm", "gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2",
+                 "kgru-l3")
 MULTI_BUDGETS = (2, 4, 8, 16)
 FAMILIES = {"paper": ("gru", "ae", "GRU-AE", "AE"), "kalman-aided": ("kgru", "kae", "kGRU-AE", "kAE")}
 
@@ -67,7 +68,8 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         (SCENARIO, s, r, None) for s in RATED for r in range(1, MAX_BITS + 1)]
     points += [(MULTI, "uc", 0, None)] + [(MULTI, s, None, float(R)) for s in MULTI_SCHEMES for R in MULTI_BUDGETS]
     order = {p: i for i, p in enumerate(points)}
-    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in ("dpcm", "sdp-dpcm", "pca")))  # slow ones first
+    classical = ("dpcm", "dpcm-alloc", "sdp-dpcm", "pca")
+    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in classical))  # slow ones first
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
         done = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",
@@ -230,11 +232,13 @@ def claims_md(cl: list[dict]) -> str:
 
 def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression, rate)", description=(
-        "compression: evaluate uc, none, pca, dpcm, sdp-dpcm, the paper's AE / GRU-AE and the Kalman-aided "
-        "kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, sdp-dpcm, gru-l* and kgru-l* "
+        "compression: evaluate uc, none, pca, dpcm, dpcm-alloc, sdp-dpcm, the paper's AE / GRU-AE and the "
+        "Kalman-aided kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, dpcm-alloc, "
+        "sdp-dpcm, gru-l* and kgru-l* "
         "on paper-multi under equal allocation at budgets 2..16, every scheme on the same noise, and write the "
         "tables, the claims check and the figures. "
-        "rate: evaluate uc, equal, greedy-l1..3, the PPO agents (over each level's kgru codecs and over dpcm), "
+        "rate: evaluate uc, equal and greedy-l1..3 (over dpcm, dpcm-alloc and each level's kgru codecs), the PPO "
+        "agents (over each level's kgru codecs and over dpcm), "
         "their clones of greedy before PPO (bc-*) and the paper's recipe (ppo-scratch-*) on paper-multi at "
         "budgets 2..16 bits per slot, and write the table (with each point's distance to the bound in bits), "
         "the allocation table at R = 4, the claims check and the figure with the bound. "

@@ -3,8 +3,8 @@
 On paper-multi, for R ∈ {2, 4, 8, 12, 16} bits per slot, every policy runs on the same
 noise (seed streams keyed by seed and episode), with
     uc                         uncompressed, no budget (the reference)
-    equal × codecs             equal split, with dpcm, each level's kGRU-AE and the paper's GRU-AE
-    greedy-l1..3 × codecs      drift-plus-penalty on a Kalman model, no learning (dpcm, kgru-l*)
+    equal × codecs             equal split, with dpcm, dpcm-alloc, each level's kGRU-AE and the paper's GRU-AE
+    greedy-l1..3 × codecs      drift-plus-penalty on a Kalman model, no learning (dpcm, dpcm-alloc, kgru-l*)
     bc-l1..3[-dpcm]            the PPO runs' clones of greedy, before any PPO
     ppo-l1..3[-dpcm]           the shipped agents: over their level's kgru codecs (the paper's
                                pairing), and -dpcm over dpcm
@@ -56,8 +56,9 @@ def points(extra: tuple[str, ...] = ()) -> list[tuple[str, str, float | None]]:
     """(policy, scheme, R) of every evaluation."""
     pts: list[tuple[str, str, float | None]] = [("uc", "uc", None)]
     for R in BUDGETS:
-        pts += [("equal", "dpcm", R)] + [("equal", f(lv), R) for f in (level_scheme, paper_scheme) for lv in LEVELS]
-        pts += [(f"greedy-{lv.lower()}", s, R) for lv in LEVELS for s in ("dpcm", level_scheme(lv))]
+        pts += [("equal", "dpcm", R), ("equal", "dpcm-alloc", R)]
+        pts += [("equal", f(lv), R) for f in (level_scheme, paper_scheme) for lv in LEVELS]
+        pts += [(f"greedy-{lv.lower()}", s, R) for lv in LEVELS for s in ("dpcm", "dpcm-alloc", level_scheme(lv))]
         pts += [(pol, s, R) for lv in LEVELS for pol, s in agents(lv)]
         pts += [(pol, "dpcm", R) for pol in extra]
     return pts
@@ -277,14 +278,16 @@ def claims_md(cl: list[dict]) -> str:
 
 
 def rate_figure(res: dict, path: Path) -> None:
-    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs, then each level's kgru codecs;
+    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs (and greedy-l3 over dpcm-alloc),
+    then each level's kgru codecs;
     the LQR panels also draw the bound, paired like the excess: uc + J_lb(R) − J_uc (all-good regime)."""
     from .plots import DPI, plt
 
     colour = {"L1": "tab:blue", "L2": "tab:orange", "L3": "tab:green"}
     uc = _at(res, "uc", "uc", None)
     R = res["budgets"]
-    dpcm = [("equal", "dpcm", "black", "s", "-", "equal")]
+    dpcm = [("equal", "dpcm", "black", "s", "-", "equal"),
+            ("greedy-l3", "dpcm-alloc", "tab:brown", "D", "-", "greedy-l3 + dpcm-alloc")]
     kgru = []
     for lv in LEVELS:
         c, lo, own = colour[lv], lv.lower(), level_scheme(lv)
@@ -300,7 +303,8 @@ def rate_figure(res: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    for row, (lines, family) in enumerate(((dpcm, "dpcm codecs"), (kgru, "each level's kGRU-AE (models/)"))):
+    families = ((dpcm, "classical codecs (dpcm; greedy-l3 also over dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
+    for row, (lines, family) in enumerate(families):
         for ax, (m, label) in zip(axes[row], panels):
             for policy, scheme, c, mk, ls, name in lines:
                 ax.plot(R, [_at(res, policy, scheme, b)[m] for b in R], color=c, marker=mk, ls=ls, label=name, lw=1.2)

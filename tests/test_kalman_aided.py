@@ -40,6 +40,7 @@ def _run(scn, codecs, pol, tapes, T):
     ("paper-single", "sdp-dpcm", Fixed(1, 1)),
     ("paper-single", "dpcm", Fixed(2, 1)),
     ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
+    ("paper-multi", "dpcm-alloc", Equal(8.0, [1] * 4)),  # its coefficients are its directions, not N_z
 ])
 @pytest.mark.parametrize("recurrent", [True, False])
 def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, recurrent):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from scc_net.codecs import Slot
 from scc_net.classical import make_codec
 from scc_net.policies import Fixed
 from scc_net.rng import draw_tapes
@@ -35,11 +36,12 @@ def test_codeword_round_trip(single, r):
     gen = torch.Generator().manual_seed(r)
     bits = codec.dir_bits[torch.randint(0, 2, (16,), generator=gen), r]
     idx = torch.floor(torch.rand(16, codec.n_z, generator=gen) * torch.pow(2.0, bits.double())) * (bits > 0)
-    row = codec._to_bits(idx, bits)
+    slot = Slot(bits, None)
+    row = codec.to_wire(idx, slot)
     words = codec.pack(row.numpy(), np.full(16, r))
     assert all(len(w) == (codec.n_z * r + 7) // 8 for w in words)
     back = torch.stack([torch.as_tensor(codec.unpack(w, r)) for w in words])
-    assert torch.equal(codec._from_bits(back, bits), idx)
+    assert torch.equal(codec.from_wire(back, slot), idx)
     with pytest.raises(ValueError):
         codec.unpack(words[0] + b"\0", r)
 
