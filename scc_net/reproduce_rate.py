@@ -303,7 +303,7 @@ def rate_figure(res: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    families = ((dpcm, "classical codecs (dpcm; greedy-l3 also over dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
+    families = ((dpcm, "dpcm (and greedy-l3 + dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
     for row, (lines, family) in enumerate(families):
         for ax, (m, label) in zip(axes[row], panels):
             for policy, scheme, c, mk, ls, name in lines:
