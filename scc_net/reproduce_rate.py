@@ -7,7 +7,7 @@ noise (seed streams keyed by seed and episode), with
     greedy-l1..3 × codecs      drift-plus-penalty on a Kalman model, no learning (dpcm, dpcm-alloc, kgru-l*)
     bc-l1..3[-dpcm]            the PPO runs' clones of greedy, before any PPO
     ppo-l1..3[-dpcm]           the shipped agents: over their level's kgru codecs (the paper's
-                               pairing), and -dpcm over dpcm
+                               pairing), and -dpcm over dpcm; ppo-l3-dpcm-alloc over dpcm-alloc
     ppo-scratch-l1..3-dpcm     the paper's recipe (random init), for the record
     --policy P                 any other policy (a user's class), with dpcm
 Writes into --out: rate.json / rate.md (every point, with its distance to the bound in bits),
@@ -48,8 +48,9 @@ def paper_scheme(level: str) -> str:
 def agents(level: str) -> list[tuple[str, str]]:
     """(policy, scheme) of a level's trained agents and their clones of greedy, as shipped."""
     lo, own = level.lower(), level_scheme(level)
+    alloc = [(f"bc-{lo}-dpcm-alloc", "dpcm-alloc"), (f"ppo-{lo}-dpcm-alloc", "dpcm-alloc")] if level == "L3" else []
     return [(f"bc-{lo}", own), (f"ppo-{lo}", own), (f"bc-{lo}-dpcm", "dpcm"), (f"ppo-{lo}-dpcm", "dpcm"),
-            (f"ppo-scratch-{lo}-dpcm", "dpcm")]
+            *alloc, (f"ppo-scratch-{lo}-dpcm", "dpcm")]
 
 
 def points(extra: tuple[str, ...] = ()) -> list[tuple[str, str, float | None]]:
@@ -203,6 +204,11 @@ def claims(res: dict, per: dict) -> list[dict]:
             add(f"[{tag}] PPO improves on its clone of greedy (ppo-{lo}{suffix} below bc-{lo}{suffix} on {metric} "
                 "by more than 2 SEM at some budget)", any(m < -2 * e for m, e in gain.values()),
                 "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in gain.items()))
+    diffs = {R: _paired(per, ("ppo-l3-dpcm-alloc", "dpcm-alloc", R), ("greedy-l3", "dpcm-alloc", R), "lqr_cost")
+             for R in res["budgets"]}
+    add("[dpcm-alloc codecs] Target: ppo-l3-dpcm-alloc at or below greedy-l3 on lqr_cost at every budget "
+        "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()),
+        "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
     at4 = [r for r in res["rows"] if r["budget"] == TABLE_BUDGET]
     best = min(at4, key=lambda r: r["lqr_cost"])
     gap = (best["lqr_cost"] / uc - 1) * 100
@@ -278,7 +284,7 @@ def claims_md(cl: list[dict]) -> str:
 
 
 def rate_figure(res: dict, path: Path) -> None:
-    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs (and greedy-l3 over dpcm-alloc),
+    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs (and L3's allocators over dpcm-alloc),
     then each level's kgru codecs;
     the LQR panels also draw the bound, paired like the excess: uc + J_lb(R) − J_uc (all-good regime)."""
     from .plots import DPI, plt
@@ -287,7 +293,8 @@ def rate_figure(res: dict, path: Path) -> None:
     uc = _at(res, "uc", "uc", None)
     R = res["budgets"]
     dpcm = [("equal", "dpcm", "black", "s", "-", "equal"),
-            ("greedy-l3", "dpcm-alloc", "tab:brown", "D", "-", "greedy-l3 + dpcm-alloc")]
+            ("greedy-l3", "dpcm-alloc", "tab:brown", "D", ":", "greedy-l3 + dpcm-alloc"),
+            ("ppo-l3-dpcm-alloc", "dpcm-alloc", "tab:brown", "^", "-", "ppo-l3-dpcm-alloc")]
     kgru = []
     for lv in LEVELS:
         c, lo, own = colour[lv], lv.lower(), level_scheme(lv)
@@ -303,7 +310,7 @@ def rate_figure(res: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    families = ((dpcm, "dpcm (and greedy-l3 + dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
+    families = ((dpcm, "dpcm (and L3 over dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
     for row, (lines, family) in enumerate(families):
         for ax, (m, label) in zip(axes[row], panels):
             for policy, scheme, c, mk, ls, name in lines:

@@ -84,10 +84,12 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
 
 
 # The rate agents: each level cloned from its best classical allocator (equal for L1's reconstruction
-# error, greedy for L2 and L3), then fine-tuned by PPO; over each level's kgru codecs and over dpcm.
+# error, greedy for L2 and L3), then fine-tuned by PPO.
 RATE_TEACHER = {"L1": "equal", "L2": "greedy", "L3": "greedy"}
 RATE_ENV_SLOTS = 64000  # PPO fine-tuning: 4 episodes of 32 environments x 500 slots, after 4 of cloning
 RATE_TUNING = ["--bc-episodes", "4", "--lr", "3e-5", "--ent-coef", "0", "--eval-episodes", "8", "--eval-every", "2"]
+# Over each level's kgru codecs and dpcm at every level; over dpcm-alloc at L3, where it is the best code.
+RATE_CODECS = (("level", ("L1", "L2", "L3")), ("dpcm", ("L1", "L2", "L3")), ("dpcm-alloc", ("L3",)))
 # The paper's recipe (random init, 480 000 slots), shipped as ppo-scratch-l*-dpcm for the record.
 SCRATCH_ENV_SLOTS = 480000
 
@@ -96,7 +98,7 @@ def rate_commands(scratch: bool = False) -> list[list[str]]:
     """The shipped PPO rate agents of paper-multi (budget-conditioned); `scratch`: the paper's-recipe ones too."""
     base = ["train", "rate", "--scenario", "paper-multi", "--level"]
     cmds = [base + [lv, "--codecs", codecs, "--init", RATE_TEACHER[lv], "--steps", str(RATE_ENV_SLOTS), *RATE_TUNING,
-                    "--seed", "1"] for codecs in ("level", "dpcm") for lv in ("L1", "L2", "L3")]
+                    "--seed", "1"] for codecs, levels in RATE_CODECS for lv in levels]
     if scratch:
         cmds += [base + [lv, "--codecs", "dpcm", "--init", "none", "--steps", str(SCRATCH_ENV_SLOTS), "--seed", "1"]
                  for lv in ("L1", "L2", "L3")]

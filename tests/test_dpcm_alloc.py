@@ -81,3 +81,23 @@ def test_dpcm_alloc_runs_where_dpcm_runs():
     ro = sim.rollout(system, pol, rng.draw_tapes(doc_scn, 2, 2, 20), 20)
     assert all(len(w) > 0 for w in ro.codewords)
     assert (ro.bits.sum(-1) * 20 <= 4.0 * 20 + 0.01 * 4.0 * doc_scn.slots + 1e-9).all()  # the guard's slack
+
+
+def test_a_greedy_teacher_scores_bits_with_the_code_it_teaches_over():
+    """A PPO agent over dpcm-alloc clones the greedy that `sim --policy greedy-l3` runs over dpcm-alloc (the code's
+    own model), not greedy's dpcm model, which grants otherwise."""
+    from scc_net.envs import RateVectorEnv
+    from scc_net.policies import Greedy, BETA
+
+    env = RateVectorEnv("paper-multi", "L3", num_envs=4, budget=4.0, codecs="dpcm-alloc", teacher="greedy", horizon=12)
+    env.reset(seed=3)
+    _, ref = assemble.build(env.scn, "dpcm-alloc", "greedy-l3", budget=4.0, horizon=12)
+    dpcm_model = Greedy("L3", env.scn, 4.0, BETA["L3"], 12)
+    differs = False
+    for t in range(12):
+        bad = torch.as_tensor(env.tapes.bad[:, t])
+        obs = sim.observation(env.state, bad)
+        assert torch.equal(env.proposal, ref.act(obs, None)[0])
+        differs |= not torch.equal(env.proposal, dpcm_model.act(obs, None)[0])
+        env.step(env.proposal.numpy())
+    assert differs
