@@ -59,7 +59,7 @@ def evaluate(scn: Scenario, scheme: str, r: int | None, episodes: int, seed: int
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
                 progress: bool = True, jobs: int = 2) -> dict:
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
     from functools import partial
 
     scn, multi = load(SCENARIO), load(MULTI)
@@ -72,8 +72,10 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in classical))  # slow ones first
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
-        done = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce compression", unit="point",
-                         file=sys.stderr, disable=not progress))
+        futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
+        bar = tqdm(as_completed(futures), total=len(todo), desc="reproduce compression", unit="point", file=sys.stderr,
+                   disable=not progress)
+        done = [f.result() for f in bar]
     done.sort(key=lambda pr: order[pr[0]])
     rows = [row for p, row in done if p[0] == SCENARIO]
     multi_rows = [row for p, row in done if p[0] == MULTI]

@@ -103,7 +103,7 @@ def _aided(policy: str) -> bool:
 
 def rate(out: Path, models: Path | None = None, episodes: int = 64, seed: int = 0, progress: bool = True,
          jobs: int = 2, extra: tuple[str, ...] = ()) -> dict:
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
     from functools import partial
 
     scn = load(SCENARIO)
@@ -115,8 +115,10 @@ def rate(out: Path, models: Path | None = None, episodes: int = 64, seed: int = 
     todo = sorted(pts, key=lambda p: (not _aided(p[0]), -(p[2] or 0)))  # slowest first
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
-        rows = list(tqdm(ex.map(run, todo), total=len(todo), desc="reproduce rate", unit="point",
-                         file=sys.stderr, disable=not progress))
+        futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
+        bar = tqdm(as_completed(futures), total=len(todo), desc="reproduce rate", unit="point", file=sys.stderr,
+                   disable=not progress)
+        rows = [f.result() for f in bar]
     rows.sort(key=lambda r: order[(r["policy"], r["scheme"], r["budget"])])
     per = {(r["policy"], r["scheme"], r["budget"]): r.pop("_per") for r in rows}
     uc_cost = per["uc", "uc", None]["lqr_cost"]
