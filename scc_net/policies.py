@@ -118,7 +118,8 @@ class Greedy(RatePolicy):
     the level's loss per bit, while that drop exceeds the penalty β V_t per bit and
     the budget guard allows. The model is the DPCM one: r bits on sensor s convey its
     whitened innovation along the best N_z directions with the Gaussian quantizer's
-    relative error δ_r, i.e. Fisher information Hᵀ(I − M + δ_r I)⁻¹H about x.
+    relative error δ_r, i.e. Fisher information Hᵀ(I − M + δ_r I)⁻¹H about x; a code with a
+    model of its own (`Codec.rate_information`: dpcm-alloc) is scored by that instead (L2, L3).
     Losses: L1 Σ_s E‖y − ŷ‖²/n_y / S (ŷ = 0 when silent), L2 tr Σ_t|t / 8,
     L3 tr(Θ Σ_t|t,ctl) (the LQR cost's share of the estimation error).
     `lookahead` (L2, L3) scores the mean of this slot's loss and the next slot's, were the
