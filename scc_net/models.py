@@ -50,8 +50,9 @@ def skip_scheme(scn: Scenario, level: str) -> str:
     """The classical code a Kalman-aided codec starts from: the better of dpcm and sdp-dpcm on the level's
     own metric, as measured (README, Kalman-aided codecs). With one sensor sdp-dpcm has the lower LQR
     cost (L3), but it codes only the controlled vehicle's block, so dpcm has the lower estimation and
-    reconstruction errors (L1, L2). With several sensors dpcm wins at every level: sdp-dpcm's per-sensor
-    increments are fused as if independent."""
+    reconstruction errors (L1, L2). With several sensors dpcm beats sdp-dpcm at every level: sdp-dpcm's
+    per-sensor increments are fused as if independent. dpcm-alloc (`--base dpcm-alloc`) beats both at high
+    rates and under greedy-l3 on paper-multi, but is not the default: the shipped codecs predate it."""
     return "sdp-dpcm" if scn.S == 1 and level == "L3" else "dpcm"
 
 
