@@ -192,18 +192,17 @@ class Greedy(RatePolicy):
         J += [H.transpose(-1, -2) @ torch.linalg.solve(eye - M + self.delta[r] * eye, H) for r in range(1, MAX_BITS + 1)]
         return torch.stack(J)
 
-    def _code_information(self, s: int, w: torch.Tensor, P: torch.Tensor, H: torch.Tensor, M: torch.Tensor):
+    def _code_information(self, s: int, w: torch.Tensor, x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """What r = 0..6 bits on sensor s are worth: its code's own model where it has one, else dpcm's."""
         own = getattr(self.codecs[s], "rate_information", None) if self.codecs else None
         J = own(w.unsqueeze(-1).expand(-1, self.C[s].shape[0]), P) if own is not None else None
-        return self._information(H, M) if J is None else J
+        return self._information(*self._sensor_model(s, w, x, P)[:2]) if J is None else J
 
     def act(self, obs, state):
         x, P = self._prior(obs)
         w = torch.where(obs.bad, torch.tensor(self.bad, dtype=torch.float64), torch.tensor(self.good, dtype=torch.float64))
-        models = [self._sensor_model(s, w[:, s], x, P) for s in range(len(self.C))]
-        if self.level != "L1":
-            models = [self._code_information(s, w[:, s], P, H, M) for s, (H, M, *_) in enumerate(models)]
+        model = self._sensor_model if self.level == "L1" else self._code_information
+        models = [model(s, w[:, s], x, P) for s in range(len(self.C))]
         info0 = torch.linalg.inv(P)
         B, S = obs.V.shape[0], len(self.C)
         r = torch.zeros(B, S, dtype=torch.int64)

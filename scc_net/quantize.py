@@ -155,27 +155,30 @@ def unpack(data: bytes, n_z: int, r: int) -> np.ndarray:
 # ---------------------------------------------------------------- bit rows: directions of varying bits
 
 
+def _bit_slots(bits: torch.Tensor, width: int, cap: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, J, cap) row position of bit k of direction j (clamped into the row), whether that bit exists
+    (k < bits_j), and its shift (bits_j − 1 − k, MSB first): the layout both `to_bit_row` and `from_bit_row` read."""
+    k = torch.arange(cap)
+    b = bits.unsqueeze(-1)
+    pos = ((torch.cumsum(bits, -1) - bits).unsqueeze(-1) + k).clamp(max=width - 1)
+    return pos.reshape(bits.shape[0], -1), k < b, (b - 1 - k).clamp(min=0)
+
+
 def to_bit_row(idx: torch.Tensor, bits: torch.Tensor, width: int, cap: int) -> torch.Tensor:
     """(B, J) indices of bits (B, J) each (at most `cap`) -> the (B, width) 0/1 row (float64) that holds them
     one after another, MSB first, zero padded: the wire of a code whose directions get different bits."""
-    B = idx.shape[0]
-    k = torch.arange(cap)
-    b = bits.unsqueeze(-1)
-    pos = (torch.cumsum(bits, -1) - bits).unsqueeze(-1) + k
-    bit = (idx.long().unsqueeze(-1) >> (b - 1 - k).clamp(min=0)) & 1
-    row = torch.zeros(B, width, dtype=torch.int64)
-    row.scatter_add_(1, pos.clamp(max=width - 1).reshape(B, -1), torch.where(k < b, bit, 0).reshape(B, -1))
+    pos, valid, shift = _bit_slots(bits, width, cap)
+    bit = (idx.long().unsqueeze(-1) >> shift) & 1
+    row = torch.zeros(idx.shape[0], width, dtype=torch.int64)
+    row.scatter_add_(1, pos, torch.where(valid, bit, 0).reshape(pos.shape))
     return row.to(torch.float64)
 
 
 def from_bit_row(q: torch.Tensor, bits: torch.Tensor, cap: int) -> torch.Tensor:
     """Inverse of `to_bit_row`: the (B, J) indices (float64) of a (B, width) bit row."""
-    B, J = bits.shape
-    k = torch.arange(cap)
-    b = bits.unsqueeze(-1)
-    pos = ((torch.cumsum(bits, -1) - bits).unsqueeze(-1) + k).clamp(max=q.shape[1] - 1)
-    bit = q.long().gather(1, pos.reshape(B, -1)).reshape(B, J, cap)
-    return torch.where(k < b, bit << (b - 1 - k).clamp(min=0), 0).sum(-1).to(torch.float64)
+    pos, valid, shift = _bit_slots(bits, q.shape[1], cap)
+    bit = q.long().gather(1, pos).reshape(valid.shape)
+    return torch.where(valid, bit << shift, 0).sum(-1).to(torch.float64)
 
 
 def pack_bit_rows(q: np.ndarray, n_bits: np.ndarray) -> list[bytes]:
