@@ -1,4 +1,4 @@
-"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc|sdp-dpcm` builds for one sensor."""
+"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm` builds for one sensor."""
 from __future__ import annotations
 
 from typing import Any
@@ -7,7 +7,8 @@ from .codecs import DPCM, PCA, Codec, Silent, Uncompressed
 from .scenario import Scenario
 from .sdp_dpcm import SDPDPCM
 
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "sdp-dpcm")
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
+ALLOC_LEVEL = {"dpcm-alloc": "L3", "dpcm-alloc-l1": "L1", "dpcm-alloc-l2": "L2"}  # the error each one's bits serve
 
 
 def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
@@ -17,8 +18,10 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return Uncompressed(sen.n_y)
     if scheme == "none":
         return Silent(sen.n_y)
-    if scheme in ("dpcm", "dpcm-alloc"):
-        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, allocate=scheme == "dpcm-alloc")
+    if scheme == "dpcm":
+        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
+    if scheme in ALLOC_LEVEL:
+        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, allocate=True, level=ALLOC_LEVEL[scheme])
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
     if scheme == "sdp-dpcm":

@@ -308,10 +308,15 @@ class DPCM(PredictiveCodec):
     eigenvalues λ_j (what coefficient j removes from the Θ̄-weighted error; the whitened
     coefficients are independent, so these add): N_z = 1 no longer means one number a slot.
     Directions without bits drop out of D in Λ; δ_r becomes diag δ_b.
+
+    `level` picks the error the directions and bits serve, the paper's three (`dpcm-alloc-l1`, `-l2`,
+    `dpcm-alloc` is L3): L3 the Θ̄-weighted state error above; L2 the state error itself, Θ̄ = I/8
+    (est_mse); L1 the reconstruction of y, whose error L(e − D ĉ) weighs whitened directions by LᵀL
+    (rec_mse), in place of G Θ̄ Gᵀ.
     """
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1,
-                 allocate: bool = False):
+                 allocate: bool = False, level: str = "L3"):
         super().__init__(C.shape[0], n_z)
         self.C = torch.as_tensor(C)
         self.m = plant.t
@@ -324,9 +329,12 @@ class DPCM(PredictiveCodec):
         self.width = n_z * MAX_BITS
         # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
         # vehicle plus a small MSE term so the other directions still get refined.
+        if level not in ("L1", "L2", "L3"):
+            raise ValueError(f"level: expected L1, L2 or L3, got {level!r}")
+        self.level = level
         theta = np.zeros((8, 8))
         theta[:4, :4] = plant.theta / np.trace(plant.theta)
-        self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8)
+        self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8 if level == "L3" else np.eye(8) / 8)
 
     downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
 
@@ -356,7 +364,8 @@ class DPCM(PredictiveCodec):
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
         Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
         G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
-        lam, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
+        Q = L.transpose(-1, -2) @ L if self.level == "L1" else G @ self.weight @ G.transpose(-1, -2)
+        lam, U = torch.linalg.eigh(Q)
         D, lam = U[:, :, -self.n_c:], lam[:, -self.n_c:]
         if self.allocate:
             D, lam = D.flip(-1), lam.flip(-1).clamp(min=0.0)  # strongest first

@@ -43,17 +43,21 @@ def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
 
 
-SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "sdp-dpcm")
+SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
 
 
 def skip_scheme(scn: Scenario, level: str) -> str:
-    """The classical code a Kalman-aided codec starts from: the better of dpcm and sdp-dpcm on the level's
-    own metric, as measured (README, Kalman-aided codecs). With one sensor sdp-dpcm has the lower LQR
-    cost (L3), but it codes only the controlled vehicle's block, so dpcm has the lower estimation and
-    reconstruction errors (L1, L2). With several sensors dpcm beats sdp-dpcm at every level: sdp-dpcm's
-    per-sensor increments are fused as if independent. dpcm-alloc (`--base dpcm-alloc`) beats both at high
-    rates and under greedy-l3 on paper-multi, but is not the default: the shipped codecs predate it."""
-    return "sdp-dpcm" if scn.S == 1 and level == "L3" else "dpcm"
+    """The classical code a Kalman-aided codec starts from: the best one on the level's own metric, as
+    measured (README, Kalman-aided codecs). With one sensor that is sdp-dpcm at L3 (LQR cost), and at L1
+    and L2 the dpcm-alloc whose bits serve that level's error (rec_mse, est_mse): lower than dpcm's at
+    every rate, where sdp-dpcm codes only the controlled vehicle's block. With several sensors dpcm, which
+    beats sdp-dpcm at every level (sdp-dpcm's per-sensor increments are fused as if independent).
+    dpcm-alloc-l2 has the lower est_mse there too, and dpcm-alloc the lower cost under greedy-l3, but
+    paper-multi's shipped codecs and the rate agents trained over them predate both, so dpcm stays its
+    default (`--base` picks another)."""
+    if scn.S > 1:
+        return "dpcm"
+    return {"L1": "dpcm-alloc-l1", "L2": "dpcm-alloc-l2", "L3": "sdp-dpcm"}[level]
 
 
 def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,

@@ -193,7 +193,7 @@ class TrainConfig:
     rates: tuple[int, ...] | None = None  # bits per element drawn for training episodes (None: 1..6)
     init: str = "auto"  # auto | none | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
-    base: str | None = None  # kgru/kae: the skip path, dpcm | sdp-dpcm (None: `models.skip_scheme`)
+    base: str | None = None  # kgru/kae: the skip path, `models.SKIP_SCHEMES` (None: `models.skip_scheme`)
     burn_in: int | None = None  # most slots before the window (None: anywhere in the episode for gru/ae, 50 for kgru/kae)
 
     def __post_init__(self) -> None:

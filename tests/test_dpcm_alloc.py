@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from scc_net import assemble, quantize, rng, scenario, sim
 from scc_net.classical import make_codec
+from scc_net.codecs import DPCM
 from scc_net.scenario import MAX_BITS
 
 torch.set_num_threads(1)
@@ -51,12 +52,16 @@ def test_bit_rows_round_trip_and_reject_damage(data, J):
             quantize.unpack_bit_row(wire[:-1] + bytes([wire[-1] | 1]), n, width)
 
 
+ALLOC = ["dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2"]
+
+
+@pytest.mark.parametrize("scheme", ALLOC)
 @pytest.mark.parametrize("preset", ["paper-single", "paper-multi"])
-def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(preset):
+def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(preset, scheme):
     """N_z r bits a slot, over at most min(n_y, 8, 6 N_z) directions; and `rate_information` (what greedy scores)
     is exactly the information the decoder hands the fusion, Cᵀ Λ C, for every r."""
     scn = scenario.load(preset)
-    codec = make_codec("dpcm-alloc", scn, 0)
+    codec = make_codec(scheme, scn, 0)
     B = 5
     g = torch.Generator().manual_seed(1)
     A = torch.randn(B, 8, 8, generator=g, dtype=torch.float64)
@@ -70,6 +75,47 @@ def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(p
         assert slot.bits.shape == (B, codec.n_c) and (slot.bits.sum(-1) == codec.n_z * r).all()
         if r:
             torch.testing.assert_close(codec.C.T @ slot.model.prec @ codec.C, J[r], rtol=1e-9, atol=1e-12)
+
+
+def _slot_errors(scn, scheme, P, r, n=4000):
+    """One slot coded from the prior N(0, P) on n draws (the same draws for every scheme): the mean
+    reconstruction error ‖y − ŷ‖², and the state error e = x − x̂ after the fusion's update with what the
+    decoder hands it, ‖e‖² and eᵀ Θ̄ e (dpcm-alloc's control weight)."""
+    codec = make_codec(scheme, scn, 0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(n, 8, generator=g, dtype=torch.float64) @ torch.linalg.cholesky(P).T
+    w = torch.ones(n, codec.n_y, dtype=torch.float64)
+    y = x @ codec.C.T + torch.randn(n, codec.n_y, generator=g, dtype=torch.float64)
+    zero, rr = torch.zeros(n, 8, dtype=torch.float64), torch.full((n,), r)
+    state = (zero, P.expand(n, 8, 8), zero)
+    q, _ = codec.encode(y, w, rr, state)
+    codec.replica = None  # decode from the codeword alone
+    d, _ = codec.decode(q, w, rr, state)
+    P_post = torch.linalg.inv(torch.linalg.inv(P) + codec.C.T @ d.precision[0] @ codec.C)
+    e = x - (d.y_hat @ d.precision[0] @ codec.C) @ P_post.T
+    theta = make_codec("dpcm-alloc", scn, 0).weight
+    return {"L1": ((y - d.y_hat) ** 2).sum(-1).mean(), "L2": (e * e).sum(-1).mean(),
+            "L3": ((e @ theta) * e).sum(-1).mean()}
+
+
+@pytest.mark.parametrize("preset,r", [("paper-single", 2), ("paper-single", 4), ("paper-multi", 4)])
+def test_each_level_spends_its_bits_on_its_own_error(preset, r):
+    """The paper's three levels as classical codes: on the same draws, dpcm-alloc-l1 reconstructs y best,
+    dpcm-alloc-l2 estimates the state best, dpcm-alloc (L3) has the lowest control-weighted error; and each
+    beats dpcm, which sends r bits on each of the top N_z control directions, on its own error."""
+    scn = scenario.load(preset)
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(8, 8, generator=g, dtype=torch.float64)
+    P = A @ A.T / 8 + 0.1 * torch.eye(8, dtype=torch.float64)
+    errs = {s: _slot_errors(scn, s, P, r) for s in ["dpcm"] + ALLOC}
+    for level, own in (("L1", "dpcm-alloc-l1"), ("L2", "dpcm-alloc-l2"), ("L3", "dpcm-alloc")):
+        best = min(errs, key=lambda s: float(errs[s][level]))
+        assert best == own, (level, {s: float(e[level]) for s, e in errs.items()})
+
+
+def test_an_unknown_level_is_refused_by_name():
+    with pytest.raises(ValueError, match="level: expected L1, L2 or L3, got 'L4'"):
+        DPCM(np.eye(8), 1, scenario.load("paper-single").plant(), 1.0, allocate=True, level="L4")
 
 
 def test_dpcm_alloc_runs_where_dpcm_runs():

@@ -38,7 +38,8 @@ def _run(scn, codecs, pol, tapes, T):
 
 @pytest.mark.parametrize("preset,base,pol", [
     ("paper-single", "sdp-dpcm", Fixed(1, 1)),
-    ("paper-single", "dpcm", Fixed(2, 1)),
+    ("paper-single", "dpcm-alloc-l1", Fixed(2, 1)),  # the default skip paths at L1 and L2 (`models.skip_scheme`)
+    ("paper-single", "dpcm-alloc-l2", Fixed(1, 1)),
     ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
     ("paper-multi", "dpcm-alloc", Equal(8.0, [1] * 4)),  # its coefficients are its directions, not N_z
 ])
@@ -144,7 +145,10 @@ def test_closed_loop_training_step_lowers_its_own_loss(level, arch):
     the gradient through decoder, straight-through quantizer, Kalman filter and plant points the right way.
     (From the skip path itself, gains are small and noisy: README, Kalman-aided codecs.)"""
     scn = training_scenario(load("paper-single"), 0)
-    codec = _perturbed(KalmanAided(make_codec(models.skip_scheme(scn, level), scn, 0), recurrent=models.ARCHS[arch]))
+    # Spoiled by heads of std 0.2: at 0.5 the many 1-2-bit coefficients of the dpcm-alloc skip paths (L1, L2)
+    # flip so often that 8 steps of a rough, straight-through landscape prove little either way.
+    codec = _perturbed(KalmanAided(make_codec(models.skip_scheme(scn, level), scn, 0), recurrent=models.ARCHS[arch]),
+                       std=0.2)
     r = random_rates(16, torch.Generator().manual_seed(0))
     loss = lambda: loop_loss(level, codec, scn, 5, 16, 30, r, burn_in=10)  # noqa: E731
     with torch.no_grad():

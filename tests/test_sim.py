@@ -70,7 +70,7 @@ def test_tapes_of_an_episode_do_not_depend_on_the_batch(single):
 
 
 @pytest.mark.parametrize("preset,scheme", [("paper-multi", "dpcm"), ("paper-multi", "pca"), ("paper-single", "uc"),
-                                           ("paper-single", "dpcm-alloc")])
+                                           ("paper-single", "dpcm-alloc-l1")])
 def test_batched_equals_one_at_a_time(preset, scheme):
     scn = scenario.load(preset)
     slots = 30
