@@ -9,6 +9,7 @@ from .sdp_dpcm import SDPDPCM
 
 SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
 ALLOC_LEVEL = {"dpcm-alloc": "L3", "dpcm-alloc-l1": "L1", "dpcm-alloc-l2": "L2"}  # the error each one's bits serve
+ALLOC_SCHEME = {lv: scheme for scheme, lv in ALLOC_LEVEL.items()}  # level -> its own dpcm-alloc
 
 
 def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:

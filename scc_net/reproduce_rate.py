@@ -3,11 +3,14 @@
 On paper-multi, for R ∈ {2, 4, 8, 12, 16} bits per slot, every policy runs on the same
 noise (seed streams keyed by seed and episode), with
     uc                         uncompressed, no budget (the reference)
-    equal × codecs             equal split, with dpcm, dpcm-alloc, each level's kGRU-AE and the paper's GRU-AE
-    greedy-l1..3 × codecs      drift-plus-penalty on a Kalman model, no learning (dpcm, dpcm-alloc, kgru-l*)
-    bc-l1..3[-dpcm]            the PPO runs' clones of greedy, before any PPO
-    ppo-l1..3[-dpcm]           the shipped agents: over their level's kgru codecs (the paper's
-                               pairing), and -dpcm over dpcm; ppo-l3-dpcm-alloc over dpcm-alloc
+    equal × codecs             equal split, with dpcm, dpcm-alloc(-l1, -l2), each level's kGRU-AE and the paper's
+                               GRU-AE
+    greedy-l1..3 × codecs      drift-plus-penalty on a Kalman model, no learning (dpcm, dpcm-alloc, the level's
+                               own dpcm-alloc, kgru-l*)
+    bc-l1..3[-…]               the PPO runs' clones of greedy (equal at L1), before any PPO
+    ppo-l1..3[-…]              the shipped agents: over their level's kgru codecs (the paper's
+                               pairing), -dpcm over dpcm, and over the level's own dpcm-alloc
+                               (ppo-l1-dpcm-alloc-l1, ppo-l2-dpcm-alloc-l2, ppo-l3-dpcm-alloc)
     ppo-scratch-l1..3-dpcm     the paper's recipe (random init), for the record
     --policy P                 any other policy (a user's class), with dpcm
 Writes into --out: rate.json / rate.md (every point, with its distance to the bound in bits),
@@ -28,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from .bound import bits_to_bound, lower_bound, steady_state
+from .classical import ALLOC_SCHEME
 from .envs import level_scheme
 from .scenario import Scenario, load
 from .assemble import build
@@ -45,21 +49,29 @@ def paper_scheme(level: str) -> str:
     return f"gru-{level.lower()}"
 
 
+# The three families of shipped agents: tag -> level -> (agent name suffix, the codecs it runs over).
+FAMILIES = {
+    "each level's kgru codecs": {lv: ("", level_scheme(lv)) for lv in LEVELS},
+    "dpcm codecs": {lv: ("-dpcm", "dpcm") for lv in LEVELS},
+    "each level's dpcm-alloc codes": {lv: ("-" + ALLOC_SCHEME[lv], ALLOC_SCHEME[lv]) for lv in LEVELS},
+}
+
+
 def agents(level: str) -> list[tuple[str, str]]:
     """(policy, scheme) of a level's trained agents and their clones of greedy, as shipped."""
-    lo, own = level.lower(), level_scheme(level)
-    alloc = [(f"bc-{lo}-dpcm-alloc", "dpcm-alloc"), (f"ppo-{lo}-dpcm-alloc", "dpcm-alloc")] if level == "L3" else []
-    return [(f"bc-{lo}", own), (f"ppo-{lo}", own), (f"bc-{lo}-dpcm", "dpcm"), (f"ppo-{lo}-dpcm", "dpcm"),
-            *alloc, (f"ppo-scratch-{lo}-dpcm", "dpcm")]
+    lo = level.lower()
+    return [(f"{kind}-{lo}{suffix}", scheme) for suffix, scheme in (f[level] for f in FAMILIES.values())
+            for kind in ("bc", "ppo")] + [(f"ppo-scratch-{lo}-dpcm", "dpcm")]
 
 
 def points(extra: tuple[str, ...] = ()) -> list[tuple[str, str, float | None]]:
     """(policy, scheme, R) of every evaluation."""
     pts: list[tuple[str, str, float | None]] = [("uc", "uc", None)]
     for R in BUDGETS:
-        pts += [("equal", "dpcm", R), ("equal", "dpcm-alloc", R)]
+        pts += [("equal", "dpcm", R)] + [("equal", ALLOC_SCHEME[lv], R) for lv in ("L3", "L1", "L2")]
         pts += [("equal", f(lv), R) for f in (level_scheme, paper_scheme) for lv in LEVELS]
-        pts += [(f"greedy-{lv.lower()}", s, R) for lv in LEVELS for s in ("dpcm", "dpcm-alloc", level_scheme(lv))]
+        pts += [(f"greedy-{lv.lower()}", s, R) for lv in LEVELS
+                for s in dict.fromkeys(("dpcm", "dpcm-alloc", ALLOC_SCHEME[lv], level_scheme(lv)))]
         pts += [(pol, s, R) for lv in LEVELS for pol, s in agents(lv)]
         pts += [(pol, "dpcm", R) for pol in extra]
     return pts
@@ -169,48 +181,42 @@ def claims(res: dict, per: dict) -> list[dict]:
         out.append({"claim": claim, "holds": bool(holds), "detail": detail})
 
     bad = _bad(res)
-    for suffix, tag in (("", "each level's kgru codecs"), ("-dpcm", "dpcm codecs")):
-        sch = {lv: level_scheme(lv) if not suffix else "dpcm" for lv in LEVELS}
-        ppo = {lv: _at(res, f"ppo-{lv.lower()}{suffix}", sch[lv]) for lv in LEVELS}
+    for tag, fam in FAMILIES.items():
+        sch = {lv: scheme for lv, (_, scheme) in fam.items()}
+        name = {lv: f"ppo-{lv.lower()}{suffix}" for lv, (suffix, _) in fam.items()}
+        ppo = {lv: _at(res, name[lv], sch[lv]) for lv in LEVELS}
         J = {lv: ppo[lv]["lqr_cost"] for lv in LEVELS}
         gap = (J["L3"] / uc - 1) * 100
         add(f"[{tag}] R = 4: L3's LQR cost within 33% of uncompressed (paper 33.0%)", gap <= 33.0,
-            f"ppo-l3{suffix} {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%" + _diverged(J["L3"], uc))
+            f"{name['L3']} {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%" + _diverged(J["L3"], uc))
         for lv, paper in (("L1", 71.5), ("L2", 14.1)):
             red = (1 - J["L3"] / J[lv]) * 100
             stable = max(J["L3"], J[lv]) <= DIVERGED * uc  # comparing two diverged loops says nothing
             add(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)",
-                stable and red >= paper, f"ppo-l3{suffix} {J['L3']:.4g} vs ppo-{lv.lower()}{suffix} {J[lv]:.4g}: "
+                stable and red >= paper, f"{name['L3']} {J['L3']:.4g} vs {name[lv]} {J[lv]:.4g}: "
                 f"{red:.1f}% below" + _diverged(max(J["L3"], J[lv]), uc))
         share = {lv: np.array(ppo[lv]["alloc"]) for lv in LEVELS}  # (segments, S)
         ctl = share["L3"][:, :2].sum() / max(share["L3"].sum(), 1e-12) * 100
         add(f"[{tag}] L3 gives nearly all bits (>= 90%) to sensors 1-2 (paper 97%)", ctl >= 90,
-            f"{ctl:.1f}% of ppo-l3{suffix}'s bits go to sensors 1-2")
+            f"{ctl:.1f}% of {name['L3']}'s bits go to sensors 1-2")
         good = share["L2"][~bad].sum() / max(share["L2"].sum(), 1e-12) * 100
         add(f"[{tag}] L2 favours sensors in the good state (> 50% of bits; paper 76%)", good > 50,
-            f"{good:.1f}% of ppo-l2{suffix}'s bits go to good-state sensors")
+            f"{good:.1f}% of {name['L2']}'s bits go to good-state sensors")
         spread = {lv: float(share[lv].mean(0).std()) for lv in LEVELS}
         add(f"[{tag}] L1 spreads bits most evenly across sensors (least std of the average per sensor)",
             spread["L1"] < min(spread["L2"], spread["L3"]),
             ", ".join(f"{lv} {v:.2f}" for lv, v in spread.items()) + " bits")
         for lv, rival, metric in (("L3", "greedy-l3", "lqr_cost"), ("L2", "greedy-l2", "est_mse"),
                                   ("L1", "equal", "rec_mse")):
-            lo = lv.lower()
-            diffs = {R: _paired(per, (f"ppo-{lo}{suffix}", sch[lv], R), (rival, sch[lv], R), metric)
-                     for R in res["budgets"]}
-            add(f"[{tag}] Target: ppo-{lo}{suffix} at or below {rival} on {metric} at every budget "
+            clone = "bc" + name[lv][3:]
+            diffs = {R: _paired(per, (name[lv], sch[lv], R), (rival, sch[lv], R), metric) for R in res["budgets"]}
+            add(f"[{tag}] Target: {name[lv]} at or below {rival} on {metric} at every budget "
                 "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()),
                 "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
-            gain = {R: _paired(per, (f"ppo-{lo}{suffix}", sch[lv], R), (f"bc-{lo}{suffix}", sch[lv], R), metric)
-                    for R in res["budgets"]}
-            add(f"[{tag}] PPO improves on its clone of greedy (ppo-{lo}{suffix} below bc-{lo}{suffix} on {metric} "
+            gain = {R: _paired(per, (name[lv], sch[lv], R), (clone, sch[lv], R), metric) for R in res["budgets"]}
+            add(f"[{tag}] PPO improves on its clone of greedy ({name[lv]} below {clone} on {metric} "
                 "by more than 2 SEM at some budget)", any(m < -2 * e for m, e in gain.values()),
                 "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in gain.items()))
-    diffs = {R: _paired(per, ("ppo-l3-dpcm-alloc", "dpcm-alloc", R), ("greedy-l3", "dpcm-alloc", R), "lqr_cost")
-             for R in res["budgets"]}
-    add("[dpcm-alloc codecs] Target: ppo-l3-dpcm-alloc at or below greedy-l3 on lqr_cost at every budget "
-        "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()),
-        "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
     at4 = [r for r in res["rows"] if r["budget"] == TABLE_BUDGET]
     best = min(at4, key=lambda r: r["lqr_cost"])
     gap = (best["lqr_cost"] / uc - 1) * 100
@@ -266,10 +272,11 @@ def allocation_md(res: dict) -> str:
     segs = res["segments"]
     head = " | ".join(f"Scen. {i + 1} [{'/'.join(st[0] for st in seg)}]" for i, seg in enumerate(segs))
     lines = [f"# Average bits per sensor at R = {TABLE_BUDGET:g} ({res['episodes']} episodes)", ""]
-    for title, pick in (("ppo over each level's kgru codecs", lambda lv: (f"ppo-{lv.lower()}", level_scheme(lv))),
-                        ("ppo over dpcm", lambda lv: (f"ppo-{lv.lower()}-dpcm", "dpcm")),
-                        ("greedy over dpcm", lambda lv: (f"greedy-{lv.lower()}", "dpcm")),
-                        ("the paper's recipe (ppo-scratch) over dpcm", lambda lv: (f"ppo-scratch-{lv.lower()}-dpcm", "dpcm"))):
+    blocks = [(f"ppo over {tag}", lambda lv, fam=fam: (f"ppo-{lv.lower()}{fam[lv][0]}", fam[lv][1]))
+              for tag, fam in FAMILIES.items()]
+    blocks += [("greedy over dpcm", lambda lv: (f"greedy-{lv.lower()}", "dpcm")),
+               ("the paper's recipe (ppo-scratch) over dpcm", lambda lv: (f"ppo-scratch-{lv.lower()}-dpcm", "dpcm"))]
+    for title, pick in blocks:
         lines += [f"## {title}", "", f"| level | sensor | {head} |", "|---|---|" + "---|" * len(segs)]
         for lv in LEVELS:
             a = np.array(_at(res, *pick(lv))["alloc"])
@@ -286,20 +293,21 @@ def claims_md(cl: list[dict]) -> str:
 
 
 def rate_figure(res: dict, path: Path) -> None:
-    """Two rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs (and L3's allocators over dpcm-alloc),
-    then each level's kgru codecs;
+    """Three rows of (reconstruction, estimation, LQR cost) against R: dpcm codecs, each level's dpcm-alloc code,
+    each level's kgru codecs;
     the LQR panels also draw the bound, paired like the excess: uc + J_lb(R) − J_uc (all-good regime)."""
     from .plots import DPI, plt
 
     colour = {"L1": "tab:blue", "L2": "tab:orange", "L3": "tab:green"}
     uc = _at(res, "uc", "uc", None)
     R = res["budgets"]
-    dpcm = [("equal", "dpcm", "black", "s", "-", "equal"),
-            ("greedy-l3", "dpcm-alloc", "tab:brown", "D", ":", "greedy-l3 + dpcm-alloc"),
-            ("ppo-l3-dpcm-alloc", "dpcm-alloc", "tab:brown", "^", "-", "ppo-l3-dpcm-alloc")]
-    kgru = []
+    dpcm = [("equal", "dpcm", "black", "s", "-", "equal")]
+    kgru, alloc = [], []
     for lv in LEVELS:
-        c, lo, own = colour[lv], lv.lower(), level_scheme(lv)
+        c, lo, own, a = colour[lv], lv.lower(), level_scheme(lv), ALLOC_SCHEME[lv]
+        alloc += [(f"ppo-{lo}-{a}", a, c, "^", "-", f"ppo-{lo}-{a}"),
+                  (f"greedy-{lo}", a, c, "x", ":", f"greedy-{lo} + {a}"),
+                  ("equal", a, c, "o", "--", f"equal + {a}")]
         dpcm += [(f"ppo-{lo}-dpcm", "dpcm", c, "^", "-", f"ppo-{lo}-dpcm"),
                  (f"greedy-{lo}", "dpcm", c, "x", ":", f"greedy-{lo}"),
                  (f"ppo-scratch-{lo}-dpcm", "dpcm", c, "v", "--", f"ppo-scratch-{lo}-dpcm (paper's recipe)")]
@@ -309,10 +317,10 @@ def rate_figure(res: dict, path: Path) -> None:
     grid = np.array(res["bound"]["rates"])
     keep = (grid >= min(R)) & (grid <= max(R))
     bound = uc["lqr_cost"] + np.array(res["bound"]["J_lb"])[keep] - res["bound"]["J_uc"]
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8.4))
+    fig, axes = plt.subplots(3, 3, figsize=(15, 12.6))
     panels = (("rec_mse", "reconstruction error  E‖y − ŷ‖²/N_y"), ("est_mse", "estimation error  E‖x − x̂‖²/8"),
               ("lqr_cost", "LQR cost per slot"))
-    families = ((dpcm, "dpcm (and L3 over dpcm-alloc)"), (kgru, "each level's kGRU-AE (models/)"))
+    families = ((dpcm, "dpcm"), (alloc, "each level's dpcm-alloc code"), (kgru, "each level's kGRU-AE (models/)"))
     for row, (lines, family) in enumerate(families):
         for ax, (m, label) in zip(axes[row], panels):
             for policy, scheme, c, mk, ls, name in lines:

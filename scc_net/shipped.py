@@ -88,8 +88,10 @@ def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | Non
 RATE_TEACHER = {"L1": "equal", "L2": "greedy", "L3": "greedy"}
 RATE_ENV_SLOTS = 64000  # PPO fine-tuning: 4 episodes of 32 environments x 500 slots, after 4 of cloning
 RATE_TUNING = ["--bc-episodes", "4", "--lr", "3e-5", "--ent-coef", "0", "--eval-episodes", "8", "--eval-every", "2"]
-# Over each level's kgru codecs and dpcm at every level; over dpcm-alloc at L3, where it is the best code.
-RATE_CODECS = (("level", ("L1", "L2", "L3")), ("dpcm", ("L1", "L2", "L3")), ("dpcm-alloc", ("L3",)))
+# Over each level's kgru codecs and dpcm at every level; and over each level's own dpcm-alloc, the code whose
+# bits serve that level's error (dpcm-alloc-l1 / -l2 / dpcm-alloc).
+RATE_CODECS = (("level", ("L1", "L2", "L3")), ("dpcm", ("L1", "L2", "L3")), ("dpcm-alloc", ("L3",)),
+               ("dpcm-alloc-l2", ("L2",)), ("dpcm-alloc-l1", ("L1",)))
 # The paper's recipe (random init, 480 000 slots), shipped as ppo-scratch-l*-dpcm for the record.
 SCRATCH_ENV_SLOTS = 480000
 

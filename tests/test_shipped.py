@@ -1,0 +1,43 @@
+"""The shipped checkpoints are what `scc_net/shipped.py` says trained them: every command there has a card in
+models/ that records exactly that command, and every agent `reproduce rate` evaluates is on disk."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scc_net import reproduce_rate, shipped
+from scc_net.models import DEFAULT_MODELS
+from scc_net.ppo import agent_name
+
+
+def _recorded(card, cmd: list[str]) -> bool:
+    return json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " ")
+
+
+@pytest.mark.parametrize("cmd", [c for ch in shipped.chains("all") for c in ch], ids=lambda c: " ".join(c[3:10:2]))
+def test_every_codec_command_has_its_card(cmd):
+    scn, k, arch, level = cmd[3:10:2]
+    card = DEFAULT_MODELS / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
+    assert card.is_file() and _recorded(card, cmd), card
+
+
+@pytest.mark.parametrize("cmd", shipped.rate_commands(scratch=True), ids=lambda c: " ".join(c[5:8] + c[9:10]))
+def test_every_rate_command_has_its_agent(cmd):
+    name = agent_name(cmd[5], cmd[cmd.index("--codecs") + 1], cmd[cmd.index("--init") + 1])
+    card = DEFAULT_MODELS / "paper-multi" / name / "agent.json"
+    assert card.is_file(), card
+    if "init" not in json.loads(card.read_text())["config"]:
+        # The paper's-recipe agents predate --init, when a random init was the only one: the same command.
+        i = cmd.index("--init")
+        assert cmd[i + 1] == "none"
+        cmd = cmd[:i] + cmd[i + 2:]
+    assert _recorded(card, cmd), card
+
+
+@pytest.mark.parametrize("level", reproduce_rate.LEVELS)
+def test_every_agent_reproduce_rate_evaluates_is_shipped(level):
+    for policy, _ in reproduce_rate.agents(level):
+        kind, _, rest = policy.partition("-")
+        weights = "clone.pt" if kind == "bc" else "agent.pt"
+        assert (DEFAULT_MODELS / "paper-multi" / ("ppo-" + rest) / weights).is_file(), policy
