@@ -1,4 +1,5 @@
-"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm` builds for one sensor."""
+"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm` builds
+for one sensor."""
 from __future__ import annotations
 
 from typing import Any

@@ -42,7 +42,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=None, metavar="P",
                    help=f"rate policy: {', '.join(POLICIES)} (drift-plus-penalty on a Kalman model), a trained "
                         "agent in --models (ppo-l1..3 over their level's kgru codecs, ppo-l1..3-dpcm over dpcm, "
-                        "ppo-l1-dpcm-alloc-l1, ppo-l2-dpcm-alloc-l2 and ppo-l3-dpcm-alloc over their level's dpcm-alloc, "
+                        "ppo-l1-dpcm-alloc-l1, ppo-l2-dpcm-alloc-l2 and ppo-l3-dpcm-alloc over their level's "
+                        "dpcm-alloc, "
                         "bc-… the same runs' clones of their classical teacher before PPO, ppo-scratch-l1..3-dpcm "
                         "the paper's recipe), or your own RatePolicy class as "
                         "package.module:ClassName (default: fixed with --rate, equal with --budget)")

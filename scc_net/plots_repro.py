@@ -19,8 +19,8 @@ STYLE = {  # scheme -> (colour, marker, linestyle)
     "kae-l1": ("tab:cyan", "P", "--"), "kae-l2": ("gold", "P", "--"), "kae-l3": ("tab:olive", "P", "--"),
     "kgru-l1": ("navy", "*", "-"), "kgru-l2": ("darkorange", "*", "-"), "kgru-l3": ("darkgreen", "*", "-"),
 }
-CONTENDERS = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "kae-l1", "kae-l2", "kae-l3", "kgru-l1", "kgru-l2",
-              "kgru-l3")
+CONTENDERS = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "kae-l1", "kae-l2", "kae-l3",
+              "kgru-l1", "kgru-l2", "kgru-l3")
 
 
 def compression_figure(res: dict, path: Path) -> None:

@@ -29,14 +29,14 @@ from .assemble import build
 from .sim import evaluate as run_heldout
 
 SCENARIO = "paper-single"
-RATED = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm") + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
+CLASSICAL = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
+RATED = CLASSICAL + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
 COMPRESSED = RATED
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
 # paper-multi: every sensor's codec of one scheme in the four-sensor loop, `equal` allocation.
 MULTI = "paper-multi"
-MULTI_SCHEMES = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2",
-                 "kgru-l3")
+MULTI_SCHEMES = CLASSICAL[1:] + ("gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
 MULTI_BUDGETS = (2, 4, 8, 16)
 FAMILIES = {"paper": ("gru", "ae", "GRU-AE", "AE"), "kalman-aided": ("kgru", "kae", "kGRU-AE", "kAE")}
 
@@ -68,8 +68,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         (SCENARIO, s, r, None) for s in RATED for r in range(1, MAX_BITS + 1)]
     points += [(MULTI, "uc", 0, None)] + [(MULTI, s, None, float(R)) for s in MULTI_SCHEMES for R in MULTI_BUDGETS]
     order = {p: i for i, p in enumerate(points)}
-    classical = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "pca")
-    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in classical))  # slow ones first
+    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in CLASSICAL))  # slow ones first
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
         futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
@@ -157,13 +156,11 @@ def claims(res: dict) -> list[dict]:
             ok = [_at(res, f"{rec}-{lv}", b)["lqr_cost"] <= 2 * uc for b in bits]
             add(f"[{fam}] {REC}-{lv.upper()} stable: LQR cost within 2x of uncompressed at every rate", ok,
                 ", ".join(f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)['lqr_cost']:.4g}" for b in bits))
-    classical = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
     for lv, m in LEVEL_METRIC.items():
-        own = {"l1": "dpcm-alloc-l1", "l2": "dpcm-alloc-l2", "l3": "sdp-dpcm"}[lv]
-        best = [min(classical, key=lambda s: _at(res, s, b)[m]) for b in bits]
-        add(f"[classical] the paper's levels as classical codes: {own} has the lowest {m} of the classical codes",
-            [x == own for x in best], ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best)))
-        skip = skip_scheme(load(SCENARIO), lv.upper())
+        skip = skip_scheme(load(SCENARIO), lv.upper())  # the level's own classical code
+        best = [min(CLASSICAL, key=lambda s: _at(res, s, b)[m]) for b in bits]
+        add(f"[classical] the paper's levels as classical codes: {skip} has the lowest {m} of the classical codes",
+            [x == skip for x in best], ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best)))
         for arch in ("kgru", "kae"):
             mine = [_at(res, f"{arch}-{lv}", b)[m] for b in bits]
             add(f"Floor: {arch}-{lv} at or below its skip path {skip} on {m} at every rate",
