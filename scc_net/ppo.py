@@ -142,8 +142,11 @@ class PPOPolicy(RatePolicy):
     with an error-diffusion counter (as `equal` does with R/S), so the long-run bits per sensor
     are the policy's own. The most likely rate (argmax) is no substitute: a spread-out policy's
     mode is often 0 bits. The counters start at one half, so that a sharp policy's rate is
-    rounded, not floored.
+    rounded, not floored. `sharp_mode` (a what-if, `bench/deploy_rule.py`) realises the mode instead
+    wherever it holds at least half the probability.
     """
+
+    sharp_mode = False
 
     def __init__(self, agent: Agent, level: str, budget: float | torch.Tensor, horizon: int, scn: Scenario,
                  teacher_name: str | None = None, codecs: list | None = None):
@@ -163,7 +166,11 @@ class PPOPolicy(RatePolicy):
             proposal, taught = self.teacher.act(obs, taught)
         with torch.no_grad():
             logits, _, h = self.agent(features(self.level, obs, self.R, self.T, proposal).unsqueeze(0), h)
-        mean = (torch.softmax(logits[0].double(), -1) * self.levels).sum(-1)  # (B, S) E_π[r]
+        p = torch.softmax(logits[0].double(), -1)
+        mean = (p * self.levels).sum(-1)  # (B, S) E_π[r]
+        if self.sharp_mode:
+            p_max, mode = p.max(-1)
+            mean = torch.where(p_max >= 0.5, mode.to(mean.dtype), mean)
         r, nxt = diffuse(acc, mean)
         return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt, taught)
 

@@ -174,3 +174,21 @@ def test_rate_cli_rejects_bad_input(capsys, argv, key):
 
     assert main(argv + ["--no-progress"]) == 2
     assert key in capsys.readouterr().err
+
+
+def test_an_untrained_aided_agent_is_its_teacher_only_where_it_realises_the_mode():
+    """At step 0 an aided agent puts p ≈ 0.96 on its teacher's rate (κ₀ = 5). Deployed by its mean rate (the
+    default) the other 4 % shifts its grants now and then; `sharp_mode` grants the teacher's rate exactly."""
+    scn = load("paper-multi")
+    torch.manual_seed(0)
+    agent = ppo.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    sys_, teacher = build(scn, "dpcm", "equal", budget=16.0)
+    tapes = draw_tapes(scn, 3, 2, 60)
+    ref = rollout(sys_, teacher, tapes, 60).bits
+    got = {}
+    for sharp in (False, True):
+        pol = ppo.PPOPolicy(agent, "L1", 16.0, 60, scn, "equal", sys_.codecs)
+        pol.sharp_mode = sharp
+        got[sharp] = rollout(sys_, pol, tapes, 60).bits
+    assert torch.equal(got[True], ref)
+    assert not torch.equal(got[False], ref)
