@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .codecs import DPCM, PCA, Codec, Silent, Uncompressed
+from .codecs import DPCM, PCA, Codec, DPCMAlloc, Silent, Uncompressed
 from .scenario import Scenario
 from .sdp_dpcm import SDPDPCM
 
@@ -23,7 +23,7 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
     if scheme == "dpcm":
         return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
     if scheme in ALLOC_LEVEL:
-        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, allocate=True, level=ALLOC_LEVEL[scheme])
+        return DPCMAlloc(sen.C, sen.n_z, scn.plant(), scn.sigma0, level=ALLOC_LEVEL[scheme])
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
     if scheme == "sdp-dpcm":

@@ -274,6 +274,31 @@ def _same(a: Any, b: Any) -> bool:
     return isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b) and all(x is y for x, y in zip(a, b))
 
 
+class BitRowWire:
+    """The wire of a predictive code whose directions get different bits (`Slot.bits`): the slot's N_z r bits one
+    direction after another, MSB first, in a zero-padded row of width N_z·MAX_BITS (`quantize.to_bit_row`).
+    Shared by sdp-dpcm and dpcm-alloc; `dir_cap` is the most bits one direction may get."""
+
+    n_z: int
+    width: int
+    dir_cap: int
+
+    def to_wire(self, idx, slot):
+        return to_bit_row(idx, slot.bits, self.width, self.dir_cap)
+
+    def from_wire(self, q, slot):
+        return from_bit_row(q, slot.bits, self.dir_cap)
+
+    def silence(self):
+        return torch.zeros(1, self.width, dtype=torch.float64)  # the wire's full bit row, all zero
+
+    def pack(self, q, r):
+        return pack_bit_rows(q, self.n_z * np.asarray(r))
+
+    def unpack(self, data, r):
+        return unpack_bit_row(data, self.n_z * r, self.width)  # checks the length and zero padding
+
+
 class DPCMPlan(NamedTuple):
     """dpcm's slot quantities that depend on (Σ̃, W, r) only, shared by both ends."""
 
@@ -303,44 +328,29 @@ class DPCM(PredictiveCodec):
     The decoder hands the filter ŷ = C x̃ + L D ĉ with the exact precision of that
     projected measurement, Λ = L⁻ᵀ D (I − M + δ_r I)⁻¹ Dᵀ L⁻¹ (rank N_z), M = Dᵀ L⁻¹ C Σ̃ Cᵀ L⁻ᵀ D.
 
-    `dpcm-alloc` (allocate=True) keeps all of that but spends the slot's N_z r bits on the top
-    n_c = min(n_y, 8, 6 N_z) directions, b_j bits each, by `quantize.allocate_bits` on the
-    eigenvalues λ_j (what coefficient j removes from the Θ̄-weighted error; the whitened
-    coefficients are independent, so these add): N_z = 1 no longer means one number a slot.
-    Directions without bits drop out of D in Λ; δ_r becomes diag δ_b.
-
-    `level` picks the error the directions and bits serve, the paper's three (`dpcm-alloc-l1`, `-l2`,
-    `dpcm-alloc` is L3): L3 the Θ̄-weighted state error above; L2 the state error itself, Θ̄ = I/8
-    (est_mse); L1 the reconstruction of y, whose error L(e − D ĉ) weighs whitened directions by LᵀL
-    (rec_mse), in place of G Θ̄ Gᵀ.
+    `level` picks the error the directions serve, the paper's three: L3 the Θ̄-weighted state error
+    above (`dpcm`); L2 the state error itself, Θ̄ = I/8 (est_mse); L1 the reconstruction of y, whose
+    error L(e − D ĉ) weighs whitened directions by LᵀL (rec_mse), in place of G Θ̄ Gᵀ.
     """
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1,
-                 allocate: bool = False, level: str = "L3"):
+                 level: str = "L3"):
         super().__init__(C.shape[0], n_z)
+        if level not in ("L1", "L2", "L3"):
+            raise ValueError(f"level: expected L1, L2 or L3, got {level!r}")
         self.C = torch.as_tensor(C)
         self.m = plant.t
         self.sigma0 = sigma0
         self.steps, self.mse = gauss_tables(MAX_BITS)
         self.eye_y = torch.eye(self.n_y, dtype=torch.float64)
-        # `dpcm-alloc`: the slot's N_z r bits go to the top n_c directions by `allocate_bits` (at most
-        # MAX_BITS each), not r to each of the top N_z; the wire is then a bit row (`to_bit_row`).
-        self.allocate = allocate
-        self.width = n_z * MAX_BITS
-        # Direction weight: Θ (the controller's share of the LQR cost) on the controlled
-        # vehicle plus a small MSE term so the other directions still get refined.
-        if level not in ("L1", "L2", "L3"):
-            raise ValueError(f"level: expected L1, L2 or L3, got {level!r}")
         self.level = level
+        # Direction weight (L2, L3): Θ (the controller's share of the LQR cost) on the controlled
+        # vehicle plus a small MSE term so the other directions still get refined (L3), or the MSE alone (L2).
         theta = np.zeros((8, 8))
         theta[:4, :4] = plant.theta / np.trace(plant.theta)
         self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8 if level == "L3" else np.eye(8) / 8)
 
     downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
-
-    @property
-    def n_c(self) -> int:
-        return min(self.n_y, 8, self.n_z * MAX_BITS) if self.allocate else self.n_z
 
     def init_state(self, x0):
         P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(x0.shape[0], 8, 8)
@@ -363,28 +373,25 @@ class DPCM(PredictiveCodec):
         CPC = self.C @ PC
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
         Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
-        G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
-        Q = L.transpose(-1, -2) @ L if self.level == "L1" else G @ self.weight @ G.transpose(-1, -2)
+        if self.level == "L1":
+            Q = L.transpose(-1, -2) @ L
+        else:
+            G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
+            Q = G @ self.weight @ G.transpose(-1, -2)
         lam, U = torch.linalg.eigh(Q)
         D, lam = U[:, :, -self.n_c:], lam[:, -self.n_c:]
-        if self.allocate:
-            D, lam = D.flip(-1), lam.flip(-1).clamp(min=0.0)  # strongest first
         # Eigenvectors have no sign of their own, and LAPACK builds pick differently: fix each
         # column's largest entry positive, so the bitstream is the same on every machine.
         D = D * torch.sign(torch.gather(D, -2, D.abs().argmax(dim=-2, keepdim=True)))
         return L, Li, D, lam
 
     def _bits(self, lam, r):
-        """(B, n_c) bits per direction: r each (dpcm), or N_z r split by the directions' weights (dpcm-alloc).
-        λ_j is what coefficient j removes from the Θ̄-weighted error when sent exactly (the coefficients are
-        independent), and (1 − δ_b) the share an b-bit quantizer keeps."""
-        if not self.allocate:
-            return r.unsqueeze(-1).expand(-1, self.n_z)
-        return allocate_bits(lam, self.n_z * r, 1.0 - self.mse)
+        """(B, n_c) bits per direction: r each."""
+        return r.unsqueeze(-1).expand(-1, self.n_z)
 
     def _sent(self, D, bits):
-        """D with the directions that get no bits zeroed (dpcm-alloc): they measure nothing."""
-        return D * (bits > 0).unsqueeze(-2) if self.allocate else D
+        """D as sent: every direction gets bits."""
+        return D
 
     def _projection(self, P, Li, D, bits):
         """(H, M, R_m) of the sent directions D: c = H (x − x̃) + noise, M the signal part of c's covariance,
@@ -420,9 +427,39 @@ class DPCM(PredictiveCodec):
         u = lqr_control(x_post, x_des, self.m["K"])
         return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None
 
+
+class DPCMAlloc(BitRowWire, DPCM):
+    """`dpcm-alloc` (L3), `dpcm-alloc-l1`, `dpcm-alloc-l2`: dpcm whose slot of N_z r bits is spent on its top
+    n_c = min(n_y, 8, 6 N_z) directions, b_j bits each, by `quantize.allocate_bits` on the eigenvalues λ_j
+    (what coefficient j removes from the level's error; the whitened coefficients are independent, so these
+    add): N_z = 1 no longer means one number a slot. Directions without bits drop out of D in Λ; δ_r becomes
+    diag δ_b; the wire is a bit row (`BitRowWire`)."""
+
+    dir_cap = MAX_BITS
+
+    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, mse_weight: float = 0.1,
+                 level: str = "L3"):
+        super().__init__(C, n_z, plant, sigma0, mse_weight, level)
+        self.width = n_z * MAX_BITS
+
+    @property
+    def n_c(self) -> int:
+        return min(self.n_y, 8, self.n_z * MAX_BITS)
+
+    def _basis(self, P, w):
+        L, Li, D, lam = super()._basis(P, w)
+        return L, Li, D.flip(-1), lam.flip(-1).clamp(min=0.0)  # strongest first
+
+    def _bits(self, lam, r):
+        """(B, n_c) bits per direction: N_z r split by the directions' weights. λ_j is what coefficient j removes
+        from the weighted error when sent exactly, and (1 − δ_b) the share a b-bit quantizer keeps."""
+        return allocate_bits(lam, self.n_z * r, 1.0 - self.mse)
+
+    def _sent(self, D, bits):
+        """D with the directions that get no bits zeroed: they measure nothing."""
+        return D * (bits > 0).unsqueeze(-2)
+
     def rate_information(self, w, P):
-        if not self.allocate:
-            return None  # the rate policies' own model is this code's (`policies.Greedy`)
         _, Li, D, lam = self._basis(P, w)
         J = [torch.zeros(P.shape[0], 8, 8, dtype=P.dtype)]
         for r in range(1, MAX_BITS + 1):
@@ -430,19 +467,3 @@ class DPCM(PredictiveCodec):
             H, _, R_m = self._projection(P, Li, self._sent(D, bits), bits)
             J.append(H.transpose(-1, -2) @ torch.linalg.solve(R_m, H))
         return torch.stack(J)
-
-    # ---- the wire: r bits per coefficient (dpcm, `Codec.pack`), or a bit row of N_z r bits (dpcm-alloc)
-    def to_wire(self, idx, slot):
-        return to_bit_row(idx, slot.bits, self.width, MAX_BITS) if self.allocate else idx
-
-    def from_wire(self, q, slot):
-        return from_bit_row(q, slot.bits, MAX_BITS) if self.allocate else q
-
-    def silence(self):
-        return torch.zeros(1, self.width, dtype=torch.float64) if self.allocate else super().silence()
-
-    def pack(self, q, r):
-        return pack_bit_rows(q, self.n_z * np.asarray(r)) if self.allocate else super().pack(q, r)
-
-    def unpack(self, data, r):
-        return unpack_bit_row(data, self.n_z * r, self.width) if self.allocate else super().unpack(data, r)

@@ -32,11 +32,11 @@ import numpy as np
 import scipy.linalg as sla
 import torch
 
-from .codecs import PredictiveCodec, Slot
+from .codecs import BitRowWire, PredictiveCodec, Slot
 from .diskcache import cached_arrays
 from .kalman import Decoded
 from .plant import Plant, lqr_control, mv
-from .quantize import from_bit_row, gauss_tables, pack_bit_rows, to_bit_row, unpack_bit_row
+from .quantize import gauss_tables
 from .rows import per_distinct_row
 from .scenario import MAX_BITS
 
@@ -128,8 +128,10 @@ class SDPPlan(NamedTuple):
     Pf_next: torch.Tensor  # the sensor filter's next prior covariance
 
 
-class SDPDPCM(PredictiveCodec):
-    """Fixed-length R = N_z r bits per slot; q holds the codeword's bits (B, N_z·6), zero-padded."""
+class SDPDPCM(BitRowWire, PredictiveCodec):
+    """Fixed-length R = N_z r bits per slot; q holds the codeword's bits (B, N_z·6), zero-padded (`BitRowWire`)."""
+
+    dir_cap = MAX_DIR_BITS
 
     def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, good: float, bad: float):
         super().__init__(C.shape[0], n_z)
@@ -208,19 +210,3 @@ class SDPDPCM(PredictiveCodec):
     def advance_encoder(self, state, shared_next, xf, u):
         m = self.m
         return mv(m["F"], xf) + mv(m["G"], u) + mv(m["H"], state[1][3]), shared_next
-
-    # ---- the codeword: per-direction indices <-> a zero-padded bit row of width N_z·6, MSB first
-    def to_wire(self, idx, slot):
-        return to_bit_row(idx, slot.bits, self.width, MAX_DIR_BITS)
-
-    def from_wire(self, q, slot):
-        return from_bit_row(q, slot.bits, MAX_DIR_BITS)
-
-    def silence(self):
-        return torch.zeros(1, self.width, dtype=torch.float64)  # the wire's full bit row, all zero
-
-    def pack(self, q, r):
-        return pack_bit_rows(q, self.n_z * np.asarray(r))
-
-    def unpack(self, data, r):
-        return unpack_bit_row(data, self.n_z * r, self.width)  # checks the length and zero padding

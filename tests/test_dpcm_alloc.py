@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from scc_net import assemble, quantize, rng, scenario, sim
 from scc_net.classical import make_codec
-from scc_net.codecs import DPCM
+from scc_net.codecs import DPCMAlloc
 from scc_net.scenario import MAX_BITS
 
 torch.set_num_threads(1)
@@ -115,7 +115,7 @@ def test_each_level_spends_its_bits_on_its_own_error(preset, r):
 
 def test_an_unknown_level_is_refused_by_name():
     with pytest.raises(ValueError, match="level: expected L1, L2 or L3, got 'L4'"):
-        DPCM(np.eye(8), 1, scenario.load("paper-single").plant(), 1.0, allocate=True, level="L4")
+        DPCMAlloc(np.eye(8), 1, scenario.load("paper-single").plant(), 1.0, level="L4")
 
 
 def test_dpcm_alloc_runs_where_dpcm_runs():
