@@ -119,6 +119,10 @@ class KalmanAided(nn.Module, Codec):
     def bits(self, r):
         return self.base.bits(r)
 
+    def rate_information(self, w, P):
+        """The skip path's: the decoder reports its covariances whatever the weights (module docstring)."""
+        return self.base.rate_information(w, P)
+
     def pack(self, q, r):
         return self.base.pack(q[:, : -self.n_c], r)
 

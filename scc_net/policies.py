@@ -194,8 +194,7 @@ class Greedy(RatePolicy):
 
     def _code_information(self, s: int, w: torch.Tensor, x: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """What r = 0..6 bits on sensor s are worth: its code's own model where it has one, else dpcm's."""
-        own = getattr(self.codecs[s], "rate_information", None) if self.codecs else None
-        J = own(w.unsqueeze(-1).expand(-1, self.C[s].shape[0]), P) if own is not None else None
+        J = self.codecs[s].rate_information(w.unsqueeze(-1).expand(-1, self.C[s].shape[0]), P) if self.codecs else None
         return self._information(*self._sensor_model(s, w, x, P)[:2]) if J is None else J
 
     def act(self, obs, state):

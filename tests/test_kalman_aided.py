@@ -213,3 +213,16 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         models.load(tmp_path / "m0.pt", multi, 1)
     with pytest.raises(ValueError, match="--base"):
         models.meta_for(single, 0, "kgru", "small", "L3", 1.0, base="pca")
+
+
+def test_greedy_scores_a_kalman_aided_codec_by_its_skip_paths_rate_model():
+    """The decoder reports its skip path's covariances whatever the weights, so the information greedy scores bits
+    with (`Codec.rate_information`) is the skip path's: dpcm-alloc-l2's here, not dpcm's model."""
+    scn = load("paper-single")
+    base = make_codec("dpcm-alloc-l2", scn, 0)
+    codec = _perturbed(KalmanAided(make_codec("dpcm-alloc-l2", scn, 0)))
+    g = torch.Generator().manual_seed(2)
+    A = torch.randn(3, 8, 8, generator=g, dtype=torch.float64)
+    P = A @ A.transpose(-1, -2) / 8 + 0.1 * torch.eye(8, dtype=torch.float64)
+    w = torch.ones(3, base.n_y, dtype=torch.float64)
+    assert torch.equal(codec.rate_information(w, P), base.rate_information(w, P))
