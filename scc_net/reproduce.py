@@ -36,7 +36,7 @@ LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
 # paper-multi: every sensor's codec of one scheme in the four-sensor loop, `equal` allocation.
 MULTI = "paper-multi"
-MULTI_SCHEMES = CLASSICAL[1:] + ("gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
+MULTI_SCHEMES = tuple(s for s in CLASSICAL if s != "pca") + ("gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
 MULTI_BUDGETS = (2, 4, 8, 16)
 FAMILIES = {"paper": ("gru", "ae", "GRU-AE", "AE"), "kalman-aided": ("kgru", "kae", "kGRU-AE", "kAE")}
 
@@ -156,8 +156,9 @@ def claims(res: dict) -> list[dict]:
             ok = [_at(res, f"{rec}-{lv}", b)["lqr_cost"] <= 2 * uc for b in bits]
             add(f"[{fam}] {REC}-{lv.upper()} stable: LQR cost within 2x of uncompressed at every rate", ok,
                 ", ".join(f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)['lqr_cost']:.4g}" for b in bits))
+    single = load(SCENARIO)
     for lv, m in LEVEL_METRIC.items():
-        skip = skip_scheme(load(SCENARIO), lv.upper())  # the level's own classical code
+        skip = skip_scheme(single, lv.upper())  # the level's own classical code
         best = [min(CLASSICAL, key=lambda s: _at(res, s, b)[m]) for b in bits]
         add(f"[classical] the paper's levels as classical codes: {skip} has the lowest {m} of the classical codes",
             [x == skip for x in best], ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best)))
