@@ -189,14 +189,18 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
     tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
     tc.add_argument("--no-progress", action="store_true")
-    rg = tr_sub.add_parser("regate", help="re-run a Kalman-aided checkpoint's per-rate gate, without retraining",
-                           description=(
-        "Re-run the per-rate gate of trained kgru / kae checkpoints with the current rule (corrections on at a rate "
-        "only for a paired held-out gain above 2 standard errors), on the held-out episodes their card names "
-        "(count and seed), without retraining: the weights stay. Each checkpoint is saved with its new gates, and "
-        "its card's gate and heldout_eval are replaced; the card keeps the old gate and this command under "
-        "`regated`. Example: scc-net train regate models/paper-single/kgru-l3/s0.pt"))
-    rg.add_argument("paths", nargs="+", type=Path, metavar="PATH", help="checkpoints (<models>/<scenario>/<scheme>/s<k>.pt)")
+    rg = tr_sub.add_parser("regate", help="re-run the gate of a Kalman-aided codec or a cloned rate agent, "
+                           "without retraining", description=(
+        "Re-run the gate of trained checkpoints with the current rule, without retraining: the weights stay. "
+        "A kgru / kae codec (s<k>.pt): its corrections go on at a rate only for a paired held-out gain above 2 "
+        "standard errors, on the held-out episodes its card names (count and seed); its card's gate and "
+        "heldout_eval are replaced. A rate agent cloned from a teacher (agent.pt): its grants are deployed at a "
+        "budget only for a paired gain over the teacher above 2 standard errors, on 32 episodes per budget of "
+        "the gate's own seed; at every other budget the teacher runs. Each card keeps the old gate and this "
+        "command under `regated`. Examples: scc-net train regate models/paper-single/kgru-l3/s0.pt; "
+        "scc-net train regate models/paper-multi/ppo-l3/agent.pt"))
+    rg.add_argument("paths", nargs="+", type=Path, metavar="PATH",
+                    help="checkpoints (<models>/<scenario>/<scheme>/s<k>.pt or <models>/<scenario>/<agent>/agent.pt)")
     from .ppo import add_train_rate_parser
     add_train_rate_parser(tr_sub)
 
@@ -386,6 +390,12 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
         from .train import regate
         torch.set_num_threads(1)  # small nets: threads cost more than they give
         for path in args.paths:
+            if path.name == "agent.pt":
+                from .ppo import regate as regate_agent
+                card = regate_agent(path, argv=["train", "regate", str(path)])
+                print(json.dumps({"path": str(path), "on": [b for b, g in card["gate"]["budgets"].items() if g["on"]]}),
+                      flush=True)
+                continue
             card = regate(path, argv=["train", "regate", str(path)])
             print(json.dumps({"path": str(path), "on": [int(r) for r, g in card["gate"].items() if g["on"]],
                               "before": None if card["regated"]["gate_before"] is None else

@@ -31,6 +31,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
+from .gate import GATE_SEMS, paired_gate
 from .models import DEFAULT_MODELS, read, torch_file
 from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, make_teacher
 from .scenario import MAX_BITS, Scenario
@@ -71,6 +72,7 @@ class PPOConfig:
     bc_episodes: int = 4  # cloning episodes of every environment, the teacher driving
     bc_lr: float = 3e-4  # cloning's own Adam (PPO's starts fresh after it, at `lr`)
     kappa0: float = 5.0  # initial gain on the teacher's one-hot proposal: p(its rate) ≈ 0.96 before cloning
+    gate_episodes: int = 64  # per budget, for the deployed agent's gate (`gate_budgets`)
 
 
 INITS = (*TEACHERS, "none")
@@ -144,16 +146,23 @@ class PPOPolicy(RatePolicy):
     mode is often 0 bits. The counters start at one half, so that a sharp policy's rate is
     rounded, not floored. `sharp_mode` (a what-if, `bench/deploy_rule.py`) realises the mode instead
     wherever it holds at least half the probability.
+
+    `gate` (a cloned agent's, from its card: `gate_budgets`) lists the budgets where the agent's grants
+    are deployed; at every other budget, measured or not, the policy grants its teacher's proposal, which
+    is the teacher's own allocation bit for bit. None: the agent everywhere (training's evaluations).
     """
 
     sharp_mode = False
 
     def __init__(self, agent: Agent, level: str, budget: float | torch.Tensor, horizon: int, scn: Scenario,
-                 teacher_name: str | None = None, codecs: list | None = None):
+                 teacher_name: str | None = None, codecs: list | None = None, gate: list[float] | None = None):
         self.agent, self.level, self.R, self.T = agent, level, torch.as_tensor(budget, dtype=torch.float64), horizon
         self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
         self.teacher = make_teacher(teacher_name, level, scn, self.R, horizon, codecs) if teacher_name else None
+        if gate is not None and self.teacher is None:
+            raise ValueError("gate: only an agent with a teacher (--init greedy|equal) has one")
+        self.on = None if gate is None else torch.isin(self.R.reshape(-1), torch.tensor(gate, dtype=torch.float64))
 
     def init_state(self, batch):
         taught = self.teacher.init_state(batch) if self.teacher is not None else None
@@ -164,6 +173,8 @@ class PPOPolicy(RatePolicy):
         proposal = None
         if self.teacher is not None:
             proposal, taught = self.teacher.act(obs, taught)
+        if self.on is not None and not bool(self.on.any()):
+            return proposal, (h, acc, taught)  # gated off everywhere: the teacher, without running the agent
         with torch.no_grad():
             logits, _, h = self.agent(features(self.level, obs, self.R, self.T, proposal).unsqueeze(0), h)
         p = torch.softmax(logits[0].double(), -1)
@@ -172,7 +183,10 @@ class PPOPolicy(RatePolicy):
             p_max, mode = p.max(-1)
             mean = torch.where(p_max >= 0.5, mode.to(mean.dtype), mean)
         r, nxt = diffuse(acc, mean)
-        return BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z), (h, nxt, taught)
+        r = BudgetGuard.cap(r, obs.V, self.R, self.T, self.n_z)
+        if self.on is not None:
+            r = torch.where(self.on.unsqueeze(-1), r, proposal.to(r.dtype))
+        return r, (h, nxt, taught)
 
 
 def agent_name(level: str, codecs: str, init: str) -> str:
@@ -206,7 +220,9 @@ def load_policy(name: str, scn: Scenario, budget: float, models: Path | str | No
                 horizon: int | None = None, codecs: list | None = None) -> PPOPolicy:
     """A shipped agent; its teacher (if any) scores bits with `codecs`' own model where they have one."""
     agent, meta = load_agent(agent_path(models, scn.name, name), scn)
-    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, scn, meta.get("teacher"), codecs)
+    gate = meta.get("gate")
+    on = None if gate is None else [float(b) for b, g in gate.items() if g["on"]]
+    return PPOPolicy(agent, meta["level"], budget, horizon or scn.slots, scn, meta.get("teacher"), codecs, on)
 
 
 def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, ...] | None = None
@@ -223,7 +239,7 @@ def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, 
     sys_ = System(scn, codecs_for(level_scheme(cfg.level, cfg.codecs), scn), budget=R)
     pol = PPOPolicy(agent, cfg.level, R, T, scn, teacher_of(cfg), sys_.codecs)
     ro = run_heldout(sys_, pol, len(R), HELDOUT_SEED, T)
-    loss = {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[cfg.level]
+    loss = level_loss(ro, cfg.level)
     bits = ro.bits.sum(-1)
     out = {}
     for i, b in enumerate(budgets):
@@ -231,6 +247,76 @@ def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, 
         out[b] = {"loss": float(loss[k].mean()), "lqr_cost": float(ro.cost[k].mean()), "est_mse": float(ro.est[k].mean()),
                   "rec_mse": float(ro.rec[k].mean()), "bits_per_slot": float(bits[k].mean())}
     return out
+
+
+GATE_SEED = 2**31 - 4  # the gate's episodes: disjoint from the selection's (HELDOUT_SEED) and every run seed's
+
+
+def level_loss(ro, level: str) -> torch.Tensor:
+    """Per-episode loss of a level (E,): L1 rec_mse (mean over sensors), L2 est_mse, L3 LQR cost."""
+    return {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[level]
+
+
+def gate_budgets(agent: Agent, meta: dict, scn: Scenario, budgets: tuple[float, ...], episodes: int,
+                 seed: int = GATE_SEED, horizon: int | None = None) -> dict[str, dict]:
+    """Where a cloned agent is deployed (`PPOPolicy.gate`): at each budget, `episodes` episodes of `seed` run
+    once with the teacher and once with the agent on the same noise; the agent is on at that budget only
+    for a paired gain in its level's loss above 2 SEM (`gate.paired_gate`, the codecs' rule), else the
+    teacher runs there bit for bit. The seed is not the selection's, so the checkpoint chosen on those
+    episodes is not also judged on them. Returns, per budget, both mean losses, the gain, its SEM, the decision."""
+    from .schemes import codecs_for
+    from .sim import System
+    from .sim import evaluate as run_heldout
+
+    if meta.get("teacher") is None:
+        raise ValueError("gate: the agent has no teacher (trained with --init none); there is nothing to gate to")
+    T = horizon or scn.slots
+    R = torch.tensor(budgets, dtype=torch.float64).repeat_interleave(episodes)
+    sys_ = System(scn, codecs_for(level_scheme(meta["level"], meta["codecs"]), scn), budget=R)
+    teacher = make_teacher(meta["teacher"], meta["level"], scn, R, T, sys_.codecs)
+    agent_pol = PPOPolicy(agent, meta["level"], R, T, scn, meta["teacher"], sys_.codecs)
+    loss = {who: level_loss(run_heldout(sys_, pol, len(R), seed, T), meta["level"])
+            for who, pol in (("teacher", teacher), ("agent", agent_pol))}
+    out = {}
+    for i, b in enumerate(budgets):
+        k = slice(i * episodes, (i + 1) * episodes)
+        out[f"{b:g}"] = {"teacher": float(loss["teacher"][k].mean()), "agent": float(loss["agent"][k].mean()),
+                         **paired_gate(loss["teacher"][k], loss["agent"][k])}
+    return out
+
+
+def gate_card(gate: dict[str, dict], episodes: int, seed: int) -> dict:
+    return {"budgets": gate, "episodes_per_budget": episodes, "seed": seed,
+            "rule": f"the agent's grants at a budget iff its paired gain over the teacher > 0 and > {GATE_SEMS:g} SEM; "
+                    "the teacher's at every other budget (ppo.gate_budgets)"}
+
+
+def regate(path: Path, argv: list[str] | None = None, episodes: int = PPOConfig.gate_episodes,
+           scn: Scenario | None = None) -> dict:
+    """Gate a trained cloned agent (agent.pt) without retraining: the weights stay, its meta and card get the
+    gate of `gate_budgets` over the card's training budgets; a card's earlier gate is kept under `regated`.
+    `scn` overrides the preset the agent names (an agent of a scenario file)."""
+    path = Path(path)
+    blob, meta = read(path, FORMAT, "rate agent", "scc-net train rate")
+    card_path = path.with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    budgets = tuple(float(b) for b in card.get("config", {}).get("budgets", BUDGETS))
+    scn = scn or load_scenario(meta["scenario"])
+    agent, _ = load_agent(path, scn)
+    gate = gate_budgets(agent, meta, scn, budgets, episodes)
+    _save_agent(path, {**meta, "gate": gate}, blob["state_dict"])
+    card["regated"] = {"command": "scc-net " + " ".join(argv or ["train", "regate", str(path)]),
+                       "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
+                       "gate_before": card.get("gate")}
+    card["gate"] = gate_card(gate, episodes, GATE_SEED)
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def _save_agent(path: Path, meta: dict, weights: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"meta": meta, "state_dict": weights}, tmp)
+    tmp.replace(path)
 
 
 def score(heldout: dict[float, dict[str, float]]) -> float:
@@ -422,11 +508,14 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
     bar.close()
     meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": S, "teacher": teacher_of(cfg),
             "n_features": n_features(cfg.level, S, aided), "hidden": cfg.hidden, "codecs": cfg.codecs}
-    for file, weights in (("agent.pt", best["state_dict"] or agent.state_dict()), ("clone.pt", clone)):
-        if weights is not None:
-            tmp = path.with_name(file + ".tmp")
-            torch.save({"meta": meta, "state_dict": weights}, tmp)
-            tmp.replace(path.with_name(file))
+    shipped = best["state_dict"] or agent.state_dict()
+    gate = None
+    if aided:  # the shipped weights run only at the budgets where they beat the teacher (`gate_budgets`)
+        agent.load_state_dict(shipped)
+        gate = gate_budgets(agent.eval(), meta, scn, cfg.budgets, cfg.gate_episodes, horizon=T)
+    if clone is not None:
+        _save_agent(path.with_name("clone.pt"), meta, clone)
+    _save_agent(path, meta if gate is None else {**meta, "gate": gate}, shipped)
     card = {"policy": name, "scenario": scn.name, "level": cfg.level, "codecs": envs.scheme,
             "command": "scc-net train rate " + " ".join(argv or []), "seed": cfg.seed,
             "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
@@ -436,7 +525,8 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
             "selected_heldout": _row(curve, best["episode"])["heldout_by_budget"] if curve else None,
             "clone_heldout": _row(curve, 0)["heldout_by_budget"] if aided and curve else None,
             "heldout": {"seed": HELDOUT_SEED, "episodes_per_budget": cfg.eval_episodes, "budgets": list(cfg.budgets),
-                        "selection": "least mean over budgets of log(level loss)"}}
+                        "selection": "least mean over budgets of log(level loss)"},
+            "gate": None if gate is None else gate_card(gate, cfg.gate_episodes, GATE_SEED)}
     path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     _write_curve(path.with_suffix(".curve.csv"), curve, f"{name} on {scn.name} ({envs.scheme} codecs)",
                  eval_budget(cfg))

@@ -16,7 +16,6 @@ serves every rate.
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 
 from .codecs import Codec, Uncompressed
+from .gate import GATE_SEMS, paired_gate
 from .kalman import kf_predict, kf_update
 from .policies import RatePolicy
 from .rng import draw_tapes
@@ -258,9 +258,6 @@ def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEE
     return out
 
 
-GATE_SEMS = 2.0  # a rate's corrections go on only for a paired held-out gain above this many standard errors
-
-
 def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
                seed: int = HELDOUT_SEED) -> dict[str, dict]:
     """Switch a Kalman-aided codec's corrections on at a rate only where they lower the level's held-out
@@ -279,12 +276,9 @@ def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
             for on in (False, True):
                 codec.active[r] = on
                 loss[on] = episode_losses(level, codec, scn, seed, episodes, scn.slots, rates)
-            diff = loss[False] - loss[True]
-            gain = float(diff.mean())
-            sem = float(diff.std(correction=1) / math.sqrt(episodes)) if episodes > 1 else math.inf
-            codec.active[r] = gain > 0 and gain > GATE_SEMS * sem
-            out[str(r)] = {"skip_path": float(loss[False].mean()), "corrected": float(loss[True].mean()),
-                           "gain": gain, "gain_sem": sem, "on": bool(codec.active[r])}
+            g = paired_gate(loss[False], loss[True])
+            codec.active[r] = g["on"]
+            out[str(r)] = {"skip_path": float(loss[False].mean()), "corrected": float(loss[True].mean()), **g}
     return out
 
 

@@ -92,7 +92,8 @@ TINY = {"name": "tiny", "slots": 50, "noise": {"model": "markov", "good": 1.0, "
 
 def _tiny(out, **kw):
     cfg = ppo.PPOConfig(level="L3", episodes=kw.pop("episodes", 10), num_envs=8, num_steps=10, num_minibatches=1, anneal_lr=False,
-                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 2), codecs="dpcm", **kw)
+                        budgets=(1.0,), eval_episodes=8, eval_every=kw.pop("eval_every", 2), codecs="dpcm",
+                        gate_episodes=8, **kw)
     return cfg, ppo.train_rate(cfg, out, progress=False, scn=parse(TINY))
 
 
@@ -192,3 +193,66 @@ def test_an_untrained_aided_agent_is_its_teacher_only_where_it_realises_the_mode
         got[sharp] = rollout(sys_, pol, tapes, 60).bits
     assert torch.equal(got[True], ref)
     assert not torch.equal(got[False], ref)
+
+
+def test_a_gated_agent_is_its_teacher_where_off_and_itself_where_on():
+    """The deployed agent's gate (`PPOPolicy.gate`): at a budget off the gate it grants its teacher's allocation
+    bit for bit, at a budget on it its own (which, untrained, differs from the teacher: see above); with rows of
+    both budgets in one batch each row follows its own budget."""
+    scn = load("paper-multi")
+    torch.manual_seed(0)
+    agent = ppo.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    tapes = draw_tapes(scn, 3, 2, 60)
+    codecs = codecs_for("dpcm", scn)
+    R = torch.tensor([16.0, 8.0], dtype=torch.float64)
+    sys_ = System(scn, codecs, budget=R)
+
+    def bits(pol):
+        return rollout(sys_, pol, tapes, 60).bits
+
+    teacher = bits(ppo.make_teacher("equal", "L1", scn, R, 60, codecs))
+    free = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs))
+    off = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs, gate=[]))
+    on16 = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs, gate=[16.0]))
+    assert torch.equal(off, teacher)
+    assert not torch.equal(free[0], teacher[0])
+    assert torch.equal(on16[0], free[0]) and torch.equal(on16[1], teacher[1])
+    with pytest.raises(ValueError, match="gate: only an agent with a teacher"):
+        ppo.PPOPolicy(agent, "L1", R, 60, scn, None, codecs, gate=[16.0])
+
+
+@pytest.mark.parametrize("classical,learned,on", [
+    ([3.0, 3.0, 3.0], [3.0, 3.0, 3.0], False),  # the same grants: no gain, the classical answer runs
+    ([3.0, 4.0, 5.0], [2.0, 3.1, 3.9], True),  # gain 1.0, SEM 0.03
+    ([3.0, 4.0, 5.0], [1.0, 4.5, 5.2], False),  # gain 0.43, SEM 0.73: lower on average, not shown
+    ([3.0, 4.0, 5.0], [4.0, 5.0, 6.0], False),  # worse
+])
+def test_the_gate_needs_a_gain_above_two_standard_errors(classical, learned, on):
+    from scc_net.gate import paired_gate
+
+    g = paired_gate(torch.tensor(classical), torch.tensor(learned))
+    assert g["on"] is on
+    assert g["gain"] == pytest.approx(float(np.mean(np.subtract(classical, learned))))
+
+
+def test_training_and_regate_write_the_gate_that_deployment_reads(tmp_path):
+    """A cloned agent's card and agent.pt carry its gate; `load_policy` deploys it; `train regate` recomputes it
+    (the same seed: the same gate) and keeps the old one; an agent without a teacher is refused by name."""
+    from scc_net.cli import main
+
+    scn = parse(TINY)
+    _, card = _tiny(tmp_path, episodes=1, bc_episodes=2)
+    path = tmp_path / "tiny" / "ppo-l3-dpcm" / "agent.pt"
+    gate = card["gate"]["budgets"]
+    assert set(gate) == {"1"} and card["gate"]["episodes_per_budget"] == 8
+    _, meta = ppo.load_agent(path, scn)
+    assert meta["gate"] == gate
+    pol = ppo.load_policy("ppo-l3-dpcm", scn, 1.0, models=tmp_path)
+    assert bool(pol.on.all()) == gate["1"]["on"]
+    again = ppo.regate(path, episodes=8, scn=scn)
+    assert again["gate"]["budgets"] == gate and again["regated"]["gate_before"] == card["gate"]
+    assert "gate" not in ppo.load_agent(path.with_name("clone.pt"), scn)[1]  # the clone stays the raw clone
+    _tiny(tmp_path, episodes=1, init="none")
+    with pytest.raises(ValueError, match="no teacher"):
+        ppo.regate(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", episodes=8, scn=scn)
+    assert main(["train", "regate", str(tmp_path / "nope" / "agent.pt")]) == 2
