@@ -5,7 +5,8 @@ time, the burn-in excluded from the numerator) with the shipped settings: the pa
 (`gru`, batch 64 at L1/L2 offline, 32 at L3 (and 256, to show what batching alone buys), 100-slot
 window after a 200-slot burn-in) and the
 Kalman-aided kGRU-AE (`kgru`, closed loop at every level, batch 128 and 256, and 512 and 1024 at L3 to show
-where batching stops paying, 100-slot window after a 50-slot burn-in), one thread; and the codec inference time per slot at B = 1 (encoder + decoder, no
+where batching stops paying, and 1024 with groups of 8 episodes sharing their channel (`--share 8`),
+100-slot window after a 50-slot burn-in), one thread; and the codec inference time per slot at B = 1 (encoder + decoder, no
 gradient), which bounds a learned-codec emulator's slot rate.
 """
 from __future__ import annotations
@@ -22,17 +23,18 @@ from scc_net import models  # noqa: E402
 from scc_net.learned import LearnedCodec  # noqa: E402
 from scc_net.scenario import load  # noqa: E402
 from scc_net.shipped import KA_BATCH, L3_BATCH  # noqa: E402
-from scc_net.train import collect, level_loss, random_rates, training_scenario, y_scale  # noqa: E402
+from scc_net.train import collect, group_rates, level_loss, random_rates, training_scenario, y_scale  # noqa: E402
 
 WINDOW = 100
 
 
-def _time(codec, level, scn, data, B, burn_in, steps, gen) -> float:
+def _time(codec, level, scn, data, B, burn_in, steps, gen, share=1) -> float:
     opt = torch.optim.Adam(codec.parameters(), lr=1e-4)
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        loss = level_loss(level, codec, scn, data, random_rates(B, gen), 1, i * B, burn_in, WINDOW)
+        r = random_rates(B, gen) if share == 1 else group_rates(B, share, gen)
+        loss = level_loss(level, codec, scn, data, r, 1, i * B, burn_in, WINDOW, share)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -63,9 +65,11 @@ def main() -> None:
         torch.manual_seed(0)
         meta = models.meta_for(load("paper-single"), 0, "kgru", "small", level, 1.0)
         codec = models.build_codec(meta, scn, 0).train()
-        for B in (KA_BATCH, 2 * KA_BATCH, *((4 * KA_BATCH, 8 * KA_BATCH) if level == "L3" else ())):
-            s = _time(codec, level, scn, None, B, 50, a.steps, gen)
-            print(f"| kgru ({meta['base']}) | small | {level} | {B} | {s:.2f} | {B * WINDOW / s:.0f} |", flush=True)
+        for B, share in ((KA_BATCH, 1), (2 * KA_BATCH, 1), *(((4 * KA_BATCH, 1), (8 * KA_BATCH, 1), (8 * KA_BATCH, 8))
+                                                           if level == "L3" else ())):
+            s = _time(codec, level, scn, None, B, 50, a.steps, gen, share)
+            shared = f", --share {share}" if share > 1 else ""
+            print(f"| kgru ({meta['base']}){shared} | small | {level} | {B} | {s:.2f} | {B * WINDOW / s:.0f} |", flush=True)
     print("\n| codec | params | inference ms/slot (B = 1, enc + dec) | slots/s bound |\n|---|---|---|---|")
     y, w, r = data.y[:1, 0], data.w[:1, 0], torch.tensor([2])
     full = load("paper-single")

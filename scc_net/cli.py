@@ -180,6 +180,11 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--burn-in", type=int, default=None, metavar="N",
                     help="the rollout window starts after at most N slots of the episode, run without gradient "
                          "(default: anywhere in the episode for gru/ae, 50 for kgru/kae)")
+    tc.add_argument("--share", type=int, default=1, metavar="G",
+                    help="closed loop: groups of G episodes of a batch share their channel states, link losses and "
+                         "r (their plant and sensor noise stay their own), so the skip path's covariance work runs "
+                         "once per group: about 1.3x the episode-slots per second at --batch 1024 --share 8 "
+                         "(bench/train.py), with fewer distinct channel histories per step (default: %(default)s)")
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
     tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
     tc.add_argument("--init", default="auto", metavar="auto|none|PATH",
@@ -408,7 +413,7 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
                       eval_every=args.eval_every, init=args.init, data=args.data,
-                      burn_in=args.burn_in, base=args.base,
+                      burn_in=args.burn_in, base=args.base, share=args.share,
                       rates=None if args.rates is None else _int_list(args.rates, "--rates"))
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",

@@ -27,7 +27,7 @@ from .codecs import Codec, Uncompressed
 from .gate import GATE_SEMS, paired_gate
 from .kalman import kf_predict, kf_update
 from .policies import RatePolicy
-from .rng import draw_tapes
+from .rng import Tapes, draw_tapes
 from .scenario import MAX_BITS, Scenario
 from .sim import System, noise_variance, observation, reset, slot_noise, step
 
@@ -139,18 +139,20 @@ class PerEpisodeRate(RatePolicy):
 
 
 def loop_loss(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
-              first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
+              first_episode: int = 0, burn_in: int = 0, share: int = 1) -> torch.Tensor:
     """Mean of the level's per-slot loss over slots burn_in .. burn_in+slots−1 of closed-loop rollouts with the
     codec in the loop, backpropagated through time over those slots (the burn-in runs the same loop without
     gradient)."""
-    return episode_losses(level, codec, scn, seed, episodes, slots, r, first_episode, burn_in).mean()
+    return episode_losses(level, codec, scn, seed, episodes, slots, r, first_episode, burn_in, share).mean()
 
 
 def episode_losses(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
-                   first_episode: int = 0, burn_in: int = 0) -> torch.Tensor:
-    """`loop_loss` per episode, (E,): the gate pairs two codecs episode by episode on the same noise."""
+                   first_episode: int = 0, burn_in: int = 0, share: int = 1) -> torch.Tensor:
+    """`loop_loss` per episode, (E,): the gate pairs two codecs episode by episode on the same noise.
+    share > 1: consecutive groups of `share` episodes take their group's first channel states and link losses
+    (`shared_channels`)."""
     sys_ = System(scn, [codec], budget=0.0)
-    tapes = draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode)
+    tapes = shared_channels(draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode), share)
     pol = PerEpisodeRate(r)
     st = reset(sys_, torch.as_tensor(tapes.x0))
     cost = torch.zeros(episodes, dtype=torch.float64)
@@ -162,6 +164,23 @@ def episode_losses(level: str, codec: Codec, scn: Scenario, seed: int, episodes:
         if t >= burn_in:
             cost = cost + {"L1": out.rec_err[:, 0], "L2": out.est_err, "L3": out.cost}[level]
     return cost / slots
+
+
+def shared_channels(tapes: Tapes, share: int) -> Tapes:
+    """Groups of `share` consecutive episodes with the first one's noise states and link losses (their plant and
+    sensor noise stay their own). With one r per group too (`group_rates`), a group's covariances, and all the
+    skip path's per-row work that depends on them alone (`rows.per_distinct_row`), coincide: common random
+    numbers for the channel, which cut that work `share`-fold at the price of fewer distinct channel histories
+    per step."""
+    if share <= 1:
+        return tapes
+    first = (np.arange(tapes.episodes) // share) * share
+    return dataclasses.replace(tapes, bad=tapes.bad[first], lost=tapes.lost[first])
+
+
+def group_rates(episodes: int, share: int, gen: torch.Generator, rates: tuple[int, ...] | None = None) -> torch.Tensor:
+    """`random_rates` with one r per group of `share` consecutive episodes."""
+    return random_rates(-(-episodes // share), gen, rates).repeat_interleave(share)[:episodes]
 
 
 def y_scale(data: Trajectories) -> float:
@@ -195,6 +214,7 @@ class TrainConfig:
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
     base: str | None = None  # kgru/kae: the skip path, `models.SKIP_SCHEMES` (None: `models.skip_scheme`)
     burn_in: int | None = None  # most slots before the window (None: anywhere in the episode for gru/ae, 50 for kgru/kae)
+    share: int = 1  # closed loop: episodes per group sharing channel states, link losses and r (`shared_channels`)
 
     def __post_init__(self) -> None:
         from .models import ARCHS, KALMAN_AIDED
@@ -212,7 +232,9 @@ class TrainConfig:
             raise ValueError(f"--level: expected one of {', '.join(LEVELS)}, got {self.level!r}")
         self.steps = DEFAULT_STEPS[self.level] if self.steps is None else self.steps
         self.lr = DEFAULT_LR[self.level] if self.lr is None else self.lr
-        for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout"):
+        if self.share != 1 and not closed_loop(self):
+            raise ValueError(f"--share: groups share channels only in closed-loop training, not offline (got {self.share})")
+        for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout", "share"):
             if getattr(self, k) < (0 if k == "steps" else 1):
                 raise ValueError(f"--{k.replace('_', '-')}: expected a positive integer, got {getattr(self, k)}")
 
@@ -222,11 +244,12 @@ def heldout_rates(n: int) -> torch.Tensor:
 
 
 def level_loss(level: str, codec: Codec, scn: Scenario, data: Trajectories | None, r: torch.Tensor,
-               seed: int, first_episode: int, t0: int, window: int) -> torch.Tensor:
+               seed: int, first_episode: int, t0: int, window: int, share: int = 1) -> torch.Tensor:
     """The level's loss over slots t0 .. t0+window−1 of full-length episodes (earlier slots: burn-in);
-    offline on `data` where it is given, else closed loop."""
+    offline on `data` where it is given, else closed loop (`share`: `shared_channels`)."""
     if data is None:
-        return loop_loss(level, codec, scn, seed, len(r), window, r, first_episode=first_episode, burn_in=t0)
+        return loop_loss(level, codec, scn, seed, len(r), window, r, first_episode=first_episode, burn_in=t0,
+                         share=share)
     if level == "L1":
         return l1_loss(codec, data, r, t0, window)
     if level == "L2":
@@ -419,11 +442,11 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
                disable=not progress)
     start = time.perf_counter() - wall
     while step < steps:
-        r = random_rates(cfg.batch, gen, cfg.rates)
+        r = random_rates(cfg.batch, gen, cfg.rates) if cfg.share == 1 else group_rates(cfg.batch, cfg.share, gen, cfg.rates)
         idx = torch.randint(0, cfg.pool, (cfg.batch,), generator=gen)
         batch = None if data is None else Trajectories(**{k: v[idx] for k, v in dataclasses.asdict(data).items()})
         t0 = int(torch.randint(0, max_t0 + 1, (), generator=gen))
-        loss = level_loss(cfg.level, codec, scn, batch, r, cfg.seed, step * cfg.batch, t0, window)
+        loss = level_loss(cfg.level, codec, scn, batch, r, cfg.seed, step * cfg.batch, t0, window, cfg.share)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(codec.parameters(), 1.0)

@@ -54,3 +54,42 @@ def test_learned_codec_runs_in_the_simulator_and_packs(setup):
     assert len(ro.codewords[0]) == 10  # one byte (3 bits, padded) per slot
     with pytest.raises(ValueError):
         LearnedCodec(20, 1, size="huge")
+
+
+def test_groups_share_their_channel_and_rate_and_nothing_else():
+    """`--share G`: groups of G episodes take their first episode's noise states, link losses and r, and keep
+    their own plant and sensor noise; every row's loss is the one it has alone on those tapes (sharing the
+    covariance work changes no bit); offline training refuses it by name."""
+    import dataclasses
+
+    from scc_net import models
+    from scc_net.train import TrainConfig, episode_losses, group_rates, shared_channels, training_scenario
+
+    full = load("paper-single")
+    scn = training_scenario(full, 0)
+    tapes = draw_tapes(scn, 5, 6, 30)
+    sh = shared_channels(tapes, 3)
+    assert shared_channels(tapes, 1) is tapes
+    for g in (0, 3):
+        assert (sh.bad[g:g + 3] == tapes.bad[g]).all() and (sh.lost[g:g + 3] == tapes.lost[g]).all()
+    assert not (tapes.bad[1] == tapes.bad[0]).all()  # Markov noise: the episodes did differ
+    assert (sh.v == tapes.v).all() and all((a == b).all() for a, b in zip(sh.n, tapes.n))
+    r = group_rates(7, 3, torch.Generator().manual_seed(0))
+    assert len(r) == 7 and (r[:3] == r[0]).all() and (r[3:6] == r[3]).all()
+    codec = models.build_codec(models.meta_for(full, 0, "kgru", "small", "L3", 1.0), scn, 0)
+    rates = torch.tensor([2, 2, 2, 1, 1, 1])
+    with torch.no_grad():
+        together = episode_losses("L3", codec, scn, 5, 6, 20, rates, share=3)
+        import scc_net.train as train_mod
+        real = train_mod.draw_tapes
+        try:
+            for e in range(6):
+                one = dataclasses.replace(sh, x0=sh.x0[e:e + 1], v=sh.v[e:e + 1], n=[x[e:e + 1] for x in sh.n],
+                                          bad=sh.bad[e:e + 1, :20], lost=sh.lost[e:e + 1, :20])
+                train_mod.draw_tapes = lambda *a, **k: one
+                alone = episode_losses("L3", codec, scn, 5, 1, 20, rates[e:e + 1])
+                assert torch.equal(alone, together[e:e + 1])
+        finally:
+            train_mod.draw_tapes = real
+    with pytest.raises(ValueError, match="--share"):
+        TrainConfig(scenario="paper-single", sensor=0, arch="gru", level="L1", share=2)
