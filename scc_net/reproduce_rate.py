@@ -213,9 +213,14 @@ def claims(res: dict, per: dict) -> list[dict]:
             add(f"[{tag}] Target: {name[lv]} at or below {rival} on {metric} at every budget "
                 "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()),
                 "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
+            add(f"[{tag}] The deployed agent beats its teacher ({name[lv]} below {rival} on {metric} by more than "
+                "2 SEM at some budget: what PPO and the gate add to the classical allocator)",
+                any(m < -2 * e for m, e in diffs.values()),
+                "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
             gain = {R: _paired(per, (name[lv], sch[lv], R), (clone, sch[lv], R), metric) for R in res["budgets"]}
-            add(f"[{tag}] PPO improves on its clone of greedy ({name[lv]} below {clone} on {metric} "
-                "by more than 2 SEM at some budget)", any(m < -2 * e for m, e in gain.values()),
+            add(f"[{tag}] The deployed agent beats its clone ({name[lv]}, PPO gated to its teacher where no gain "
+                f"was shown, below {clone} on {metric} by more than 2 SEM at some budget)",
+                any(m < -2 * e for m, e in gain.values()),
                 "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in gain.items()))
     at4 = [r for r in res["rows"] if r["budget"] == TABLE_BUDGET]
     best = min(at4, key=lambda r: r["lqr_cost"])
