@@ -13,7 +13,9 @@ reconstruction error): the agent also sees that teacher's proposal (one-hot; it 
 logits with a learned gain κ), its actor is first trained by behaviour cloning on the
 teacher's actions and its critic on their returns, and only then does PPO fine-tune it.
 The clone is saved as clone.pt and is a candidate for the shipped weights like every
-evaluation after it, so training can only improve on it (on the held-out episodes).
+evaluation after it, so training can only improve on it (on the held-out episodes). The
+shipped weights are then gated per budget (`gate_budgets`): deployed where they beat the
+teacher on episodes of the gate's own by more than 2 SEM, the teacher bit for bit elsewhere.
 `init="none"` is the paper's recipe.
 """
 from __future__ import annotations
