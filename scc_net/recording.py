@@ -147,6 +147,19 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
     return out
 
 
+
+def cpu_model() -> str:
+    """The processor's model name: BLAS and MKL pick kernels by CPU, so floats can differ in their last bits
+    between machines (`replay --verify` is bit-exact on the machine kind that made the file)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
 class Recorder:
     """Writes one run's messages to MCAP; `end_slot` closes a chunk so a crash loses at most one slot."""
 
@@ -163,8 +176,9 @@ class Recorder:
         self.w.add_metadata("scenario", {"toml": scenario_toml})
         from importlib.metadata import version
         self.w.add_metadata("versions", {"scc-net": __version__, "python": platform.python_version(),
-                                         **{p: version(p) for p in ("torch", "eclipse-zenoh", "mcap", "control")},
-                                         "wire": str(wire.VERSION)})
+                                         **{p: version(p) for p in ("torch", "numpy", "scipy", "eclipse-zenoh",
+                                                                     "mcap", "control")},
+                                         "cpu": cpu_model(), "wire": str(wire.VERSION)})
         self.w.flush()
         self.count = 0
 

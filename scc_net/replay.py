@@ -74,9 +74,14 @@ def verify(rec: Source) -> dict:
         if len(mismatches) < 5:
             mismatches.append(what)
 
+    max_diff = 0.0  # the largest |recomputed − recorded| among same-shaped values: last-bit drift or real damage
+
     def check(what: str, got: np.ndarray, want: np.ndarray | None) -> None:
+        nonlocal max_diff
         if want is None or got.shape != want.shape or not np.array_equal(got, want):
             mismatch(what)
+            if want is not None and got.shape == want.shape:
+                max_diff = max(max_diff, float(np.nanmax(np.abs(np.asarray(got, float) - np.asarray(want, float)))))
 
     def check_slot(t: int, by: dict[str, bytes]) -> None:
         nonlocal x_des
@@ -123,7 +128,7 @@ def verify(rec: Source) -> dict:
         check_slot(checked, held.pop(checked, {}))
         checked += 1
     return {"ok": not n_mismatches and checked > 0 and not rec.damaged, "slots_checked": checked,
-            "mismatches": n_mismatches, "first_mismatches": mismatches,
+            "mismatches": n_mismatches, "first_mismatches": mismatches, "max_abs_diff": max_diff,
             "damaged": rec.truncated if rec.damaged else None,
             "truncated": None if rec.damaged else rec.truncated}
 
