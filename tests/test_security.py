@@ -166,8 +166,9 @@ def test_replay_with_another_runs_credentials_is_one_line(capsys, tmp_path):
     assert main(["replay", str(sample), "--speed", "0", "--credentials", str(tmp_path),
                  "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == f"scc-net: error: {tmp_path / 'launcher.json'}: credentials for run another-run, not " \
-                  "20261213-183104-dpcm-s1-e265"
+    from scc_net import recording, replay
+    run_id = replay.info(recording.read(sample))["run_id"]
+    assert err == f"scc-net: error: {tmp_path / 'launcher.json'}: credentials for run another-run, not {run_id}"
 
 
 def _attack(out: Path, keys: Path, done: threading.Event, sent: list[int]) -> None:
