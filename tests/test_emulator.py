@@ -100,11 +100,13 @@ def test_bad_sensors_are_dropped_and_counted(capsys, tmp_path):
 
 def test_realtime_counts_deadline_misses(capsys, tmp_path):
     m = _cli(capsys, "run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", "20",
-             "--mode", "realtime", "--time-scale", "0.5", "--fault", "2=slow:0.08", "--out", str(tmp_path))
-    slow = m["shim"][2]
+             "--mode", "realtime", "--time-scale", "1.0", "--fault", "2=slow:0.08", "--out", str(tmp_path))
+    slow = m["shim"][2]  # 80 ms late against a 50 ms deadline (half the 100 ms period): every slot
     assert slow["deadline_misses"] == 20 and slow["admitted_bits"] == 0
-    assert m["shim"][0]["deadline_misses"] <= 2  # the others keep up (a loaded CI box may miss one)
-    assert m["wall_s"] >= 20 * 0.05
+    # The others keep up but for a few slots: at this period a healthy link missed 0-2 of 20 with a busy loop
+    # beside the ten processes on two cores; at half the period (a 25 ms deadline) 3 of 20 on an idle machine.
+    assert max(m["shim"][s]["deadline_misses"] for s in (0, 1, 3)) <= 3
+    assert m["wall_s"] >= 20 * 0.1
 
 
 def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
