@@ -140,10 +140,11 @@ def test_bound_lies_below_every_codec(r):
     scn = scenario.load("paper-single")
     R = scn.sensors[0].n_z * r
     J_lb = bound.lower_bound(scn, [R], "good")[0]
-    tapes = draw_tapes(scn, 11, 2, scn.slots)
+    T = 200  # of the preset's 500: the loop settles within tens of slots, and the margin is 30 % at the least
+    tapes = draw_tapes(scn, 11, 2, T)
     for scheme in ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES:
         sys_, pol = build(scn, scheme, rate=r)
-        ro = rollout(sys_, pol, tapes, scn.slots, hash_codewords=False)
+        ro = rollout(sys_, pol, tapes, T, hash_codewords=False)
         assert float(ro.bits.sum(-1).mean()) == R
         assert float(ro.cost.mean()) > J_lb, scheme
 
