@@ -23,7 +23,7 @@ from scc_net import models  # noqa: E402
 from scc_net.learned import LearnedCodec  # noqa: E402
 from scc_net.scenario import load  # noqa: E402
 from scc_net.shipped import KA_BATCH, L3_BATCH  # noqa: E402
-from scc_net.train import collect, group_rates, level_loss, random_rates, training_scenario, y_scale  # noqa: E402
+from scc_net.train import collect, group_rates, level_loss, training_scenario, y_scale  # noqa: E402
 
 WINDOW = 100
 
@@ -33,8 +33,7 @@ def _time(codec, level, scn, data, B, burn_in, steps, gen, share=1) -> float:
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        r = random_rates(B, gen) if share == 1 else group_rates(B, share, gen)
-        loss = level_loss(level, codec, scn, data, r, 1, i * B, burn_in, WINDOW, share)
+        loss = level_loss(level, codec, scn, data, group_rates(B, share, gen), 1, i * B, burn_in, WINDOW, share)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -183,7 +183,7 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--share", type=int, default=1, metavar="G",
                     help="closed loop: groups of G episodes of a batch share their channel states, link losses and "
                          "r (their plant and sensor noise stay their own), so the skip path's covariance work runs "
-                         "once per group: about 1.3x the episode-slots per second at --batch 1024 --share 8 "
+                         "once per group: about 1.7x the episode-slots per second at --batch 1024 --share 8 "
                          "(bench/train.py), with fewer distinct channel histories per step (default: %(default)s)")
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
     tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
@@ -200,7 +200,7 @@ def _parser() -> argparse.ArgumentParser:
         "A kgru / kae codec (s<k>.pt): its corrections go on at a rate only for a paired held-out gain above 2 "
         "standard errors, on the held-out episodes its card names (count and seed); its card's gate and "
         "heldout_eval are replaced. A rate agent cloned from a teacher (agent.pt): its grants are deployed at a "
-        "budget only for a paired gain over the teacher above 2 standard errors, on 32 episodes per budget of "
+        "budget only for a paired gain over the teacher above 2 standard errors, on 64 episodes per budget of "
         "the gate's own seed; at every other budget the teacher runs. Each card keeps the old gate and this "
         "command under `regated`. Examples: scc-net train regate models/paper-single/kgru-l3/s0.pt; "
         "scc-net train regate models/paper-multi/ppo-l3/agent.pt"))

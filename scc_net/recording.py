@@ -147,7 +147,6 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
     return out
 
 
-
 def cpu_model() -> str:
     """The processor's model name: BLAS and MKL pick kernels by CPU, so floats can differ in their last bits
     between machines (`replay --verify` is bit-exact on the machine kind that made the file)."""
@@ -159,6 +158,7 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
 
 class Recorder:
     """Writes one run's messages to MCAP; `end_slot` closes a chunk so a crash loses at most one slot."""

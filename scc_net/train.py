@@ -179,7 +179,8 @@ def shared_channels(tapes: Tapes, share: int) -> Tapes:
 
 
 def group_rates(episodes: int, share: int, gen: torch.Generator, rates: tuple[int, ...] | None = None) -> torch.Tensor:
-    """`random_rates` with one r per group of `share` consecutive episodes."""
+    """`random_rates` with one r per group of `share` consecutive episodes (share 1: `random_rates` itself, draw
+    for draw)."""
     return random_rates(-(-episodes // share), gen, rates).repeat_interleave(share)[:episodes]
 
 
@@ -442,7 +443,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
                disable=not progress)
     start = time.perf_counter() - wall
     while step < steps:
-        r = random_rates(cfg.batch, gen, cfg.rates) if cfg.share == 1 else group_rates(cfg.batch, cfg.share, gen, cfg.rates)
+        r = group_rates(cfg.batch, cfg.share, gen, cfg.rates)  # share 1: random_rates, the same draws
         idx = torch.randint(0, cfg.pool, (cfg.batch,), generator=gen)
         batch = None if data is None else Trajectories(**{k: v[idx] for k, v in dataclasses.asdict(data).items()})
         t0 = int(torch.randint(0, max_t0 + 1, (), generator=gen))
