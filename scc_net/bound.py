@@ -156,7 +156,7 @@ def steady_state(src: Any, regime: Any = "good") -> dict:
     return {
         "regime": name, "sigma2": s2, "J_uc": J_process + J_est, "J_process": J_process, "J_estimation": J_est,
         "W_tilde": 0.5 * (W_tilde + W_tilde.T), "P_pred": P_pred, "P": P, "L": L, "S_innov": S_innov,
-        "A_ctl": plant.A4, "theta": plant.theta,
+        "A_ctl": plant.A4, "theta": plant.theta, "F": plant.F, "C": C, "W": W,
     }
 
 
@@ -290,6 +290,63 @@ def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[
     return [ss["J_uc"] + v for v in rate_cost(ss["A_ctl"], ss["W_tilde"], ss["theta"], rates)]
 
 
+# ---------------------------------------------------------------- the other levels: L2 (est_mse), L1 (rec_mse)
+
+
+def estimation_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> tuple[float, list[float]]:
+    """L2's limit: (tr P / 8, the least est_mse E‖x − x̂‖²/8 at R bits per slot, for each R).
+
+    The construction above with the whole 8-d state in place of the controlled vehicle's block: the
+    fusion's error is the full filter's (tr P) plus its distance to the filter's estimate, whose process
+    x̂_t+1 = F x̂_t + … + w̃ has w̃ ~ N(0, P⁻ − P); the SDP with Θ = I/8 gives the least of the latter.
+    In the good regime a valid lower bound for the switching system, by the same argument as J_lb."""
+    ss = src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+    W = ss["P_pred"] - ss["P"]
+    base = float(np.trace(ss["P"])) / N_X
+    return base, [base + v for v in rate_cost(ss["F"], 0.5 * (W + W.T), np.eye(N_X) / N_X, rates)]
+
+
+def water_filling(lam: np.ndarray, R: float) -> float:
+    """Σ_i min(θ, λ_i) with Σ_i max(0, ½ log₂(λ_i / θ)) = R: the least E‖e − ê‖² of e ~ N(0, diag λ) that
+    any description of R bits allows (reverse water-filling, Cover & Thomas 10.3.3)."""
+    lam = np.sort(np.asarray(lam, dtype=float))[::-1]
+    if R <= 0:
+        return float(lam.sum())
+    for k in range(1, len(lam) + 1):  # the k largest get bits: θ = (Π λ_1..k)^(1/k) 2^(−2R/k)
+        theta = float(np.exp(np.mean(np.log(lam[:k])) - 2 * R * LN2 / k))
+        if theta <= lam[k - 1] and (k == len(lam) or theta > lam[k]):
+            return float(k * theta + lam[k:].sum())
+    raise AssertionError("water_filling: no water level")  # unreachable: k = n always qualifies
+
+
+def regime_mix(scn: Scenario) -> list[tuple[float, tuple[float, ...]]]:
+    """(long-run fraction of slots, σ² per sensor) of each noise configuration: every sensor's Markov chain
+    is at its stationary law (1/2, 1/2) from slot 0 on (`rng.noise_states`) and the chains are independent;
+    a schedule spends its segments' shares of slots."""
+    nz = scn.noise
+    if nz.model == "schedule":
+        total = sum(n for n, _ in nz.segments)
+        return [(n / total, tuple(nz.bad if b else nz.good for b in bad)) for n, bad in nz.segments]
+    S = scn.S
+    return [(0.5**S, tuple(nz.bad if (k >> s) & 1 else nz.good for s in range(S))) for k in range(2**S)]
+
+
+def reconstruction_bound(scn: Scenario, rates: Sequence[float]) -> list[float]:
+    """L1's limit: the least long-run rec_mse (E‖y − ŷ‖² over every sensor's elements) at R bits per slot.
+
+    Give the decoder every past observation of every sensor for free: y_t is then N(C x̂⁻_t, C P⁻_t Cᵀ + W_t)
+    and R bits describe it no better than reverse water-filling on that covariance's eigenvalues. P⁻_t is
+    at least the all-good steady state P⁻ (more noise never shrinks it), so a slot with noise W costs at
+    least `water_filling`(eig(C P⁻ Cᵀ + W), R); averaged over the noise configurations (`regime_mix`).
+    Valid for any code, distributed or not; a slot that sends nothing costs at least what R = 0 gives."""
+    ss = steady_state(scn, "good")
+    C, n = ss["C"], ss["C"].shape[0]
+    CPC = C @ ss["P_pred"] @ C.T
+    eigs = [(frac, np.linalg.eigvalsh(CPC + sla.block_diag(*[v * np.eye(s.n_y) for v, s in zip(s2, scn.sensors)])))
+            for frac, s2 in regime_mix(scn)]
+    return [sum(frac * water_filling(lam, float(R)) for frac, lam in eigs) / n for R in rates]
+
+
 def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray,
                   R: float) -> tuple[float | None, bool]:
     """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
@@ -305,15 +362,30 @@ def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: 
     return float(R - R_lb), False
 
 
-def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES) -> dict:
-    """J_uc and J_lb(R) for every regime of `scn` (see `regimes`), with what each one bounds."""
+LEVELS = {  # level -> (what it bounds, the name of its R = ∞ column)
+    "L3": ("J_lb(R), the LQR cost", "J_uc"),
+    "L2": ("the estimation error est_mse = E‖x − x̂‖²/8", "tr(P)/8"),
+    "L1": ("the reconstruction error rec_mse = E‖y − ŷ‖²/N_y", "R=0"),
+}
+
+
+def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: str = "L3") -> dict:
+    """The level's bound at each rate: per noise regime (see `regimes`) with what each one bounds for L3 and
+    L2; L1's one long-run row over the regime mix (`reconstruction_bound`), a valid lower bound."""
+    if level not in LEVELS:
+        raise ValueError(f"level {level!r}: expected one of {', '.join(LEVELS)}")
     t0 = time.perf_counter()
     rows = []
-    for name in regimes(scn):
+    if level == "L1":
+        lb = reconstruction_bound(scn, [0.0, *rates])
+        rows.append({"regime": "long-run", "sigma2": [scn.noise.good, scn.noise.bad], "J_uc": lb[0], "J_lb": lb[1:],
+                     "meaning": "valid lower bound on the switching system's long-run rec_mse (every regime mix)"})
+    for name in regimes(scn) if level != "L1" else ():
         ss = steady_state(scn, name)
-        rows.append({"regime": name, "sigma2": ss["sigma2"], "J_uc": ss["J_uc"],
-                     "J_lb": lower_bound(ss, rates), "meaning": _meaning(name)})
-    return {"scenario": scn.name, "sensors": scn.S, "rates": [float(r) for r in rates], "regimes": rows,
+        uc, lb = (ss["J_uc"], lower_bound(ss, rates)) if level == "L3" else estimation_bound(ss, rates)
+        meaning = _meaning(name) if level == "L3" else _meaning(name).replace("cost", "est_mse")
+        rows.append({"regime": name, "sigma2": ss["sigma2"], "J_uc": uc, "J_lb": lb, "meaning": meaning})
+    return {"scenario": scn.name, "sensors": scn.S, "level": level, "rates": [float(r) for r in rates], "regimes": rows,
             "solve_s": time.perf_counter() - t0}
 
 
@@ -331,6 +403,10 @@ def add_bound_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--rates", default=",".join(f"{r:g}" for r in DEFAULT_RATES), metavar="R1,R2,...",
                    help="bits per slot over all sensors, comma-separated (default: %(default)s)")
+    p.add_argument("--level", default="L3", choices=tuple(LEVELS), help=(
+        "the semantic level whose error is bounded: L3 the LQR cost (default), L2 the estimation error "
+        "est_mse (the same SDP over the whole state), L1 the reconstruction error rec_mse (reverse "
+        "water-filling on the innovation, over the regime mix)"))
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     return p
 
@@ -351,20 +427,25 @@ def _fmt(v: float) -> str:
 
 def format_table(res: dict) -> str:
     rates, rows = res["rates"], res["regimes"]
-    head = ["regime", "sigma2", "J_uc"] + [f"R={r:g}" for r in rates]
+    what, base = LEVELS[res["level"]]
+    head = ["regime", "sigma2", base] + [f"R={r:g}" for r in rates]
     body = [[r["regime"], ",".join(f"{v:g}" for v in r["sigma2"]), _fmt(r["J_uc"])] + [_fmt(v) for v in r["J_lb"]]
             for r in rows]
     w = [max(len(x[i]) for x in [head] + body) for i in range(len(head))]
     line = lambda cells: "  ".join(c.ljust(w[0]) if i == 0 else c.rjust(w[i]) for i, c in enumerate(cells))
-    title = (f"rate-cost lower bound, {res['scenario']}: J_lb(R) at R bits per slot over all {res['sensors']} "
+    title = (f"{res['level']} lower bound, {res['scenario']}: {what} at R bits per slot over all {res['sensors']} "
              f"sensor(s), every observation at one encoder (valid for distributed encoders); "
-             f"J_uc from the steady-state Kalman filter")
+             f"{base} from the steady-state Kalman filter")
     out = [title, line(head)]
     out += [line(b) for b in body]
     out += [f"{r['regime']}: {r['meaning']}" for r in rows if not r["regime"].startswith("seg")]
+    if res["level"] == "L1":
+        out.append("L1's bound is the long-run one only: its target y carries the noise, so a regime alone "
+                   "bounds only its own slots")
     if any(r["regime"].startswith("seg") for r in rows):
         out.append(f"seg1..: {REGIME_MEANING['seg']}")
-    out.append(f"({sum(len(r['J_lb']) for r in rows)} SDPs in {res['solve_s']:.2f} s)")
+    kind = "water-fillings" if res["level"] == "L1" else "SDPs"
+    out.append(f"({sum(len(r['J_lb']) for r in rows)} {kind} in {res['solve_s']:.2f} s)")
     return "\n".join(out)
 
 
@@ -372,7 +453,7 @@ def cmd_bound(args: argparse.Namespace) -> int:
     """`scc-net bound`: the table (or JSON, inf as null); 2 and one line on stderr on a bad argument."""
     try:
         rates = _parse_rates(args.rates)
-        res = bound_table(load(args.scenario), rates)
+        res = bound_table(load(args.scenario), rates, args.level)
     except (ScenarioError, ValueError, RuntimeError) as e:
         print(f"scc-net: error: {e}", file=sys.stderr)
         return 2

@@ -186,11 +186,20 @@ def _parser() -> argparse.ArgumentParser:
                          "once per group: about 1.7x the episode-slots per second at --batch 1024 --share 8 "
                          "(bench/train.py), with fewer distinct channel histories per step (default: %(default)s)")
     tc.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: L1 1e-3, L2/L3 3e-4)")
+    tc.add_argument("--memory", choices=("beside", "path"), default=None,
+                    help="kgru: its GRU beside the kae's network, adding a memory term that starts at zero, or in "
+                         "its path, the head reading the GRU's state alone (default: beside for a kgru started "
+                         "from a kae, else path, as the shipped kgru-l3 and paper-multi codecs)")
+    tc.add_argument("--gate-episodes", type=int, default=128, metavar="E",
+                    help="kgru/kae: paired episodes per rate of the gate that switches the corrections on where "
+                         "they beat the skip path by 2 standard errors, of a seed of its own (default: %(default)s)")
     tc.add_argument("--eval-every", type=int, default=50, metavar="N", help="held-out evaluation + checkpoint period")
-    tc.add_argument("--init", default="auto", metavar="auto|none|PATH",
+    tc.add_argument("--init", default="auto", metavar="auto|none|kae|PATH",
                     help="initial weights: auto = for gru/ae the level below's checkpoint of the same arch in --out "
                          "if there is one (L2 from L1, L3 from L2), for kgru/kae the skip path alone; none = random "
-                         "(kgru/kae: the skip path) (default: %(default)s)")
+                         "(kgru/kae: the skip path); kae = for kgru the trained kae of the same level in --out; "
+                         "PATH a checkpoint of the same arch, or for kgru a trained kae: the kgru then equals that "
+                         "kae bit for bit at step 0 (default: %(default)s)")
     tc.add_argument("--seed", type=int, default=1, help="training seed (default: %(default)s)")
     tc.add_argument("--out", type=Path, default=None, metavar="DIR", help="models folder (default: the shipped models/)")
     tc.add_argument("--no-progress", action="store_true")
@@ -198,8 +207,8 @@ def _parser() -> argparse.ArgumentParser:
                            "without retraining", description=(
         "Re-run the gate of trained checkpoints with the current rule, without retraining: the weights stay. "
         "A kgru / kae codec (s<k>.pt): its corrections go on at a rate only for a paired held-out gain above 2 "
-        "standard errors, on the held-out episodes its card names (count and seed); its card's gate and "
-        "heldout_eval are replaced. A rate agent cloned from a teacher (agent.pt): its grants are deployed at a "
+        "standard errors, on the gate's own episodes its card names (a card from before them: 128 per rate of the "
+        "gate's seed, not the episodes that picked its weights); its card's gate and heldout_eval are replaced. A rate agent cloned from a teacher (agent.pt): its grants are deployed at a "
         "budget only for a paired gain over the teacher above 2 standard errors, on 64 episodes per budget of "
         "the gate's own seed; at every other budget the teacher runs. Each card keeps the old gate and this "
         "command under `regated`. Examples: scc-net train regate models/paper-single/kgru-l3/s0.pt; "
@@ -413,7 +422,8 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
                       eval_every=args.eval_every, init=args.init, data=args.data,
-                      burn_in=args.burn_in, base=args.base, share=args.share,
+                      burn_in=args.burn_in, base=args.base, share=args.share, gate_episodes=args.gate_episodes,
+                      memory=args.memory,
                       rates=None if args.rates is None else _int_list(args.rates, "--rates"))
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",

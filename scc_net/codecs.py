@@ -430,9 +430,9 @@ class DPCM(PredictiveCodec):
 
 class DPCMAlloc(BitRowWire, DPCM):
     """`dpcm-alloc` (L3), `dpcm-alloc-l1`, `dpcm-alloc-l2`: dpcm whose slot of N_z r bits is spent on its top
-    n_c = min(n_y, 8, 6 N_z) directions, b_j bits each, by `quantize.allocate_bits` on the eigenvalues λ_j
-    (what coefficient j removes from the level's error; the whitened coefficients are independent, so these
-    add): N_z = 1 no longer means one number a slot. Directions without bits drop out of D in Λ; δ_r becomes
+    n_c directions (`n_c`: min(n_y, 8, 6 N_z), at L1 min(n_y, 6 N_z)), b_j bits each, by
+    `quantize.allocate_bits` on the eigenvalues λ_j (what coefficient j removes from the level's error; the
+    whitened coefficients are independent, so these add): N_z = 1 no longer means one number a slot. Directions without bits drop out of D in Λ; δ_r becomes
     diag δ_b; the wire is a bit row (`BitRowWire`)."""
 
     dir_cap = MAX_BITS
@@ -444,7 +444,11 @@ class DPCMAlloc(BitRowWire, DPCM):
 
     @property
     def n_c(self) -> int:
-        return min(self.n_y, 8, self.n_z * MAX_BITS)
+        """Directions a slot may code: at most N_z·6 (the bits) and n_y; at L2 and L3 also 8, the state's
+        dimension (the level's weight G Θ̄ Gᵀ has rank 8). L1 reconstructs y, noise and all, so each of
+        the n_y whitened directions removes what it carries (λ = its share of S)."""
+        cap = self.n_z * MAX_BITS
+        return min(self.n_y, cap) if self.level == "L1" else min(self.n_y, 8, cap)
 
     def _basis(self, P, w):
         L, Li, D, lam = super()._basis(P, w)

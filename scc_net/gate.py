@@ -13,6 +13,7 @@ import math
 import torch
 
 GATE_SEMS = 2.0
+GATE_SEED = 2**31 - 4  # the gate's own episodes: disjoint from the selections' held-out seeds and every run seed's
 
 
 def paired_gate(classical: torch.Tensor, learned: torch.Tensor) -> dict[str, float | bool]:

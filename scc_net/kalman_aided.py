@@ -16,7 +16,8 @@ more than one cell. A per-rate gate (`active[r]`, set by training from held-out 
 switches the corrections off at the rates where they do not beat the skip path; there the
 codec is its skip path bit for bit too. The covariances the decoder reports stay the classical ones (they depend
 on W_t and the rates only, not on data or weights): the quantizer's average error δ_b.
-`kgru` puts a GRU in both networks (memory of past codewords), `kae` does without.
+`kgru` puts a GRU in both networks (memory of past codewords), `kae` does without; a kgru's memory term
+starts at zero, so one started from a trained kae (`train codec --init`) is that kae bit for bit.
 
 On the wire q = [the skip path's codeword, a zero-valued straight-through carrier]: `pack`
 drops the carrier, so the bytes are exactly the skip path's bit layout, and the carrier only
@@ -37,39 +38,54 @@ SIZES = {"small": 64, "paper": 512}  # hidden width
 C_CLIP = 8.0  # the networks see coefficients clipped to ±8 (unit variance when the loop holds)
 
 
-class Corrector(nn.Module):
-    """[value, bits, log W] (+ GRU memory) -> a bounded shift of each coefficient, in steps; zero at init."""
+MEMORY = ("beside", "path")  # where kgru's GRU sits: beside the body (kae's layout plus memory), or after it (v1)
 
-    def __init__(self, n_z: int, hidden: int, recurrent: bool):
+
+class Corrector(nn.Module):
+    """[value, bits, log W] (+ GRU memory) -> a bounded shift of each coefficient, in steps; zero at init.
+
+    memory "beside": shift = step · tanh(head(f) + mem(h)), f the body's features, h = GRU(f, h): kae's
+    network plus a zero-initialised memory term, so a kgru loaded with a kae's weights is that kae bit for
+    bit and training adds memory to it. "path" (the checkpoints trained before, kept loadable): the head
+    reads the GRU's state alone, h = GRU(f, h), shift = step · tanh(head(h))."""
+
+    def __init__(self, n_z: int, hidden: int, recurrent: bool, memory: str = "beside"):
         super().__init__()
+        if memory not in MEMORY:
+            raise ValueError(f"memory: expected one of {', '.join(MEMORY)}, got {memory!r}")
         self.body = mlp(2 * n_z + 1, (hidden, hidden))
         self.gru = nn.GRUCell(hidden, hidden) if recurrent else None
         self.head = nn.Linear(hidden, n_z)
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        self.mem = nn.Linear(hidden, n_z) if recurrent and memory == "beside" else None
+        for layer in (self.head, self.mem):
+            if layer is not None:
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
         self.hidden = hidden if recurrent else 0
 
     def forward(self, v: torch.Tensor, bits: torch.Tensor, w: torch.Tensor, step: torch.Tensor,
                 h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f = self.body(torch.cat([v.clamp(-C_CLIP, C_CLIP), bits.to(v.dtype) / MAX_BITS,
                                  torch.log(w[:, :1]) / 4.0], -1))
-        if self.gru is not None:
-            f = h = self.gru(f, h)
-        return step * torch.tanh(self.head(f)), h
+        if self.gru is None:
+            return step * torch.tanh(self.head(f)), h
+        h = self.gru(f, h)
+        out = self.head(h) if self.mem is None else self.head(f) + self.mem(h)
+        return step * torch.tanh(out), h
 
 
 class KalmanAided(nn.Module, Codec):
     """A learned correction on top of a classical predictive codec (`base`), for one sensor."""
 
-    def __init__(self, base: PredictiveCodec, size: str = "small", recurrent: bool = True):
+    def __init__(self, base: PredictiveCodec, size: str = "small", recurrent: bool = True, memory: str = "beside"):
         nn.Module.__init__(self)
         Codec.__init__(self, base.n_y, base.n_z)
         if size not in SIZES:
             raise ValueError(f"size: expected one of {', '.join(SIZES)}, got {size!r}")
         self.base, self.size, self.recurrent = base, size, recurrent
         self.n_c = base.n_c  # coefficients a slot: N_z, or dpcm-alloc's directions
-        self.enc_net = Corrector(self.n_c, SIZES[size], recurrent)
-        self.dec_net = Corrector(self.n_c, SIZES[size], recurrent)
+        self.enc_net = Corrector(self.n_c, SIZES[size], recurrent, memory)
+        self.dec_net = Corrector(self.n_c, SIZES[size], recurrent, memory)
         self.register_buffer("active", torch.ones(MAX_BITS + 1, dtype=torch.bool))  # r -> corrections on
         self.double()
         self.replica: Replica | None = None

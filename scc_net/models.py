@@ -61,7 +61,7 @@ def skip_scheme(scn: Scenario, level: str) -> str:
 
 
 def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,
-             base: str | None = None) -> dict[str, Any]:
+             base: str | None = None, memory: str = "beside") -> dict[str, Any]:
     sen = scn.sensors[s]
     meta = {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
             "n_y": sen.n_y, "n_z": sen.n_z, "C_sha256": c_digest(sen.C), "y_scale": float(y_scale)}
@@ -69,6 +69,8 @@ def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: f
         meta["base"] = base or skip_scheme(scn, level)
         if meta["base"] not in SKIP_SCHEMES:
             raise ValueError(f"--base: expected one of {', '.join(SKIP_SCHEMES)}, got {meta['base']!r}")
+    if ARCHS[arch] and arch in KALMAN_AIDED:
+        meta["memory"] = memory  # `kalman_aided.Corrector`; a kgru checkpoint without the key has "path"
     return meta
 
 
@@ -77,9 +79,21 @@ def build_codec(meta: dict[str, Any], scn: Scenario | None = None, s: int | None
     if meta["arch"] in KALMAN_AIDED:
         if scn is None or s is None:
             raise ValueError(f"a {meta['arch']} codec needs the scenario and sensor its {meta['base']} skip path codes")
-        return KalmanAided(make_codec(meta["base"], scn, s), size=meta["size"], recurrent=ARCHS[meta["arch"]])
+        return KalmanAided(make_codec(meta["base"], scn, s), size=meta["size"], recurrent=ARCHS[meta["arch"]],
+                           memory=meta.get("memory", "path"))
     return LearnedCodec(meta["n_y"], meta["n_z"], size=meta["size"], recurrent=ARCHS[meta["arch"]],
                         y_scale=meta["y_scale"], learned_w=meta["level"] != "L1")
+
+
+def kgru_from_kae(kae: KalmanAided, meta: dict[str, Any], scn: Scenario, s: int) -> KalmanAided:
+    """A kgru whose body and heads are this trained kae's and whose memory term is zero: the same codec bit for
+    bit (`kalman_aided.Corrector`), so training from it starts where the kae ended."""
+    kgru = build_codec(meta_for(scn, s, "kgru", meta["size"], meta["level"], meta["y_scale"], meta["base"]), scn, s)
+    missing, unexpected = kgru.load_state_dict(kae.state_dict(), strict=False)
+    extra = [k for k in missing if k.split(".")[1] not in ("gru", "mem")]
+    if unexpected or extra:
+        raise ValueError(f"kgru_from_kae: the kae's weights do not fit (unexpected {unexpected}, missing {extra})")
+    return kgru
 
 
 def save(path: Path, codec: nn.Module, meta: dict[str, Any]) -> None:

@@ -23,6 +23,18 @@ CONTENDERS = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm"
               "kgru-l1", "kgru-l2", "kgru-l3")
 
 
+def _level_bound(ax, res: dict, metric: str) -> None:
+    """L1's bound under rec_mse, L2's (good regime) under est_mse: what no codec of any kind gets below."""
+    lv = {"rec_mse": "L1", "est_mse": "L2"}.get(metric)
+    if lv and lv in res.get("level_bounds", {}):
+        bd = res["level_bounds"][lv]
+        R = np.array(bd["rates"])
+        keep = (R >= 2) & (R <= 20)
+        line, = ax.plot(R[keep], np.array(bd["lb"])[keep], color="tab:purple", lw=1.5,
+                        label=f"{lv} bound" + (" (good regime)" if lv == "L2" else "") + ": no code gets below")
+        ax.legend(handles=[line], fontsize=7, loc="best")
+
+
 def compression_figure(res: dict, path: Path) -> None:
     """Top: every scheme (log scale, the paper's codecs far above). Bottom: the classical and Kalman-aided
     codecs only, with the LQR cost as paired excess over uncompressed next to the bound's excess."""
@@ -39,6 +51,7 @@ def compression_figure(res: dict, path: Path) -> None:
                 ax.plot([p["bits_per_slot"] for p in pts], [p[m] for p in pts], color=c, marker=mk, ls=ls, label=scheme)
         if m != "rec_mse":
             ax.axhline(uc[m], color="tab:red", lw=1, ls="-.", label="uc (1280 bits/slot)")
+        _level_bound(ax, res, m)
         if m == "lqr_cost":
             for bd, ls in zip(res["bound"], ("-", ":")):
                 R = np.array(bd["rates"])
@@ -61,6 +74,7 @@ def compression_figure(res: dict, path: Path) -> None:
             if pts:
                 ax.plot([p["bits_per_slot"] for p in pts], [max(p[m], 1e-3) for p in pts], color=c, marker=mk, ls=ls,
                         label=scheme)
+        _level_bound(ax, res, m)
         if m == "lqr_cost_excess":
             good = res["bound"][0]
             R = np.array(good["rates"])

@@ -33,7 +33,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .envs import RateVectorEnv, features, level_scheme, n_features
-from .gate import GATE_SEMS, paired_gate
+from .gate import GATE_SEED, GATE_SEMS, paired_gate
 from .models import DEFAULT_MODELS, read, torch_file
 from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, make_teacher
 from .scenario import MAX_BITS, Scenario
@@ -251,7 +251,6 @@ def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, 
     return out
 
 
-GATE_SEED = 2**31 - 4  # the gate's episodes: disjoint from the selection's (HELDOUT_SEED) and every run seed's
 
 
 def level_loss(ro, level: str) -> torch.Tensor:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bound import bits_to_bound, lower_bound, steady_state
+from .bound import bits_to_bound, estimation_bound, lower_bound, reconstruction_bound, steady_state
 from .models import LEARNED_SCHEMES, skip_scheme
 from .scenario import MAX_BITS, Scenario, load
 from .assemble import build
@@ -90,16 +90,24 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         J = np.array(lower_bound(ss, grid))
         bound.append({"regime": regime, "J_uc": ss["J_uc"], "rates": grid.tolist(), "J_lb": J.tolist()})
     good = bound[0]
-    J_uc_sim = rows[0]["lqr_cost"]
+    base2, est_lb = estimation_bound(steady_state(scn, "good"), grid)
+    levels = {"L1": {"rates": grid.tolist(), "lb": reconstruction_bound(scn, grid), "at_inf": 0.0},
+              "L2": {"rates": grid.tolist(), "lb": est_lb, "at_inf": base2}}
+    uc = rows[0]
     for row in multi_rows:
         row.pop("_cost")
     for row in rows:
         row.pop("_cost")
-        if row["scheme"] in RATED:
+        if row["scheme"] in RATED:  # L3 by the paired LQR excess, L2 by est_mse's excess, L1 absolute (uc's is 0)
+            R = row["bits_per_slot"]
             row["bits_to_bound"], row["bits_to_bound_at_least"] = bits_to_bound(
-                row["lqr_cost"], J_uc_sim, grid, np.array(good["J_lb"]) - good["J_uc"], row["bits_per_slot"])
+                row["lqr_cost"], uc["lqr_cost"], grid, np.array(good["J_lb"]) - good["J_uc"], R)
+            for lv, m in (("l1", "rec_mse"), ("l2", "est_mse")):
+                bd = levels[lv.upper()]
+                row[f"bits_to_{lv}_bound"], row[f"bits_to_{lv}_bound_at_least"] = bits_to_bound(
+                    row[m], uc[m], grid, np.array(bd["lb"]) - bd["at_inf"], R)
     res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
-           "models": str(models) if models else "models/", "rows": rows, "bound": bound,
+           "models": str(models) if models else "models/", "rows": rows, "bound": bound, "level_bounds": levels,
            "multi": {"scenario": MULTI, "policy": "equal", "rows": multi_rows}, "wall_s": time.perf_counter() - t0}
     res["claims"] = claims(res)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,6 +193,13 @@ def claims(res: dict) -> list[dict]:
     worst = [min(_at(res, s, b)["lqr_cost"] for s in COMPRESSED) for b in bits]
     add("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
         ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))
+    for lv, m, what in (("L1", "rec_mse", "The L1 bound"), ("L2", "est_mse", "The L2 bound (good regime)")):
+        bd = res["level_bounds"][lv]
+        lb = [float(np.interp(b, bd["rates"], bd["lb"])) for b in bits]
+        best = [min(COMPRESSED, key=lambda s: _at(res, s, b)[m]) for b in bits]
+        add(f"{what} lies below every codec's {m} at every rate",
+            [_at(res, x, b)[m] > j for x, b, j in zip(best, bits, lb)],
+            ", ".join(f"{b:.0f}b: {j:.3f} < {x} {_at(res, x, b)[m]:.3f}" for b, j, x in zip(bits, lb, best)))
     if res.get("multi"):
         mrows = res["multi"]["rows"]
         m_uc = next(r for r in mrows if r["scheme"] == "uc")["lqr_cost"]
@@ -206,20 +221,28 @@ def _pm(v: float | None, s: float | None, nd: int = 2) -> str:
     return "-" if v is None else (f"{v:.{nd}f}" if s is None else f"{v:.{nd}f} ± {s:.{nd}f}")
 
 
+def _btb(row: dict, key: str) -> str:
+    """One bits-to-bound entry: '-' (not rated), '≈ 0' (as good as uncompressed), '> x' (beyond the grid)."""
+    if key not in row:
+        return "-"
+    v = row[key]
+    return "≈ 0" if v is None else (f"> {v:.1f}" if row[f"{key}_at_least"] else f"{v:.1f}")
+
+
 def table_md(res: dict) -> str:
     g, b = res["bound"]
     lines = [f"# Compression on {res['scenario']}: {res['episodes']} episodes x {res['slots']} slots, seed {res['seed']}",
-             "", ("lqr_cost_excess = cost minus the uncompressed cost on the same noise (paired). bits_to_bound = "
-                  "bits per slot beyond the SDP bound (good regime) for the same excess over uncompressed."), "",
-             "| scheme | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | bits to bound |",
+             "", ("lqr_cost_excess = cost minus the uncompressed cost on the same noise (paired). bits to bound = "
+                  "bits per slot beyond each level's bound for the same error: L3 the SDP bound on the LQR cost "
+                  "(good regime), by the paired excess over uncompressed; L2 the same SDP on est_mse, by its "
+                  "excess over uncompressed; L1 reverse water-filling on rec_mse (`scc-net bound --level`)."), "",
+             "| scheme | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | bits to bound L1 / L2 / L3 |",
              "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        btb = r.get("bits_to_bound")
-        btb_s = ("-" if "bits_to_bound" not in r else "≈ 0 (= uc)") if btb is None else (
-            f"> {btb:.1f}" if r["bits_to_bound_at_least"] else f"{btb:.1f}")
+        btb = " / ".join(_btb(r, k) for k in ("bits_to_l1_bound", "bits_to_l2_bound", "bits_to_bound"))
         lines.append(f"| {r['scheme']} | {r['bits_per_slot']:.0f} | {_pm(r['lqr_cost'], r['lqr_cost_sem'])} | "
                      f"{_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])} | {r['est_mse']:.3f} | "
-                     f"{r['rec_mse']:.3f} | {btb_s} |")
+                     f"{r['rec_mse']:.3f} | {btb} |")
     at = lambda bd, R: float(np.interp(R, bd["rates"], bd["J_lb"]))
     lines += ["", f"Bound (steady state, every observation at one encoder): good regime J_uc = {g['J_uc']:.2f}, "
               + ", ".join(f"J_lb({R}) = {at(g, R):.2f}" for R in (3, 6, 18)) + f"; bad regime J_uc = {b['J_uc']:.2f}, "

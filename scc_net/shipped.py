@@ -29,8 +29,10 @@ def chain(scenario: str, sensor: int, arch: str, steps: dict[str, int]) -> list[
     return cmds
 
 
-# Kalman-aided codecs: each level starts from its skip path (no chain), closed-loop training at every level.
-KA_STEPS = {"paper-single": 150, "paper-multi": 100}
+# Kalman-aided codecs: closed-loop training at every level, each from its skip path, except that on paper-single
+# a kgru at L1 and L2 starts from the trained kae of its level (`--init kae`: that kae bit for bit, plus a memory
+# term at zero), so it ships at least what the kae found.
+KA_STEPS = {"paper-multi": 100}
 KA_BATCH = 128
 
 
@@ -41,16 +43,25 @@ def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]
         # train there, gently, and let the per-rate gate keep the skip path elsewhere.
         return cmd + ["--steps", "200", "--batch", str(KA_BATCH), "--lr", "3e-4", "--rates", "1,2",
                       "--eval-every", "25", "--seed", "1"]
+    if scenario == "paper-single":
+        # L1 at every rate, L2 at r = 1..2 where its gains are (at lr 1e-3 over 1..6 they were half as large); the
+        # kgru continues its kae gently (at 3e-4 its held-out loss only rose from the kae's).
+        steps = {("kae", "L1"): 100, ("kae", "L2"): 200}.get((arch, level), 100)
+        return cmd + ["--steps", str(steps), "--batch", str(KA_BATCH), "--lr", "3e-4" if arch == "kae" else "1e-4"] + (
+            ["--rates", "1,2"] if level == "L2" else []) + (["--init", "kae"] if arch == "kgru" else []) + [
+            "--eval-every", "25", "--seed", "1"]
     return cmd + ["--steps", str(KA_STEPS[scenario]), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
                   "--seed", "1"]
 
 
 def chains(which: str = "all") -> list[list[list[str]]]:
-    """Independent chains of `scc-net` argument lists: paper-single (GRU, AE; kgru, kae), paper-multi (GRU, kgru;
-    4 sensors). `which`: all, paper-single, paper-multi, or kalman-aided (only the kgru/kae ones)."""
+    """Independent chains of `scc-net` argument lists: paper-single (GRU, AE; kae then kgru at L1 and L2, and
+    either at L3), paper-multi (GRU, kgru; 4 sensors). `which`: all, paper-single, paper-multi, or kalman-aided
+    (only the kgru/kae ones)."""
     single = [chain("paper-single", 0, a, SINGLE_STEPS) for a in ("gru", "ae")]
     multi = [chain("paper-multi", s, "gru", MULTI_STEPS) for s in range(4)]
-    ka_single = [[kalman_aided("paper-single", 0, a, lv)] for a in ("kgru", "kae") for lv in ("L1", "L2", "L3")]
+    ka_single = [[kalman_aided("paper-single", 0, a, lv) for a in ("kae", "kgru")] for lv in ("L1", "L2")]
+    ka_single += [[kalman_aided("paper-single", 0, a, "L3")] for a in ("kgru", "kae")]
     ka_multi = [[kalman_aided("paper-multi", s, "kgru", lv)] for s in range(4) for lv in ("L1", "L2", "L3")]
     return {"all": single + multi + ka_single + ka_multi, "paper-single": single + ka_single,
             "paper-multi": multi + ka_multi, "kalman-aided": ka_multi + ka_single}[which]

@@ -24,8 +24,9 @@ import numpy as np
 import torch
 
 from .codecs import Codec, Uncompressed
-from .gate import GATE_SEMS, paired_gate
+from .gate import GATE_SEED, GATE_SEMS, paired_gate
 from .kalman import kf_predict, kf_update
+from .kalman_aided import MEMORY
 from .policies import RatePolicy
 from .rng import Tapes, draw_tapes
 from .scenario import MAX_BITS, Scenario
@@ -210,12 +211,14 @@ class TrainConfig:
     lr: float | None = None
     eval_every: int = 50
     heldout: int = 36  # held-out episodes (r = 1..6, six each)
+    gate_episodes: int = 128  # Kalman-aided: the gate's paired episodes per rate (`gate_rates`, seed GATE_SEED)
     rates: tuple[int, ...] | None = None  # bits per element drawn for training episodes (None: 1..6)
-    init: str = "auto"  # auto | none | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
+    init: str = "auto"  # auto | none | kae | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
     base: str | None = None  # kgru/kae: the skip path, `models.SKIP_SCHEMES` (None: `models.skip_scheme`)
     burn_in: int | None = None  # most slots before the window (None: anywhere in the episode for gru/ae, 50 for kgru/kae)
     share: int = 1  # closed loop: episodes per group sharing channel states, link losses and r (`shared_channels`)
+    memory: str | None = None  # kgru: where its GRU sits (`kalman_aided.Corrector`; None: beside from a kae, else path)
 
     def __post_init__(self) -> None:
         from .models import ARCHS, KALMAN_AIDED
@@ -227,6 +230,8 @@ class TrainConfig:
             self.rates = tuple(int(r) for r in self.rates)
             if not self.rates or any(not 1 <= r <= MAX_BITS for r in self.rates):
                 raise ValueError(f"--rates: expected bits per element in 1..{MAX_BITS}, got {list(self.rates)}")
+        if self.memory is not None and self.memory not in MEMORY:
+            raise ValueError(f"--memory: expected one of {', '.join(MEMORY)}, got {self.memory!r}")
         if self.data not in ("auto", "offline", "closed-loop"):
             raise ValueError(f"--data: expected auto, offline or closed-loop, got {self.data!r}")
         if self.level not in LEVELS:
@@ -235,7 +240,7 @@ class TrainConfig:
         self.lr = DEFAULT_LR[self.level] if self.lr is None else self.lr
         if self.share != 1 and not closed_loop(self):
             raise ValueError(f"--share: groups share channels only in closed-loop training, not offline (got {self.share})")
-        for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout", "share"):
+        for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout", "gate_episodes", "share"):
             if getattr(self, k) < (0 if k == "steps" else 1):
                 raise ValueError(f"--{k.replace('_', '-')}: expected a positive integer, got {getattr(self, k)}")
 
@@ -283,11 +288,12 @@ def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEE
 
 
 def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
-               seed: int = HELDOUT_SEED) -> dict[str, dict]:
+               seed: int = GATE_SEED) -> dict[str, dict]:
     """Switch a Kalman-aided codec's corrections on at a rate only where they lower the level's held-out
     closed-loop loss significantly, and off (the skip path, bit for bit) elsewhere.
 
-    At each r, `episodes` held-out episodes run twice on the same noise, corrections off and on; the gain is
+    At each r, `episodes` episodes of the gate's own seed (not the ones that picked the checkpoint, whose
+    gains would be flattered by the pick) run twice on the same noise, corrections off and on; the gain is
     the mean over episodes of (skip path − corrected). On iff gain > 0 and gain > GATE_SEMS · its standard
     error (of the paired difference): a mean that is merely lower let noise through (README, Kalman-aided
     codecs). Returns, per r, both mean losses, the gain, its SEM and the decision.
@@ -319,8 +325,10 @@ def _git_state() -> tuple[str | None, bool | None]:
 
 def regate(path: Path, argv: list[str] | None = None) -> dict:
     """Re-run the per-rate gate of a trained Kalman-aided checkpoint without retraining (the weights stay),
-    on its card's held-out episodes (count and seed), and save the checkpoint with the new gates; the card's
-    `gate` and `heldout_eval` are replaced, the old gate is kept under `regated`, with the command and commit.
+    on the gate's own episodes (its card's `gate_eval`; a card from before it: `TrainConfig.gate_episodes` of
+    GATE_SEED, not the episodes that picked the weights), and save the checkpoint with the new
+    gates; the card's `gate` and `heldout_eval` are replaced, the old gate is kept under `regated`, with the
+    command and commit.
     For checkpoints gated by an older rule, or trained before gates existed (corrections on everywhere)."""
     import json
 
@@ -337,14 +345,15 @@ def regate(path: Path, argv: list[str] | None = None) -> dict:
     full = load(card["config"]["scenario"])
     codec, meta = models.load(path, full, card["sensor"])
     scn = training_scenario(full, card["sensor"])
-    episodes, seed = card["config"]["heldout"], card["heldout_eval"]["seed"]
+    ge = card.get("gate_eval") or {"episodes": TrainConfig.gate_episodes, "seed": GATE_SEED}  # older cards: today's
+    episodes, seed = ge["episodes"], ge["seed"]
     before = card.get("gate")
     gate = gate_rates(codec, card["level"], scn, episodes, seed)
     models.save(path, codec, meta)
     commit, dirty = _git_state()
-    card["gate"] = gate
-    card["heldout_eval"] = {"episodes": episodes, "seed": seed, "slots": scn.slots,
-                            "by_bits_per_slot": evaluate(codec, scn, episodes, seed)}
+    card["gate"], card["gate_eval"] = gate, {"episodes": episodes, "seed": seed}
+    held = card["heldout_eval"]
+    held["by_bits_per_slot"] = evaluate(codec, scn, held["episodes"], held["seed"])
     card["regated"] = {
         "command": "scc-net " + " ".join(argv) if argv else None, "git_commit": commit, "git_dirty": dirty,
         "rule": f"on iff the paired held-out gain > 0 and > {GATE_SEMS:g} SEM (train.gate_rates)",
@@ -379,16 +388,31 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     window = min(cfg.slots, scn.slots)
     init_from = None
     kalman_aided = cfg.arch in models.KALMAN_AIDED
+    memory = cfg.memory or "path"  # a fresh kgru: the GRU in the path (the shipped kgru-l3s), unless told
     if cfg.init == "auto" and cfg.level != "L1" and not kalman_aided:
         lower = path.parent.parent / models.scheme_name(cfg.arch, LEVELS[LEVELS.index(cfg.level) - 1]) / path.name
         init_from = lower if lower.is_file() else None
+    elif cfg.init == "kae":  # a kgru from the trained kae of its level beside it in --out
+        init_from = path.parent.parent / models.scheme_name("kae", cfg.level) / path.name
+        if cfg.arch != "kgru" or not init_from.is_file():
+            raise ValueError(f"--init kae: for --arch kgru with a trained kae in --out ({init_from}); "
+                             f"got --arch {cfg.arch}" + ("" if init_from.is_file() else ", and no such file"))
     elif cfg.init not in ("auto", "none"):
         init_from = Path(cfg.init)
     if init_from is not None:
         codec, init_meta = models.load(init_from, full, cfg.sensor)
-        if (init_meta["arch"], init_meta["size"]) != (cfg.arch, cfg.size):
+        if cfg.arch == "kgru" and init_meta["arch"] in models.KALMAN_AIDED:
+            has = "beside" if init_meta["arch"] == "kae" else init_meta.get("memory", "path")
+            if cfg.memory not in (None, has):
+                raise ValueError(f"--init {init_from}: gives a kgru with its memory {has}, not --memory {cfg.memory}")
+            memory = has
+        if (init_meta["arch"], cfg.arch) == ("kae", "kgru") and init_meta["size"] == cfg.size:
+            codec = models.kgru_from_kae(codec, init_meta, full, cfg.sensor)  # that kae plus a memory at zero
+        elif (init_meta["arch"], init_meta["size"]) != (cfg.arch, cfg.size):
             raise ValueError(f"--init {init_from}: a {init_meta['arch']}/{init_meta['size']} codec, "
-                             f"expected {cfg.arch}/{cfg.size}")
+                             f"expected {cfg.arch}/{cfg.size}" + (" or a kae of that size" if cfg.arch == "kgru" else ""))
+        if kalman_aided:
+            codec.active.fill_(True)  # train at every rate; the gate at the end decides afresh
         codec.train().requires_grad_(True)
         if not kalman_aided:
             codec.learned_w = cfg.level != "L1"
@@ -396,13 +420,13 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     elif kalman_aided:  # a fresh one is its skip path, bit for bit
         scale = 1.0
         codec = models.build_codec(models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale,
-                                                   cfg.base), scn, 0)
+                                                   cfg.base, memory), scn, 0)
     else:  # a fresh codec's input scale: from the training pool, or (L3) a small uncompressed sample
         scale = y_scale(data if data is not None else collect(scn, cfg.seed, 64, scn.slots))
         codec = models.LearnedCodec(scn.sensors[0].n_y, scn.sensors[0].n_z, size=cfg.size,
                                     recurrent=models.ARCHS[cfg.arch], y_scale=scale, learned_w=cfg.level != "L1")
     meta = models.meta_for(full, cfg.sensor, cfg.arch, cfg.size, cfg.level, scale,
-                           init_meta.get("base") if init_from is not None else cfg.base)
+                           init_meta.get("base") if init_from is not None else cfg.base, memory)
     codec.train()
     note = None
     steps = cfg.steps
@@ -473,7 +497,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     if best is not None:
         codec.load_state_dict(best["model"])
     if kalman_aided:
-        gate = gate_rates(codec, cfg.level, scn, cfg.heldout)
+        gate = gate_rates(codec, cfg.level, scn, cfg.gate_episodes)
     codec.eval()
     models.save(path, codec, meta)
     commit, dirty = _git_state()
@@ -490,6 +514,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
                                else (heldout_loss() if cfg.level != "L3" else None)),
         "shipped_step": best["step"] if best is not None else steps,  # the weights shipped: best held-out
         "gate": gate,  # Kalman-aided: per rate, the held-out losses of the skip path and the corrections, the paired gain
+        "gate_eval": {"episodes": cfg.gate_episodes, "seed": GATE_SEED} if gate else None,
         "heldout_eval": {"episodes": cfg.heldout, "seed": HELDOUT_SEED, "slots": scn.slots,
                          "by_bits_per_slot": evaluate(codec, scn, cfg.heldout)},
         "note": note,

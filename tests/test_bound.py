@@ -140,13 +140,52 @@ def test_bound_lies_below_every_codec(r):
     scn = scenario.load("paper-single")
     R = scn.sensors[0].n_z * r
     J_lb = bound.lower_bound(scn, [R], "good")[0]
+    est_lb = bound.estimation_bound(scn, [R])[1][0]
+    rec_lb = bound.reconstruction_bound(scn, [R])[0]
     T = 200  # of the preset's 500: the loop settles within tens of slots, and the margin is 30 % at the least
     tapes = draw_tapes(scn, 11, 2, T)
-    for scheme in ("pca", "dpcm", "sdp-dpcm") + LEARNED_SCHEMES:
+    for scheme in ("pca", "dpcm", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm") + LEARNED_SCHEMES:
         sys_, pol = build(scn, scheme, rate=r)
         ro = rollout(sys_, pol, tapes, T, hash_codewords=False)
         assert float(ro.bits.sum(-1).mean()) == R
         assert float(ro.cost.mean()) > J_lb, scheme
+        assert float(ro.est.mean()) > est_lb, scheme  # L2's bound on est_mse
+        assert float(ro.rec.mean()) > rec_lb, scheme  # L1's on rec_mse
+
+
+def test_water_filling():
+    """Reverse water-filling: equal variances share the bits; a weak component gets none until the level
+    reaches it; R = 0 costs the total variance; the closed form of one component."""
+    assert bound.water_filling(np.array([1.0, 1.0]), 1.0) == pytest.approx(2 * 0.5)
+    assert bound.water_filling(np.array([4.0, 1.0]), 0.5) == pytest.approx(2.0 + 1.0)  # θ = 4·2^-1 = 2 > 1
+    assert bound.water_filling(np.array([4.0, 1.0]), 3.0) == pytest.approx(2 * 2 * 2.0**-3)  # √4 · 2^(-2·3/2)
+    assert bound.water_filling(np.array([3.0, 2.0]), 0.0) == 5.0
+    assert bound.water_filling(np.array([5.0]), 2.5) == pytest.approx(5.0 * 2.0**-5)
+
+
+def test_level_bounds_meet_their_limits():
+    """L2's bound falls from its R = 0 side to tr(P)/8 (the uncompressed filter's error) and lies above it; L1's
+    from the innovation's variance (what nothing sent leaves) to 0 (y sent exactly): the all-good regime's
+    floor, whatever the regime mix."""
+    scn = scenario.load("paper-single")
+    base, est = bound.estimation_bound(scn, [0.5, 2, 8, 64])
+    ss = bound.steady_state(scn, "good")
+    assert base == pytest.approx(np.trace(ss["P"]) / 8) and all(v > base for v in est)
+    assert all(b < a for a, b in itertools.pairwise(est)) and est[-1] == pytest.approx(base, rel=1e-4)  # 8 bits a dim
+    rec = bound.reconstruction_bound(scn, [0.0, 3, 18, 1000])
+    assert all(b < a for a, b in itertools.pairwise(rec)) and rec[-1] < 1e-6
+    C = scn.sensors[0].C
+    S = C @ ss["P_pred"] @ C.T
+    assert rec[0] == pytest.approx((np.trace(S) + 20 * (scn.noise.good + scn.noise.bad) / 2) / 20)
+    assert [f for f, _ in bound.regime_mix(scenario.load("paper-multi"))] == [1 / 4] * 4  # its four segments
+
+
+@pytest.mark.parametrize("level,head", [("L2", "tr(P)/8"), ("L1", "R=0")])
+def test_cli_level(capsys, level, head):
+    rc, out, err = _cli(capsys, "--scenario", "paper-single", "--rates", "3,6", "--level", level)
+    assert rc == 0, err
+    line = next(l.split() for l in out.splitlines() if l.split()[:2] == ["regime", "sigma2"])
+    assert line[2:] == [head, "R=3", "R=6"] and out.startswith(f"{level} lower bound")
 
 
 def test_bits_to_bound_matches_excess_to_excess():

@@ -58,7 +58,7 @@ ALLOC = ["dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2"]
 @pytest.mark.parametrize("scheme", ALLOC)
 @pytest.mark.parametrize("preset", ["paper-single", "paper-multi"])
 def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(preset, scheme):
-    """N_z r bits a slot, over at most min(n_y, 8, 6 N_z) directions; and `rate_information` (what greedy scores)
+    """N_z r bits a slot, over at most min(n_y, 8, 6 N_z) directions (L1: min(n_y, 6 N_z)); and `rate_information` (what greedy scores)
     is exactly the information the decoder hands the fusion, Cᵀ Λ C, for every r."""
     scn = scenario.load(preset)
     codec = make_codec(scheme, scn, 0)
@@ -77,15 +77,15 @@ def test_a_slot_spends_its_grant_and_the_rate_model_is_what_the_fusion_is_told(p
             torch.testing.assert_close(codec.C.T @ slot.model.prec @ codec.C, J[r], rtol=1e-9, atol=1e-12)
 
 
-def _slot_errors(scn, scheme, P, r, n=4000):
+def _slot_errors(scn, scheme, P, r, n=4000, noise=1.0, codec=None):
     """One slot coded from the prior N(0, P) on n draws (the same draws for every scheme): the mean
     reconstruction error ‖y − ŷ‖², and the state error e = x − x̂ after the fusion's update with what the
     decoder hands it, ‖e‖² and eᵀ Θ̄ e (dpcm-alloc's control weight)."""
-    codec = make_codec(scheme, scn, 0)
+    codec = codec or make_codec(scheme, scn, 0)
     g = torch.Generator().manual_seed(0)
     x = torch.randn(n, 8, generator=g, dtype=torch.float64) @ torch.linalg.cholesky(P).T
-    w = torch.ones(n, codec.n_y, dtype=torch.float64)
-    y = x @ codec.C.T + torch.randn(n, codec.n_y, generator=g, dtype=torch.float64)
+    w = torch.full((n, codec.n_y), noise, dtype=torch.float64)
+    y = x @ codec.C.T + noise**0.5 * torch.randn(n, codec.n_y, generator=g, dtype=torch.float64)
     zero, rr = torch.zeros(n, 8, dtype=torch.float64), torch.full((n,), r)
     state = (zero, P.expand(n, 8, 8), zero)
     q, _ = codec.encode(y, w, rr, state)
@@ -111,6 +111,35 @@ def test_each_level_spends_its_bits_on_its_own_error(preset, r):
     for level, own in (("L1", "dpcm-alloc-l1"), ("L2", "dpcm-alloc-l2"), ("L3", "dpcm-alloc")):
         best = min(errs, key=lambda s: float(errs[s][level]))
         assert best == own, (level, {s: float(e[level]) for s, e in errs.items()})
+
+
+class _EightDirections(DPCMAlloc):
+    """dpcm-alloc-l1 as it was: at most 8 directions (the state's dimension) at every level."""
+
+    @property
+    def n_c(self) -> int:
+        return min(self.n_y, 8, self.n_z * MAX_BITS)
+
+
+@pytest.mark.parametrize("noise", [1.0, 30.0])
+def test_l1_spends_bits_on_the_noise_of_y_too(noise):
+    """L1 reconstructs y, noise and all: at 18 bits a slot dpcm-alloc-l1 may code up to 18 of y's 20 whitened
+    directions, not only the state's 8, which lowers the one-slot rec error in both regimes (most in the
+    bad one, where every direction is noisy); with reverse water-filling on Cov(y) = C P Cᵀ + W (`bound.water_filling`) below it."""
+    from scc_net.bound import water_filling
+
+    scn = scenario.load("paper-single")
+    g = torch.Generator().manual_seed(1)
+    A = torch.randn(8, 8, generator=g, dtype=torch.float64)
+    P = A @ A.T / 8 + 0.1 * torch.eye(8, dtype=torch.float64)
+    codec = make_codec("dpcm-alloc-l1", scn, 0)
+    assert codec.n_c == 18 and make_codec("dpcm-alloc-l2", scn, 0).n_c == 8
+    old = _EightDirections(scn.sensors[0].C, 3, scn.plant(), scn.sigma0, level="L1")
+    new_err = float(_slot_errors(scn, None, P, 6, noise=noise, codec=codec)["L1"])
+    old_err = float(_slot_errors(scn, None, P, 6, noise=noise, codec=old)["L1"])
+    C = codec.C.numpy()
+    limit = water_filling(np.linalg.eigvalsh(C @ P.numpy() @ C.T + noise * np.eye(20)), 18)
+    assert limit < new_err < 0.8 * old_err, (limit, new_err, old_err)  # measured: 6.4 < 9.7 < 13.1, 173 < 259 < 386
 
 
 def test_an_unknown_level_is_refused_by_name():

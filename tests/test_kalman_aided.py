@@ -3,6 +3,8 @@ is a pure function of its inputs (the in-process replica changes nothing), the s
 size, each level's closed-loop training step lowers its own loss, and checkpoints are refused by name."""
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -14,6 +16,7 @@ from scc_net.policies import Equal, Fixed
 from scc_net.rng import draw_tapes
 from scc_net.scenario import load
 from scc_net.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
+from scc_net.gate import GATE_SEED
 from scc_net.train import GATE_SEMS, loop_loss, random_rates, regate, training_scenario
 
 torch.set_num_threads(1)
@@ -43,16 +46,17 @@ def _run(scn, codecs, pol, tapes, T):
     ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
     ("paper-multi", "dpcm-alloc", Equal(8.0, [1] * 4)),  # its coefficients are its directions, not N_z
 ])
-@pytest.mark.parametrize("recurrent", [True, False])
-def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, recurrent):
+@pytest.mark.parametrize("layout", [{"recurrent": True}, {"recurrent": True, "memory": "path"}, {"recurrent": False}],
+                         ids=["kgru", "kgru-v1", "kae"])
+def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, layout):
     scn = load(preset)
     tapes = draw_tapes(scn, 11, 3, 60)
     classical = _run(scn, [make_codec(base, scn, s) for s in range(scn.S)], pol, tapes, 60)
-    aided = _run(scn, [KalmanAided(make_codec(base, scn, s), recurrent=recurrent) for s in range(scn.S)], pol, tapes, 60)
+    aided = _run(scn, [KalmanAided(make_codec(base, scn, s), **layout) for s in range(scn.S)], pol, tapes, 60)
     assert aided[0] == classical[0]
     assert torch.equal(aided[1], classical[1])
     # ... and a trained one is not: the test can fail.
-    moved = _run(scn, [_perturbed(KalmanAided(make_codec(base, scn, s), recurrent=recurrent)) for s in range(scn.S)],
+    moved = _run(scn, [_perturbed(KalmanAided(make_codec(base, scn, s), **layout)) for s in range(scn.S)],
                  pol, tapes, 60)
     assert moved[0] != classical[0]
 
@@ -83,7 +87,7 @@ def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
 
     def losses(level, codec, scn, seed, episodes, slots, r, first_episode=0, burn_in=0):
         rate = int(r[0])
-        assert episodes == E and bool((r == rate).all()) and seed == train.HELDOUT_SEED
+        assert episodes == E and bool((r == rate).all()) and seed == GATE_SEED  # the gate's own episodes
         return skip - (mean_gain[rate] + noise) if codec.active[rate] else skip.clone()
 
     monkeypatch.setattr(train, "episode_losses", losses)
@@ -173,7 +177,7 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     short = tmp_path / "short.toml"
     short.write_text(text.replace("slots = 500", "slots = 60").replace('name = "paper-single"', 'name = "short"'))
     cfg = TrainConfig(scenario=str(short), sensor=0, arch="kgru", level="L3", steps=4, batch=16, slots=30,
-                      lr=3e-2, eval_every=2, heldout=12, burn_in=10)  # a far too large step: training hurts
+                      lr=3e-2, eval_every=2, heldout=12, gate_episodes=12, burn_in=10)  # far too large a step
     card = train_codec(cfg, tmp_path / "m", progress=False)
     curve = [float(line.split(",")[2]) for line in
              (tmp_path / "m/short/kgru-l3/s0.curve.csv").read_text().splitlines()[1:]]
@@ -181,7 +185,9 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     for g in card["gate"].values():  # corrections stay on only where they beat the skip path significantly
         assert g["gain"] == pytest.approx(g["skip_path"] - g["corrected"])
         assert g["on"] == (g["gain"] > 0 and g["gain"] > GATE_SEMS * g["gain_sem"])
-    # Regating (no retraining) with the same rule on the card's episodes reproduces training's gate and says so.
+    # The gate's episodes are its own, not the ones that picked the weights; regating (no retraining) with the
+    # same rule on them reproduces training's gate and says so.
+    assert card["gate_eval"] == {"episodes": 12, "seed": GATE_SEED} and card["heldout_eval"]["seed"] != GATE_SEED
     before = dict(card["gate"])
     back = regate(tmp_path / "m/short/kgru-l3/s0.pt", ["train", "regate", "s0.pt"])
     assert back["gate"] == before and back["regated"]["gate_before"] == before
@@ -194,6 +200,51 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
         tapes = draw_tapes(scn, 3, 2, 40)
         assert _run(scn, [codec], Fixed(2, 1), tapes, 40)[0] == \
             _run(scn, [make_codec("sdp-dpcm", scn, 0)], Fixed(2, 1), tapes, 40)[0]
+
+
+def test_a_kgru_started_from_a_kae_is_that_kae_bit_for_bit(tmp_path):
+    """`train codec --arch kgru --init <a kae>`: kae's body and heads with a memory term at zero, the same codewords
+    and costs; a memory that is not zero moves them (the test can fail). Then trained zero steps, the kgru ships
+    what the kae ships, gate and all."""
+    from pathlib import Path
+
+    from scc_net.train import TrainConfig, train_codec
+    scn = load("paper-single")
+    kae = _perturbed(KalmanAided(make_codec("dpcm-alloc-l2", scn, 0), recurrent=False), std=0.2)
+    kgru = models.kgru_from_kae(kae, models.meta_for(scn, 0, "kae", "small", "L2", 1.0), scn, 0)
+    assert kgru.recurrent and kgru.dec_net.mem is not None and not kgru.dec_net.mem.weight.any()
+    tapes = draw_tapes(scn, 11, 3, 60)
+    ref = _run(scn, [kae], Fixed(1, 1), tapes, 60)
+    got = _run(scn, [kgru], Fixed(1, 1), tapes, 60)
+    assert got[0] == ref[0] and torch.equal(got[1], ref[1])
+    with torch.no_grad():
+        kgru.dec_net.mem.weight.copy_(torch.randn(kgru.dec_net.mem.weight.shape, generator=torch.Generator().manual_seed(2),
+                                                  dtype=torch.float64))
+    assert _run(scn, [kgru], Fixed(1, 1), tapes, 60)[0] != ref[0]
+
+    text = (Path(__file__).parents[1] / "scc_net/presets/paper-single.toml").read_text()
+    short = tmp_path / "short.toml"
+    short.write_text(text.replace("slots = 500", "slots = 40").replace('name = "paper-single"', 'name = "short"'))
+    common = dict(scenario=str(short), sensor=0, level="L2", batch=8, slots=20, eval_every=1, heldout=6,
+                  gate_episodes=6, burn_in=5)
+    train_codec(TrainConfig(arch="kae", steps=2, lr=3e-2, **common), tmp_path / "m", progress=False)
+    kae_pt = tmp_path / "m/short/kae-l2/s0.pt"
+    card = train_codec(TrainConfig(arch="kgru", steps=0, init="kae", **common), tmp_path / "m", progress=False)
+    assert card["init_from"] == str(kae_pt) and card["gate"] == json.loads(kae_pt.with_suffix(".json").read_text())["gate"]
+    small = load(str(short))
+    a, _ = models.load(kae_pt, small, 0)
+    b, meta = models.load(tmp_path / "m/short/kgru-l2/s0.pt", small, 0)
+    assert meta["memory"] == "beside" and meta["base"] == "dpcm-alloc-l2"
+    tapes = draw_tapes(small, 3, 3, 40)
+    assert _run(small, [b], Fixed(1, 1), tapes, 40)[0] == _run(small, [a], Fixed(1, 1), tapes, 40)[0]
+    with pytest.raises(ValueError, match="gives a kgru with its memory beside, not --memory path"):
+        train_codec(TrainConfig(arch="kgru", steps=0, init="kae", memory="path", **common), tmp_path / "m",
+                    progress=False)
+    with pytest.raises(ValueError, match="--init kae: for --arch kgru"):
+        train_codec(TrainConfig(arch="kae", steps=0, init="kae", **common), tmp_path / "m", progress=False)
+    with pytest.raises(ValueError, match="a kae/small codec, expected kae/paper"):
+        train_codec(TrainConfig(arch="kae", steps=0, size="paper", init=str(kae_pt), **common), tmp_path / "n",
+                    progress=False)
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path):
