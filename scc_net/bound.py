@@ -394,11 +394,15 @@ def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: st
 
 def add_bound_parser(subparsers) -> argparse.ArgumentParser:
     """Register `bound` on the subparsers of `scc-net`; returns its parser."""
-    p = subparsers.add_parser("bound", help="steady-state rate-cost lower bound J_lb(R) per noise regime", description=(
+    p = subparsers.add_parser("bound", help="steady-state lower bound of each level's error (L3: J_lb(R), the "
+                              "LQR cost) per noise regime", description=(
         "Print J_uc (the uncompressed steady-state LQG cost, from the steady-state Kalman filter) and the "
         "rate-cost lower bound J_lb(R) (Tanaka et al., TAC 2017/2018) at R bits per slot over all sensors, "
         "with every observation at one encoder, for each noise regime: good (a valid lower bound for the "
-        "switching system), bad (its worst regime, not a lower bound) and, for a schedule, each segment."))
+        "switching system), bad (its worst regime, not a lower bound) and, for a schedule, each segment. "
+        "--level L2 bounds the estimation error est_mse the same way (the SDP over the whole state); --level L1 "
+        "the reconstruction error rec_mse, one long-run row over the noise regimes' mix (reverse water-filling "
+        "on y's innovation covariance)."))
     p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--rates", default=",".join(f"{r:g}" for r in DEFAULT_RATES), metavar="R1,R2,...",

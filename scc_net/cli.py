@@ -6,7 +6,7 @@
     scc-net info      summarize a recording
     scc-net plot      PNG figures of a recorded run (trajectories, bits, cost)
     scc-net view      a recording in the Rerun viewer (native, or --web on 127.0.0.1)
-    scc-net bound     steady-state rate-cost lower bound J_lb(R) per noise regime (SDP)
+    scc-net bound     steady-state lower bound of each level's error at R bits per slot (SDP, water-filling)
     scc-net scenario  list presets, or print one as TOML that --scenario accepts back
 """
 from __future__ import annotations

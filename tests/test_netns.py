@@ -155,7 +155,7 @@ def test_realtime_misses_follow_a_tbf_rate_limit(tmp_path, hosts_needed):
         stats = hosts.tc("sensors", "-s", "qdisc", "show", "dev", "{dev}")
     limited, free = m["shim"][0], m["shim"][1:]
     assert limited["deadline_misses"] >= 0.6 * slots, (m["shim"], stats)
-    assert all(c["deadline_misses"] <= 0.2 * slots for c in free), m["shim"]
+    assert all(c["deadline_misses"] <= 0.2 * slots for c in free), [c["deadline_misses"] for c in m["shim"]]
     assert int(re.search(r"overlimits (\d+)", stats)[1]) > 0, stats  # the limit was what held them
 
 
