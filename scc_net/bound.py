@@ -156,7 +156,7 @@ def steady_state(src: Any, regime: Any = "good") -> dict:
     return {
         "regime": name, "sigma2": s2, "J_uc": J_process + J_est, "J_process": J_process, "J_estimation": J_est,
         "W_tilde": 0.5 * (W_tilde + W_tilde.T), "P_pred": P_pred, "P": P, "L": L, "S_innov": S_innov,
-        "A_ctl": plant.A4, "theta": plant.theta, "F": plant.F, "C": C, "W": W,
+        "A_ctl": plant.A4, "theta": plant.theta, "F": plant.F, "C": C,
     }
 
 
@@ -342,8 +342,7 @@ def reconstruction_bound(scn: Scenario, rates: Sequence[float]) -> list[float]:
     ss = steady_state(scn, "good")
     C, n = ss["C"], ss["C"].shape[0]
     CPC = C @ ss["P_pred"] @ C.T
-    eigs = [(frac, np.linalg.eigvalsh(CPC + sla.block_diag(*[v * np.eye(s.n_y) for v, s in zip(s2, scn.sensors)])))
-            for frac, s2 in regime_mix(scn)]
+    eigs = [(frac, np.linalg.eigvalsh(CPC + _resolve(scn, s2)[2])) for frac, s2 in regime_mix(scn)]
     return [sum(frac * water_filling(lam, float(R)) for frac, lam in eigs) / n for R in rates]
 
 
@@ -367,6 +366,15 @@ LEVELS = {  # level -> (what it bounds, the name of its R = ∞ column)
     "L2": ("the estimation error est_mse = E‖x − x̂‖²/8", "tr(P)/8"),
     "L1": ("the reconstruction error rec_mse = E‖y − ŷ‖²/N_y", "R=0"),
 }
+
+
+def format_bits_to_bound(row: dict, key: str = "bits_to_bound", nd: int = 1) -> str:
+    """A row's `bits_to_bound` result as a table cell: '-' (not rated), '≈ 0' (as good as uncompressed), '> x'
+    (only a lower limit: beyond the grid)."""
+    if key not in row:
+        return "-"
+    v = row[key]
+    return "≈ 0" if v is None else (f"> {v:.{nd}f}" if row[f"{key}_at_least"] else f"{v:.{nd}f}")
 
 
 def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: str = "L3") -> dict:

@@ -432,8 +432,8 @@ class DPCMAlloc(BitRowWire, DPCM):
     """`dpcm-alloc` (L3), `dpcm-alloc-l1`, `dpcm-alloc-l2`: dpcm whose slot of N_z r bits is spent on its top
     n_c directions (`n_c`: min(n_y, 8, 6 N_z), at L1 min(n_y, 6 N_z)), b_j bits each, by
     `quantize.allocate_bits` on the eigenvalues λ_j (what coefficient j removes from the level's error; the
-    whitened coefficients are independent, so these add): N_z = 1 no longer means one number a slot. Directions without bits drop out of D in Λ; δ_r becomes
-    diag δ_b; the wire is a bit row (`BitRowWire`)."""
+    whitened coefficients are independent, so these add): N_z = 1 no longer means one number a slot.
+    Directions without bits drop out of D in Λ; δ_r becomes diag δ_b; the wire is a bit row (`BitRowWire`)."""
 
     dir_cap = MAX_BITS
 

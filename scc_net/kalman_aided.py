@@ -46,10 +46,10 @@ class Corrector(nn.Module):
 
     memory "beside": shift = step · tanh(head(f) + mem(h)), f the body's features, h = GRU(f, h): kae's
     network plus a zero-initialised memory term, so a kgru loaded with a kae's weights is that kae bit for
-    bit and training adds memory to it. "path" (the checkpoints trained before, kept loadable): the head
+    bit and training adds memory to it. "path" (a fresh kgru's, as the checkpoints trained before): the head
     reads the GRU's state alone, h = GRU(f, h), shift = step · tanh(head(h))."""
 
-    def __init__(self, n_z: int, hidden: int, recurrent: bool, memory: str = "beside"):
+    def __init__(self, n_z: int, hidden: int, recurrent: bool, memory: str = "path"):
         super().__init__()
         if memory not in MEMORY:
             raise ValueError(f"memory: expected one of {', '.join(MEMORY)}, got {memory!r}")
@@ -77,7 +77,7 @@ class Corrector(nn.Module):
 class KalmanAided(nn.Module, Codec):
     """A learned correction on top of a classical predictive codec (`base`), for one sensor."""
 
-    def __init__(self, base: PredictiveCodec, size: str = "small", recurrent: bool = True, memory: str = "beside"):
+    def __init__(self, base: PredictiveCodec, size: str = "small", recurrent: bool = True, memory: str = "path"):
         nn.Module.__init__(self)
         Codec.__init__(self, base.n_y, base.n_z)
         if size not in SIZES:

@@ -61,7 +61,7 @@ def skip_scheme(scn: Scenario, level: str) -> str:
 
 
 def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,
-             base: str | None = None, memory: str = "beside") -> dict[str, Any]:
+             base: str | None = None, memory: str = "path") -> dict[str, Any]:
     sen = scn.sensors[s]
     meta = {"format": FORMAT, "arch": arch, "size": size, "level": level, "scenario": scn.name, "sensor": s,
             "n_y": sen.n_y, "n_z": sen.n_z, "C_sha256": c_digest(sen.C), "y_scale": float(y_scale)}
@@ -88,7 +88,8 @@ def build_codec(meta: dict[str, Any], scn: Scenario | None = None, s: int | None
 def kgru_from_kae(kae: KalmanAided, meta: dict[str, Any], scn: Scenario, s: int) -> KalmanAided:
     """A kgru whose body and heads are this trained kae's and whose memory term is zero: the same codec bit for
     bit (`kalman_aided.Corrector`), so training from it starts where the kae ended."""
-    kgru = build_codec(meta_for(scn, s, "kgru", meta["size"], meta["level"], meta["y_scale"], meta["base"]), scn, s)
+    kgru = build_codec(meta_for(scn, s, "kgru", meta["size"], meta["level"], meta["y_scale"], meta["base"], "beside"),
+                       scn, s)
     missing, unexpected = kgru.load_state_dict(kae.state_dict(), strict=False)
     extra = [k for k in missing if k.split(".")[1] not in ("gru", "mem")]
     if unexpected or extra:

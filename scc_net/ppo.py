@@ -251,8 +251,6 @@ def evaluate(agent: Agent, cfg: PPOConfig, scn: Scenario, budgets: tuple[float, 
     return out
 
 
-
-
 def level_loss(ro, level: str) -> torch.Tensor:
     """Per-episode loss of a level (E,): L1 rec_mse (mean over sensors), L2 est_mse, L3 LQR cost."""
     return {"L1": ro.rec.mean(-1), "L2": ro.est, "L3": ro.cost}[level]

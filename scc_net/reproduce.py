@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bound import bits_to_bound, estimation_bound, lower_bound, reconstruction_bound, steady_state
+from .bound import (bits_to_bound, estimation_bound, format_bits_to_bound, lower_bound, reconstruction_bound,
+                    steady_state)
 from .models import LEARNED_SCHEMES, skip_scheme
 from .scenario import MAX_BITS, Scenario, load
 from .assemble import build
@@ -84,13 +85,11 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
             ex_cost = row["_cost"] - uc_cost
             row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
     grid = np.geomspace(0.25, 64, 49)
-    bound = []
-    for regime in ("good", "bad"):
-        ss = steady_state(scn, regime)
-        J = np.array(lower_bound(ss, grid))
-        bound.append({"regime": regime, "J_uc": ss["J_uc"], "rates": grid.tolist(), "J_lb": J.tolist()})
+    ss = {regime: steady_state(scn, regime) for regime in ("good", "bad")}
+    bound = [{"regime": regime, "J_uc": s["J_uc"], "rates": grid.tolist(), "J_lb": lower_bound(s, grid)}
+             for regime, s in ss.items()]
     good = bound[0]
-    base2, est_lb = estimation_bound(steady_state(scn, "good"), grid)
+    base2, est_lb = estimation_bound(ss["good"], grid)
     levels = {"L1": {"rates": grid.tolist(), "lb": reconstruction_bound(scn, grid), "at_inf": 0.0},
               "L2": {"rates": grid.tolist(), "lb": est_lb, "at_inf": base2}}
     uc = rows[0]
@@ -221,14 +220,6 @@ def _pm(v: float | None, s: float | None, nd: int = 2) -> str:
     return "-" if v is None else (f"{v:.{nd}f}" if s is None else f"{v:.{nd}f} ± {s:.{nd}f}")
 
 
-def _btb(row: dict, key: str) -> str:
-    """One bits-to-bound entry: '-' (not rated), '≈ 0' (as good as uncompressed), '> x' (beyond the grid)."""
-    if key not in row:
-        return "-"
-    v = row[key]
-    return "≈ 0" if v is None else (f"> {v:.1f}" if row[f"{key}_at_least"] else f"{v:.1f}")
-
-
 def table_md(res: dict) -> str:
     g, b = res["bound"]
     lines = [f"# Compression on {res['scenario']}: {res['episodes']} episodes x {res['slots']} slots, seed {res['seed']}",
@@ -239,7 +230,7 @@ def table_md(res: dict) -> str:
              "| scheme | bits/slot | lqr_cost ± sem | excess ± sem | est_mse | rec_mse | bits to bound L1 / L2 / L3 |",
              "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        btb = " / ".join(_btb(r, k) for k in ("bits_to_l1_bound", "bits_to_l2_bound", "bits_to_bound"))
+        btb = " / ".join(format_bits_to_bound(r, k) for k in ("bits_to_l1_bound", "bits_to_l2_bound", "bits_to_bound"))
         lines.append(f"| {r['scheme']} | {r['bits_per_slot']:.0f} | {_pm(r['lqr_cost'], r['lqr_cost_sem'])} | "
                      f"{_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])} | {r['est_mse']:.3f} | "
                      f"{r['rec_mse']:.3f} | {btb} |")

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bound import bits_to_bound, lower_bound, steady_state
+from .bound import bits_to_bound, format_bits_to_bound, lower_bound, steady_state
 from .classical import ALLOC_SCHEME
 from .envs import level_scheme
 from .scenario import Scenario, load
@@ -262,9 +262,7 @@ def table_md(res: dict) -> str:
              "| budget met |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         R = "-" if r["budget"] is None else f"{r['budget']:g}"
-        btb = r.get("bits_to_bound")
-        btb = "-" if "bits_to_bound" not in r else "≈ 0" if btb is None else \
-            (f"> {btb:.2f}" if r["bits_to_bound_at_least"] else f"{btb:.2f}")
+        btb = format_bits_to_bound(r, nd=2)
         lines.append(f"| {R} | {r['policy']} | {r['scheme']} | {r['bits_per_slot']:.3f} | "
                      f"{_pm(r['lqr_cost'], r['lqr_cost_sem'])} | {_pm(r['lqr_cost_excess'], r['lqr_cost_excess_sem'])}"
                      f" | {btb} | {r['est_mse']:.4g} | {r['rec_mse']:.4g} | "

@@ -32,7 +32,7 @@ def chain(scenario: str, sensor: int, arch: str, steps: dict[str, int]) -> list[
 # Kalman-aided codecs: closed-loop training at every level, each from its skip path, except that on paper-single
 # a kgru at L1 and L2 starts from the trained kae of its level (`--init kae`: that kae bit for bit, plus a memory
 # term at zero), so it ships at least what the kae found.
-KA_STEPS = {"paper-multi": 100}
+KA_MULTI_STEPS = 100
 KA_BATCH = 128
 
 
@@ -46,11 +46,11 @@ def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]
     if scenario == "paper-single":
         # L1 at every rate, L2 at r = 1..2 where its gains are (at lr 1e-3 over 1..6 they were half as large); the
         # kgru continues its kae gently (at 3e-4 its held-out loss only rose from the kae's).
-        steps = {("kae", "L1"): 100, ("kae", "L2"): 200}.get((arch, level), 100)
+        steps = 200 if (arch, level) == ("kae", "L2") else 100
         return cmd + ["--steps", str(steps), "--batch", str(KA_BATCH), "--lr", "3e-4" if arch == "kae" else "1e-4"] + (
             ["--rates", "1,2"] if level == "L2" else []) + (["--init", "kae"] if arch == "kgru" else []) + [
             "--eval-every", "25", "--seed", "1"]
-    return cmd + ["--steps", str(KA_STEPS[scenario]), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
+    return cmd + ["--steps", str(KA_MULTI_STEPS), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
                   "--seed", "1"]
 
 

@@ -388,7 +388,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     window = min(cfg.slots, scn.slots)
     init_from = None
     kalman_aided = cfg.arch in models.KALMAN_AIDED
-    memory = cfg.memory or "path"  # a fresh kgru: the GRU in the path (the shipped kgru-l3s), unless told
+    memory = cfg.memory or "path"  # a fresh kgru's (`kalman_aided.Corrector`), unless told
     if cfg.init == "auto" and cfg.level != "L1" and not kalman_aided:
         lower = path.parent.parent / models.scheme_name(cfg.arch, LEVELS[LEVELS.index(cfg.level) - 1]) / path.name
         init_from = lower if lower.is_file() else None

@@ -46,8 +46,8 @@ def _run(scn, codecs, pol, tapes, T):
     ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
     ("paper-multi", "dpcm-alloc", Equal(8.0, [1] * 4)),  # its coefficients are its directions, not N_z
 ])
-@pytest.mark.parametrize("layout", [{"recurrent": True}, {"recurrent": True, "memory": "path"}, {"recurrent": False}],
-                         ids=["kgru", "kgru-v1", "kae"])
+@pytest.mark.parametrize("layout", [{"recurrent": True, "memory": "beside"}, {"recurrent": True, "memory": "path"},
+                                    {"recurrent": False}], ids=["kgru-beside", "kgru-path", "kae"])
 def test_untrained_codec_is_its_skip_path_bit_for_bit(preset, base, pol, layout):
     scn = load(preset)
     tapes = draw_tapes(scn, 11, 3, 60)
