@@ -67,6 +67,11 @@ def commands(spec_path: Path, n_sensors: int, record: bool, keys: Path) -> dict[
     return {k: v + ["--spec", str(spec_path), "--credentials", str(keys / f"{k}.json")] for k, v in cmds.items()}
 
 
+REPORTERS = {"link", "plant", "fusion"}  # services that send their counters after their last slot
+# The recorder's counters come once its file holds the whole run: the launcher stops nothing before.
+RECORDER = "recorder"
+
+
 @dataclass
 class _Slot:
     """One slot's pieces, held only until the slot is folded into the sums."""
@@ -97,6 +102,7 @@ class Collected:
     n_y: list[int]  # per sensor
     delays: list[int]  # per sensor, in slots: slot t of sensor s is decoded iff t + delay < slots
     realtime: bool = False
+    reporters: frozenset[str] = frozenset(REPORTERS)  # whose counters complete the run; + recorder if recorded
     stats: dict[str, dict] = field(default_factory=dict)
     pending: dict[int, _Slot] = field(default_factory=dict)
     folded: int = 0  # slots 0..folded-1 are in the sums
@@ -127,7 +133,7 @@ class Collected:
     def _ready(self, t: int) -> bool:
         p = self.pending.get(t)
         S = self.S
-        return (p is not None and p.truth is not None and p.x_hat is not None and len(p.obs) == S
+        return (p is not None and p.truth is not None and p.x_hat is not None and p.u and len(p.obs) == S
                 and len(p.tx) == S and len(p.rx) == S
                 and all(s in p.decoded for s in range(S) if t + self.delays[s] < self.slots))
 
@@ -148,7 +154,7 @@ class Collected:
             for who, there in order:
                 if not there:
                     return who
-        return ", ".join(sorted(REPORTERS - set(self.stats)))
+        return ", ".join(sorted(self.reporters - set(self.stats)))
 
     def _fold(self) -> None:
         """Add the oldest pending slot to the sums, as the simulator does; missing pieces count as nothing."""
@@ -173,10 +179,7 @@ class Collected:
         self.folded += 1
 
     def complete(self) -> bool:
-        return (self.realtime or self.folded == self.slots) and REPORTERS <= set(self.stats)
-
-
-REPORTERS = {"link", "plant", "fusion"}  # services that send their counters after their last slot
+        return (self.realtime or self.folded == self.slots) and self.reporters <= set(self.stats)
 
 
 def _ingest(c: Collected, key: str, data: bytes) -> None:
@@ -241,8 +244,10 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
 SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wire.RxStatus.IN_FLIGHT)
 
 
-def collector(scn: Scenario, slots: int, realtime: bool = False) -> Collected:
-    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors], realtime)
+def collector(scn: Scenario, slots: int, realtime: bool = False, recorded: bool = False) -> Collected:
+    """The launcher's reduction of a run; a `recorded` run is complete only once the recorder has it all too."""
+    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors], realtime,
+                     frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS))
 
 
 def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
@@ -277,7 +282,7 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
               f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
         node = Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
-    col = collector(scn, spec.slots, spec.mode == "realtime")
+    col = collector(scn, spec.slots, spec.mode == "realtime", spec.record is not None)
     inbox = node.inbox("**")
     procs: dict[str, Service] = {}
     try:

@@ -36,8 +36,8 @@ def topics(name: str) -> list[str]:
     if name.startswith("sensor-"):
         return [f"sensor/{name[7:]}/**"]
     own = {"plant": "plant/**", "link": "link/**", "fusion": "fusion/**", "controller": "controller/**",
-           "rate_agent": "rate/**", LAUNCHER: "ctl"}
-    return [own[name]] if name in own else []  # the recorder only listens
+           "rate_agent": "rate/**", "recorder": "recorder/**", LAUNCHER: "ctl"}
+    return [own[name]]
 
 
 @dataclass(frozen=True)

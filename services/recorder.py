@@ -1,39 +1,61 @@
 """Recorder: every message under scc/<run-id>/** into one MCAP file (`scc_net.recording`).
 
 A chunk is closed at every plant update, so a killed run leaves a file that is
-readable up to its last completed slot. On stop it drains what is still queued
-and writes the summary.
+readable up to its last completed slot. It folds what it writes with the launcher's
+collector and, once that holds the whole run (lockstep: every slot and every counter;
+realtime: every counter), says so on `recorder/stats`: the launcher sends stop only
+after that, so a recorder that fell behind is waited for, not killed mid-file. On stop
+it takes what is still arriving until the line goes quiet, then writes the summary.
 """
 from __future__ import annotations
 
+import asyncio
 from dataclasses import asdict
 from pathlib import Path
 
+from scc_net import wire
+from scc_net.emulator import _ingest, collector
 from scc_net.recording import Recorder
 from scc_net.scenario import dumps
 from scc_net.service import Context, serve
+
+QUIET_S = 0.2  # on stop: this long without a message and nothing more is in flight
 
 
 def setup(ctx: Context):
     rec = Recorder(Path(ctx.spec.record), asdict(ctx.spec), dumps(ctx.scn))
     inbox = ctx.node.inbox("**")
+    col = collector(ctx.scn, ctx.spec.slots, ctx.realtime)
+    acked = False
 
     def write(item) -> None:
+        nonlocal acked
         key, data, t_rx, t_pub = item
         topic = key.split("/", 2)[2]
+        if topic == "recorder/stats":
+            return  # its own acknowledgement, heard locally
         rec.write(topic, data, t_rx, t_pub)
         if topic == "plant/truth":
             rec.end_slot()
+        _ingest(col, key, data)
+        if not acked and col.complete():
+            rec.end_slot()
+            ctx.node.put("recorder/stats", wire.encode_json(ctx.spec.slots, {"messages": rec.count}))
+            acked = True
 
     async def run() -> None:
         try:
             while True:
                 write(await inbox.get())
         finally:
-            while not inbox.empty():
-                write(inbox.get_nowait())
-            rec.close()
-            ctx.log.info("wrote %d messages to %s", rec.count, ctx.spec.record)
+            try:
+                while True:
+                    write(await asyncio.wait_for(inbox.get(), QUIET_S))
+            except asyncio.TimeoutError:
+                pass
+            finally:
+                rec.close()
+                ctx.log.info("wrote %d messages to %s", rec.count, ctx.spec.record)
 
     return run
 

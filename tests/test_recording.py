@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -19,8 +20,11 @@ import tomllib
 from scc_net import recording, replay, security, wire
 from scc_net.scenario import load, parse
 from scc_net.cli import main
-from scc_net.service import service_names
+from scc_net.emulator import _ingest, collector
+from scc_net.service import Context, RunSpec, service_names
 from scc_net.transport import Node
+
+from services import recorder
 
 from .conftest import RECORDED_SLOTS, copy_recording, run_processes
 
@@ -220,3 +224,83 @@ def test_verify_reports_how_far_a_mismatch_is(monkeypatch):
     res = replay.verify(recording.read(sample))
     assert not res["ok"] and res["first_mismatches"][0].startswith("slot 0: x̂")
     assert 0 < res["max_abs_diff"] < 1e-12
+
+
+# ---------------------------------------------------------------- the recorder's end of the run
+
+class _Node:
+    """Just enough of `transport.Node` for the recorder's body: one inbox, puts recorded."""
+
+    def __init__(self):
+        self.q: asyncio.Queue | None = None
+        self.sent: list[tuple[str, bytes]] = []
+
+    def inbox(self, suffix: str) -> asyncio.Queue:
+        self.q = asyncio.Queue()
+        return self.q
+
+    def put(self, suffix: str, data: bytes) -> None:
+        self.sent.append((suffix, data))
+
+
+def _recorder(run: dict, path: Path) -> tuple[list[tuple[str, bytes]], "callable", _Node]:
+    """The recorded run's messages as (key, bytes), the recorder's body for a copy of its spec writing to
+    `path`, and its node."""
+    rec = recording.read(run["recording"])
+    spec = RunSpec(**{**rec.spec, "record": str(path)})
+    node = _Node()
+    body = recorder.setup(Context(spec, spec.scn(), node, logging.getLogger("recorder"), None))
+    return [(f"scc/{spec.run_id}/{r.topic}", r.raw) for r in rec], body, node
+
+
+def test_the_recorder_says_its_file_holds_the_run_only_once_it_does(run, tmp_path):
+    """It acknowledges after the run's last message, not before: the launcher sends stop only on that word
+    (before, a stop that overtook the last messages cut the file's last slot)."""
+    msgs, body, node = _recorder(run, tmp_path / "r.mcap")
+
+    async def go() -> list[int]:
+        task = asyncio.ensure_future(body())
+        acks = []
+        for i, (key, data) in enumerate(msgs):
+            node.q.put_nowait((key, data, 0.0, 0.0))
+            await asyncio.sleep(0)
+            acks += [i] * sum(k == "recorder/stats" for k, _ in node.sent[len(acks):])
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        return acks
+
+    acks = asyncio.run(go())
+    last = max(i for i, (key, _) in enumerate(msgs) if not key.endswith("/ctl"))  # the stop came after
+    assert acks == [last]  # once, on the run's last message
+    assert recording.read(tmp_path / "r.mcap").complete_slots == SLOTS
+
+
+def test_the_recorder_on_stop_keeps_what_is_still_arriving(run, tmp_path):
+    """Messages that land just after stop (Zenoh's callbacks still queued on the loop) go into the file."""
+    msgs, body, node = _recorder(run, tmp_path / "r.mcap")
+
+    async def go() -> None:
+        task = asyncio.ensure_future(body())
+        for key, data in msgs[:-20]:
+            node.q.put_nowait((key, data, 0.0, 0.0))
+        await asyncio.sleep(0.05)
+        task.cancel()
+        loop = asyncio.get_running_loop()
+        for key, data in msgs[-20:]:
+            loop.call_soon(node.q.put_nowait, (key, data, 0.0, 0.0))
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(go())
+    rec = recording.read(tmp_path / "r.mcap")
+    assert len(rec.records) == len(msgs) and rec.truncated is None and rec.complete_slots == SLOTS
+
+
+def test_the_launcher_of_a_recorded_run_waits_for_the_recorder(run):
+    """Every message of the run is in, yet a recorded run is complete only with the recorder's word."""
+    rec = recording.read(run["recording"])
+    col = collector(RunSpec(**rec.spec).scn(), SLOTS, recorded=True)
+    for r in rec:
+        _ingest(col, f"scc/x/{r.topic}", r.raw)
+    assert col.folded == SLOTS and not col.complete() and col.waiting_on() == "recorder"
+    _ingest(col, "scc/x/recorder/stats", wire.encode_json(SLOTS, {"messages": len(rec.records)}))
+    assert col.complete()

@@ -30,7 +30,8 @@ RUN = "20990101-000000-test-s0-0000"
 SERVICES = service_names(2, record=True)
 # One key each service publishes on, and the launcher's.
 KEYS = {"plant": "plant/truth", "sensor-0": "sensor/0/tx", "sensor-1": "sensor/1/tx", "link": "link/rx/0",
-        "fusion": "fusion/estimate", "controller": "controller/u", "rate_agent": "rate/grant", "launcher": "ctl"}
+        "fusion": "fusion/estimate", "controller": "controller/u", "rate_agent": "rate/grant", "recorder": "recorder/stats",
+        "launcher": "ctl"}
 
 
 def _plain(mode: str, endpoint: str) -> zenoh.Config:
@@ -133,7 +134,7 @@ def test_each_service_publishes_only_its_own_keys(tmp_path, router):
     at_router, at_recorder, tokens = asyncio.run(go())
     own = {(key, name) for name, key in KEYS.items() if name in SERVICES}
     assert at_router == own
-    assert at_recorder == own
+    assert at_recorder == own - {("recorder/stats", "recorder")}  # its own it hears locally, and drain skips
     assert tokens == {"sensor-0"}  # the forged alive/launcher tokens were dropped
 
 
