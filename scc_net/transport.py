@@ -72,6 +72,16 @@ def write_router_config(router: Credentials, prefix: str, listen: list[str], pat
     write_private(path, str(zenoh_config(router, prefix, listen=listen)))
 
 
+def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
+    """Hand a Zenoh callback's work to the loop; one that lands after the loop closed (a peer's token going
+    as the session closes) has no one left to tell, and is dropped rather than printed as a traceback."""
+    try:
+        loop.call_soon_threadsafe(fn, *args)
+    except RuntimeError:
+        if not loop.is_closed():
+            raise
+
+
 class Node:
     """A service's session under scc/<run-id>/: publishers, asyncio inboxes, liveliness."""
 
@@ -120,7 +130,7 @@ class Node:
             t_rx = time.time()
             t_pub = sample.timestamp.get_time().timestamp() if sample.timestamp is not None else t_rx
             item = (str(sample.key_expr), sample.payload.to_bytes(), t_rx, t_pub)
-            loop.call_soon_threadsafe(q.put_nowait, item)
+            _post(loop, q.put_nowait, item)
 
         self._subs.append(self.session.declare_subscriber(self.key(suffix), on_sample))
         return q
@@ -132,7 +142,7 @@ class Node:
 
         def cb(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr).split("/", 3)[3]
-            loop.call_soon_threadsafe(self._set_live, names, name, sample.kind == zenoh.SampleKind.PUT)
+            _post(loop, self._set_live, names, name, sample.kind == zenoh.SampleKind.PUT)
 
         return cb
 
