@@ -1,5 +1,5 @@
-"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm` builds
-for one sensor."""
+"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm[-l2]`
+builds for one sensor."""
 from __future__ import annotations
 
 from typing import Any
@@ -8,7 +8,8 @@ from .codecs import DPCM, PCA, Codec, DPCMAlloc, Silent, Uncompressed
 from .scenario import Scenario
 from .sdp_dpcm import SDPDPCM
 
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
+SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm",
+           "sdp-dpcm-l2")
 ALLOC_LEVEL = {"dpcm-alloc": "L3", "dpcm-alloc-l1": "L1", "dpcm-alloc-l2": "L2"}  # the error each one's bits serve
 ALLOC_SCHEME = {lv: scheme for scheme, lv in ALLOC_LEVEL.items()}  # level -> its own dpcm-alloc
 
@@ -26,6 +27,7 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return DPCMAlloc(sen.C, sen.n_z, scn.plant(), scn.sigma0, level=ALLOC_LEVEL[scheme])
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
-    if scheme == "sdp-dpcm":
-        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad)
+    if scheme in ("sdp-dpcm", "sdp-dpcm-l2"):
+        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad,
+                       "L2" if scheme.endswith("-l2") else "L3")
     raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")

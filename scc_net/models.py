@@ -43,21 +43,21 @@ def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
 
 
-SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
+SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2")
 
 
 def skip_scheme(scn: Scenario, level: str) -> str:
     """The classical code a Kalman-aided codec starts from: the best one on the level's own metric, as
     measured (README, Kalman-aided codecs; 200 episodes). With one sensor that is sdp-dpcm at L3 (LQR
-    cost), and at L1 and L2 the dpcm-alloc whose bits serve that level's error (rec_mse, est_mse), lower
-    than every other classical code's at every rate (sdp-dpcm codes only the controlled vehicle's block).
+    cost), sdp-dpcm-l2 at L2 (est_mse; below dpcm-alloc-l2 at every rate), and at L1 dpcm-alloc-l1 (rec_mse),
+    lower than every other classical code's at every rate.
     With several sensors dpcm: it beats sdp-dpcm at every level (sdp-dpcm's per-sensor increments are
     fused as if independent), and under `equal` at R = 2 it also beats dpcm-alloc-l1 on rec_mse (21.42
     against 21.57) and dpcm-alloc-l2 on est_mse (11.09 against 11.87), which win from R = 4 on; dpcm-alloc
     is dpcm at R <= 4, loses at 8 and wins at 16 on cost (no one code wins at every budget there)."""
     if scn.S > 1:
         return "dpcm"
-    return {"L1": "dpcm-alloc-l1", "L2": "dpcm-alloc-l2", "L3": "sdp-dpcm"}[level]
+    return {"L1": "dpcm-alloc-l1", "L2": "sdp-dpcm-l2", "L3": "sdp-dpcm"}[level]
 
 
 def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: float,

@@ -19,8 +19,10 @@ carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b =
 reports its own increment and the fusion adds them: exact for one sensor, an approximation
 (correlated increments counted as independent) for several.
 
-Which block is coded: the controlled vehicle's (weighted by Θ) for a sensor that sees it,
-else the autonomous vehicle's (weighted by I); the other block is only predicted.
+Which block is coded, by `level`: at L3 (`sdp-dpcm`) the controlled vehicle's (weighted by Θ)
+for a sensor that sees it, else the autonomous vehicle's (weighted by I), the other block only
+predicted; at L2 (`sdp-dpcm-l2`) every state the sensor sees, weighted by I (est_mse), so the
+SDP is that of the L2 bound (`bound.estimation_bound`) restricted to what the sensor sees.
 """
 from __future__ import annotations
 
@@ -74,19 +76,20 @@ def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.
 
 @functools.lru_cache(maxsize=32)
 def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
-            regimes: tuple[float, ...]) -> tuple[slice, np.ndarray, np.ndarray]:
-    """(coded block, H (regime, r, n_z, 4), bits (regime, r, n_z)) for r = 0..6 (r = 0: nothing), from the
-    disk cache (`diskcache`) when this code has solved them before."""
+            regimes: tuple[float, ...], level: str) -> tuple[slice, np.ndarray, np.ndarray]:
+    """(coded block, H (regime, r, directions, block size), bits (regime, r, directions)) for r = 0..6 (r = 0:
+    nothing),
+    from the disk cache (`diskcache`) when this code has solved them before."""
     from . import bound, plant, quantize
 
-    key = (C_bytes, n_y, n_z, dt, q, q_goal, r_goal, regimes)
+    key = (C_bytes, n_y, n_z, dt, q, q_goal, r_goal, regimes, level)
     start, H, bits = cached_arrays("sdp-dpcm", key, lambda: _solve_tables(*key),
                                    code=(sys.modules[__name__], bound, plant, quantize))
-    return slice(int(start), int(start) + 4), H, bits
+    return slice(int(start), int(start) + H.shape[-1]), H, bits
 
 
 def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
-                  regimes: tuple[float, ...]) -> list[np.ndarray]:
+                  regimes: tuple[float, ...], level: str) -> list[np.ndarray]:
     from .bound import optimal_sensor
 
     C = np.frombuffer(C_bytes).reshape(n_y, 8)
@@ -94,19 +97,26 @@ def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goa
     _, mse = gauss_tables(MAX_DIR_BITS)
     sees = [bool(np.any(C[:, v] != 0)) for v in (slice(0, 4), slice(4, 8))]
     seen = np.concatenate([np.arange(4 * v, 4 * v + 4) for v in (0, 1) if sees[v]])
-    blk = slice(0, 4) if sees[0] else slice(4, 8)
+    if level == "L2":
+        blk = slice(int(seen[0]), int(seen[-1]) + 1)  # what it sees: one vehicle, or both
+    else:
+        blk = slice(0, 4) if sees[0] else slice(4, 8)
+    n = blk.stop - blk.start
     A = plant.F[blk, blk]
-    theta = plant.theta if blk.start == 0 else np.eye(4)
-    H = np.zeros((len(regimes), MAX_BITS + 1, n_z, 4))
-    bits = np.zeros((len(regimes), MAX_BITS + 1, n_z), dtype=np.int64)
+    theta = plant.theta if level == "L3" and blk.start == 0 else np.eye(n)
+    # L3 codes N_z directions; L2 every direction the bits can reach (est_mse counts all of them, and N_z·r
+    # bits spread over N_z coefficients leave the rest of the block to prediction alone).
+    n_dir = n_z if level == "L3" else min(n, n_z * MAX_BITS)
+    H = np.zeros((len(regimes), MAX_BITS + 1, n_dir, n))
+    bits = np.zeros((len(regimes), MAX_BITS + 1, n_dir), dtype=np.int64)
     for i, s2 in enumerate(regimes):
-        Wt = _steady_filter(plant, C, s2, seen)[:4, :4]  # the coded block comes first in `seen`
+        Wt = _steady_filter(plant, C, s2, seen)[:n, :n]  # the coded block comes first in `seen`
         for r in range(1, MAX_BITS + 1):
             P, Pp = optimal_sensor(A, Wt, theta, n_z * r)
             L = np.linalg.cholesky(Pp)
             Li = np.linalg.inv(L)
             _, U = np.linalg.eigh(Li @ P @ Li.T)  # ascending: the best-informed directions first
-            U = U[:, :n_z] * np.sign(U[np.abs(U[:, :n_z]).argmax(0), np.arange(n_z)])  # canonical sign
+            U = U[:, :n_dir] * np.sign(U[np.abs(U[:, :n_dir]).argmax(0), np.arange(n_dir)])  # canonical sign
             H[i, r] = U.T @ Li  # c = h x̂ has unit prior variance in steady state
             bits[i, r] = _allocate(Pp, H[i, r], theta, n_z * r, mse.numpy())
     return [np.array(blk.start), H, bits]
@@ -115,9 +125,9 @@ def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goa
 class SDPPlan(NamedTuple):
     """sdp-dpcm's slot quantities that depend on the covariances, W and r only, shared by both ends."""
 
-    bits: torch.Tensor  # (B, n_z) bits of each direction
+    bits: torch.Tensor  # (B, n_c) bits of each direction
     K: torch.Tensor  # the sensor filter's gain
-    H: torch.Tensor  # (B, n_z, 8) coded directions
+    H: torch.Tensor  # (B, n_c, 8) coded directions
     s: torch.Tensor  # their prior standard deviations
     Kz: torch.Tensor  # the gain of x̌ on the codeword
     Pc: torch.Tensor  # Cov(x̂ | codewords) after it
@@ -133,18 +143,26 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
 
     dir_cap = MAX_DIR_BITS
 
-    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, good: float, bad: float):
+    def __init__(self, C: np.ndarray, n_z: int, plant: Plant, sigma0: float, good: float, bad: float,
+                 level: str = "L3"):
         super().__init__(C.shape[0], n_z)
+        if level not in ("L2", "L3"):
+            raise ValueError(f"level: expected L2 or L3, got {level!r}")
         self.C = torch.as_tensor(C)
         self.m = plant.t
-        self.sigma0, self.good, self.bad = sigma0, good, bad
+        self.sigma0, self.good, self.bad, self.level = sigma0, good, bad, level
         blk, H, bits = _tables(np.ascontiguousarray(C, dtype=np.float64).tobytes(), C.shape[0], n_z, plant.dt,
-                               plant.q, plant.q_goal, plant.r_goal, (good, bad))
+                               plant.q, plant.q_goal, plant.r_goal, (good, bad), level)
         H8 = np.zeros(H.shape[:-1] + (8,))
         H8[..., blk] = H
         self.H, self.dir_bits = torch.as_tensor(H8), torch.as_tensor(bits)
         self.steps, self.mse = gauss_tables(MAX_DIR_BITS)
         self.width = n_z * MAX_BITS
+
+    @property
+    def n_c(self) -> int:
+        """Directions a slot codes: N_z at L3, at L2 up to the coded block's size (see `_solve_tables`)."""
+        return self.H.shape[-2]
 
     # ---- state: (x̌ prior, Cov(x̂ | codewords) posterior, sensor filter prior cov, x_des); encoder adds x̂ prior
     def init_state(self, x0):
@@ -173,12 +191,12 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         F = self.m["F"]
         Ppx = F @ Pc @ F.T + (Pf_pred - Pf_post)  # Cov(x̂_t | codewords before t)
         regime = (w[:, 0] > 0.5 * (self.good + self.bad)).long()
-        H = self.H[regime, r]  # (B, n_z, 8)
-        bits = self.dir_bits[regime, r]  # (B, n_z)
+        H = self.H[regime, r]  # (B, n_c, 8)
+        bits = self.dir_bits[regime, r]  # (B, n_c)
         s = torch.sqrt(((H @ Ppx) * H).sum(-1).clamp(min=1e-300))  # row-wise: the same bits at any batch size
         var = torch.where(bits > 0, self.mse[bits] * s**2, torch.full_like(s, NOT_INFORMED))
         Sz = H @ Ppx @ H.transpose(-1, -2) + torch.diag_embed(var)
-        Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_z)
+        Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_c)
         Pc = Ppx - Kz @ H @ Ppx
         Pc = 0.5 * (Pc + Pc.transpose(-1, -2))
         # What this codeword tells the fusion about x, in information form (see the module docstring).

@@ -144,7 +144,7 @@ def test_bound_lies_below_every_codec(r):
     rec_lb = bound.reconstruction_bound(scn, [R])[0]
     T = 200  # of the preset's 500: the loop settles within tens of slots, and the margin is 30 % at the least
     tapes = draw_tapes(scn, 11, 2, T)
-    for scheme in ("pca", "dpcm", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm") + LEARNED_SCHEMES:
+    for scheme in ("pca", "dpcm", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2") + LEARNED_SCHEMES:
         sys_, pol = build(scn, scheme, rate=r)
         ro = rollout(sys_, pol, tapes, T, hash_codewords=False)
         assert float(ro.bits.sum(-1).mean()) == R

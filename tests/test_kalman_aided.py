@@ -42,7 +42,8 @@ def _run(scn, codecs, pol, tapes, T):
 @pytest.mark.parametrize("preset,base,pol", [
     ("paper-single", "sdp-dpcm", Fixed(1, 1)),
     ("paper-single", "dpcm-alloc-l1", Fixed(2, 1)),  # the default skip paths at L1 and L2 (`models.skip_scheme`)
-    ("paper-single", "dpcm-alloc-l2", Fixed(1, 1)),
+    ("paper-single", "sdp-dpcm-l2", Fixed(1, 1)),
+    ("paper-single", "dpcm-alloc-l2", Fixed(1, 1)),  # the one before
     ("paper-multi", "dpcm", Equal(6.0, [1] * 4)),
     ("paper-multi", "dpcm-alloc", Equal(8.0, [1] * 4)),  # its coefficients are its directions, not N_z
 ])
@@ -101,7 +102,7 @@ def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
         assert g["on"] == want_on[int(r)] == bool(codec.active[int(r)]), r
 
 
-@pytest.mark.parametrize("base", ["sdp-dpcm", "dpcm"])
+@pytest.mark.parametrize("base", ["sdp-dpcm", "sdp-dpcm-l2", "dpcm"])
 def test_decoder_does_not_depend_on_the_replica(base):
     """In-process the decoder may reuse what the encoder's replica computed; from the bytes alone, as the
     emulator's fusion decodes, it must get exactly the same."""
@@ -129,8 +130,9 @@ def test_decoder_does_not_depend_on_the_replica(base):
 @pytest.mark.parametrize("codec_fn", [
     lambda scn: _perturbed(KalmanAided(make_codec("sdp-dpcm", scn, 0))),
     lambda scn: _perturbed(KalmanAided(make_codec("dpcm", scn, 0), recurrent=False)),
+    lambda scn: _perturbed(KalmanAided(make_codec("sdp-dpcm-l2", scn, 0), recurrent=False)),
     lambda scn: LearnedCodec(20, 3, recurrent=True, y_scale=4.0),
-], ids=["kgru-sdp", "kae-dpcm", "gru"])
+], ids=["kgru-sdp", "kae-dpcm", "kae-sdp-l2", "gru"])
 def test_same_bits_at_batch_1_and_64(codec_fn):
     scn = load("paper-single")
     torch.manual_seed(0)
@@ -210,7 +212,7 @@ def test_a_kgru_started_from_a_kae_is_that_kae_bit_for_bit(tmp_path):
 
     from scc_net.train import TrainConfig, train_codec
     scn = load("paper-single")
-    kae = _perturbed(KalmanAided(make_codec("dpcm-alloc-l2", scn, 0), recurrent=False), std=0.2)
+    kae = _perturbed(KalmanAided(make_codec("sdp-dpcm-l2", scn, 0), recurrent=False), std=0.2)
     kgru = models.kgru_from_kae(kae, models.meta_for(scn, 0, "kae", "small", "L2", 1.0), scn, 0)
     assert kgru.recurrent and kgru.dec_net.mem is not None and not kgru.dec_net.mem.weight.any()
     tapes = draw_tapes(scn, 11, 3, 60)
@@ -234,7 +236,7 @@ def test_a_kgru_started_from_a_kae_is_that_kae_bit_for_bit(tmp_path):
     small = load(str(short))
     a, _ = models.load(kae_pt, small, 0)
     b, meta = models.load(tmp_path / "m/short/kgru-l2/s0.pt", small, 0)
-    assert meta["memory"] == "beside" and meta["base"] == "dpcm-alloc-l2"
+    assert meta["memory"] == "beside" and meta["base"] == "sdp-dpcm-l2"
     tapes = draw_tapes(small, 3, 3, 40)
     assert _run(small, [b], Fixed(1, 1), tapes, 40)[0] == _run(small, [a], Fixed(1, 1), tapes, 40)[0]
     with pytest.raises(ValueError, match="gives a kgru with its memory beside, not --memory path"):

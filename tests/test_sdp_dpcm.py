@@ -1,5 +1,6 @@
-"""sdp-dpcm: exact bit budget, codeword round trips, the fusion reproduces the decoder's estimate,
-and at 6 bits per slot it comes within 1 % of uncompressed control on paper-single."""
+"""sdp-dpcm and sdp-dpcm-l2: exact bit budget, codeword round trips, the fusion reproduces the decoder's
+estimate, batch invariance; sdp-dpcm at 6 bits per slot comes within 1 % of uncompressed control on
+paper-single, sdp-dpcm-l2 codes directions over the whole state."""
 from __future__ import annotations
 
 import numpy as np
@@ -17,10 +18,10 @@ from scc_net.sim import System, reset, rollout, slot_noise, step
 torch.set_num_threads(1)
 
 
-@pytest.fixture(scope="module")
-def single():
+@pytest.fixture(scope="module", params=["sdp-dpcm", "sdp-dpcm-l2"])
+def single(request):
     scn = load("paper-single")
-    return scn, make_codec("sdp-dpcm", scn, 0)
+    return scn, make_codec(request.param, scn, 0)
 
 
 def test_bits_split_across_directions_sum_to_the_budget(single):
@@ -35,7 +36,7 @@ def test_codeword_round_trip(single, r):
     _, codec = single
     gen = torch.Generator().manual_seed(r)
     bits = codec.dir_bits[torch.randint(0, 2, (16,), generator=gen), r]
-    idx = torch.floor(torch.rand(16, codec.n_z, generator=gen) * torch.pow(2.0, bits.double())) * (bits > 0)
+    idx = torch.floor(torch.rand(16, codec.n_c, generator=gen) * torch.pow(2.0, bits.double())) * (bits > 0)
     slot = Slot(bits, None)
     row = codec.to_wire(idx, slot)
     words = codec.pack(row.numpy(), np.full(16, r))
@@ -61,8 +62,8 @@ def test_fusion_estimate_is_the_decoders_copy(single):
         assert torch.allclose(x_pred_dec, fusion_pred, atol=1e-8)
 
 
-def test_within_one_percent_of_uncompressed_at_6_bits(single):
-    scn, _ = single
+def test_within_one_percent_of_uncompressed_at_6_bits():
+    scn = load("paper-single")
     tapes = draw_tapes(scn, 0, 6, scn.slots)
     cost = {}
     for scheme in ("uc", "sdp-dpcm"):
@@ -79,3 +80,14 @@ def test_same_codewords_at_any_batch_size(single):
     together = rollout(sys_, Fixed(3, 1), tapes, 15).codewords
     alone = [rollout(sys_, Fixed(3, 1), draw_tapes(scn, 1, 1, 15, first_episode=e), 15).codewords[0] for e in range(3)]
     assert together == alone
+
+
+def test_l2_codes_the_whole_state_and_l3_the_controlled_vehicle():
+    """est_mse counts both vehicles: sdp-dpcm-l2's directions reach all 8 states (8 of them, where N_z r bits
+    allow), sdp-dpcm's N_z = 3 only the controlled vehicle's block."""
+    scn = load("paper-single")
+    l2, l3 = make_codec("sdp-dpcm-l2", scn, 0), make_codec("sdp-dpcm", scn, 0)
+    assert (l2.n_c, l3.n_c) == (8, 3)
+    assert l2.H[..., 4:].abs().amax() > 0.1 and l2.H[..., :4].abs().amax() > 0.1
+    assert l3.H[..., 4:].abs().amax() == 0
+    assert int((l2.dir_bits[0, 6] > 0).sum()) == 8  # 18 bits reach every direction
