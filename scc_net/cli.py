@@ -172,8 +172,9 @@ def _parser() -> argparse.ArgumentParser:
     tc.add_argument("--batch", type=int, default=64, metavar="B", help="episodes per step (default: %(default)s)")
     tc.add_argument("--slots", type=int, default=100, metavar="T", help="slots per training rollout (default: %(default)s)")
     tc.add_argument("--base", choices=SKIP_SCHEMES, default=None,
-                    help="kgru/kae: the classical code they start from (default: the better one for the level, "
-                         "sdp-dpcm for L3 with one sensor, else dpcm)")
+                    help="kgru/kae: the classical code they start from (default: the best one on the level's metric, "
+                         "as measured: with one sensor dpcm-alloc-l1 at L1, sdp-dpcm-l2 at L2, sdp-dpcm at L3; with "
+                         "several dpcm)")
     tc.add_argument("--rates", default=None, metavar="r,r,...",
                     help="bits per element drawn for the training episodes (default: 1..6); the held-out check "
                          "always covers 1..6, so one codec still serves every rate")

@@ -13,14 +13,14 @@ from .sim import evaluate as run_heldout
 STYLE = {  # scheme -> (colour, marker, linestyle)
     "pca": ("0.55", "x", ":"), "dpcm": ("black", "s", "-"), "dpcm-alloc": ("tab:pink", "d", "-"),
     "dpcm-alloc-l1": ("tab:purple", "d", ":"), "dpcm-alloc-l2": ("tab:gray", "d", ":"),
-    "sdp-dpcm": ("tab:brown", "D", "-"),
+    "sdp-dpcm": ("tab:brown", "D", "-"), "sdp-dpcm-l2": ("tab:red", "D", ":"),
     "ae-l1": ("tab:blue", "o", "--"), "ae-l2": ("tab:orange", "o", "--"), "ae-l3": ("tab:green", "o", "--"),
     "gru-l1": ("tab:blue", "^", "-"), "gru-l2": ("tab:orange", "^", "-"), "gru-l3": ("tab:green", "^", "-"),
     "kae-l1": ("tab:cyan", "P", "--"), "kae-l2": ("gold", "P", "--"), "kae-l3": ("tab:olive", "P", "--"),
     "kgru-l1": ("navy", "*", "-"), "kgru-l2": ("darkorange", "*", "-"), "kgru-l3": ("darkgreen", "*", "-"),
 }
-CONTENDERS = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "kae-l1", "kae-l2", "kae-l3",
-              "kgru-l1", "kgru-l2", "kgru-l3")
+CONTENDERS = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2", "kae-l1", "kae-l2",
+              "kae-l3", "kgru-l1", "kgru-l2", "kgru-l3")
 
 
 def _level_bound(ax, res: dict, metric: str) -> None:

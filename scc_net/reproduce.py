@@ -30,7 +30,7 @@ from .assemble import build
 from .sim import evaluate as run_heldout
 
 SCENARIO = "paper-single"
-CLASSICAL = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm")
+CLASSICAL = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2")
 RATED = CLASSICAL + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
 COMPRESSED = RATED
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
@@ -258,9 +258,9 @@ def claims_md(cl: list[dict]) -> str:
 
 def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("reproduce", help="reproduce the paper's results (compression, rate)", description=(
-        "compression: evaluate uc, none, pca, dpcm, dpcm-alloc, sdp-dpcm, the paper's AE / GRU-AE and the "
-        "Kalman-aided kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, dpcm-alloc, "
-        "sdp-dpcm, gru-l* and kgru-l* "
+        "compression: evaluate uc, none, pca, dpcm, dpcm-alloc(-l1, -l2), sdp-dpcm(-l2), the paper's AE / GRU-AE "
+        "and the Kalman-aided kAE / kGRU-AE at L1-L3 at 3..18 bits per slot on paper-single, and dpcm, "
+        "dpcm-alloc(-l1, -l2), sdp-dpcm(-l2), gru-l* and kgru-l* "
         "on paper-multi under equal allocation at budgets 2..16, every scheme on the same noise, and write the "
         "tables, the claims check and the figures. "
         "rate: evaluate uc, equal and greedy-l1..3 (over dpcm, dpcm-alloc and each level's kgru codecs), the PPO "
