@@ -39,6 +39,7 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-single", "sdp-dpcm", ["--rate", "2"]),
     ("paper-multi", "dpcm-alloc", ["--policy", "greedy-l3", "--budget", "4"]),  # greedy scores with the code's model
     ("paper-single", "kgru-l3", ["--rate", "2"]),  # Kalman-aided: the fusion decodes from the bytes alone
+    ("paper-single", "kgru-l2", ["--rate", "1"]),  # over sdp-dpcm-l2: 3 bits over 8 directions, corrections on
     ("paper-multi", "kgru-l3", ["--budget", "6"]),
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
