@@ -113,11 +113,12 @@ def test_realtime_counts_deadline_misses(capsys, tmp_path):
 def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
     """Issue 15, item 13: a dpcm codeword that misses its deadline used to put encoder and decoder out of step
     for the rest of the run (LQR cost 3124 against 77 here). The link's acknowledgement keeps them in step."""
-    args = ["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "8", "--slots", "200"]
-    m = _cli(capsys, "run", *args, "--mode", "realtime", "--time-scale", "0.5", "--fault", "0=late:0.2",
+    # 100 ms slots: at 50 ms a loaded machine's healthy chain missed slots too, and the cost with them.
+    args = ["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "8", "--slots", "150"]
+    m = _cli(capsys, "run", *args, "--mode", "realtime", "--time-scale", "1.0", "--fault", "0=late:0.2",
              "--no-record", "--out", str(tmp_path))
     ref = _cli(capsys, "sim", *args, "--episodes", "1", "--no-paired")
-    assert m["shim"][0]["deadline_misses"] >= 20
+    assert m["shim"][0]["deadline_misses"] >= 15
     assert m["lqr_cost"] < 3 * ref["lqr_cost"] and m["est_mse"] < 3 * ref["est_mse"]
 
 

@@ -104,13 +104,13 @@ def test_killed_run_is_readable_up_to_the_kill(tmp_path):
     try:
         deadline = time.time() + 120
         path = None
-        while time.time() < deadline:
+        while time.time() < deadline:  # until the file holds complete slots (a slow machine takes longer)
             found = list(tmp_path.glob("*/run.mcap"))
-            if found and found[0].stat().st_size > 100_000:
+            if found and found[0].stat().st_size > 100_000 and recording.read(found[0]).complete_slots > 10:
                 path = found[0]
                 break
             time.sleep(0.5)
-        assert path, "the run never recorded"
+        assert path, "the run never recorded 10 complete slots"
         run_id = path.parent.name
         # Kill every process of the run at once, recorder included: no clean shutdown. The launcher goes first:
         # it would see the first killed service and stop the rest cleanly while this loop is still going.
