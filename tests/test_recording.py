@@ -122,6 +122,8 @@ def test_killed_run_is_readable_up_to_the_kill(tmp_path):
             except ProcessLookupError:
                 pass
     finally:
+        if proc.poll() is None:  # an assertion before the kill: the run must not outlive the test
+            os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     rec = recording.read(path)
     assert rec.truncated is not None and rec.complete_slots > 5
