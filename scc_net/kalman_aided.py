@@ -1,6 +1,6 @@
 """Kalman-aided learned codecs (`kgru-l*`, `kae-l*`): a small network that adds to a classical code.
 
-The skip path is a classical predictive codec (`codecs.PredictiveCodec`: sdp-dpcm or dpcm),
+The skip path is a classical predictive codec (`codecs.PredictiveCodec`: sdp-dpcm(-l2), dpcm(-alloc)),
 which keeps everything that makes it stable: a local Kalman filter on the raw y at the
 sensor, a replica of the decoder at the encoder, and a decoder that hands the fusion the
 exact information of the codeword ((M, b) for sdp-dpcm, a rank-N_z precision for dpcm),

@@ -8,7 +8,8 @@ the encoder sends the whitened prediction error c_j = h_j (x̂_t − x̌_t|t-1) 
 directions h_j of the SDP's optimal virtual sensor (`bound.optimal_sensor`: the eigenvectors
 of the prior-whitened optimal posterior covariance), with the R = N_z r bits split across
 them greedily by the steady-state Θ-weighted error they remove. The fixed-length codeword is
-those N_z indices, MSB first, exactly R bits, so it crosses the link shim like every codec.
+those directions' indices (N_z of them at L3, up to 8 at L2, below), MSB first, exactly R bits,
+so it crosses the link shim like every codec.
 
 Both ends know W_t (side information, as for every codec) and the plant model; the control
 u_t = −K(x̌_ctl − x_des) is recomputed from x̌ at each end, so no downlink is needed: for one
