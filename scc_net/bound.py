@@ -281,12 +281,17 @@ def scalar_rate_closed_form(a: float, sigma2: float, theta: float, D: float) -> 
     return max(0.0, 0.5 * math.log2(a * a + sigma2 * theta / D))
 
 
+def _steady(src: Any, regime: Any) -> dict:
+    """`src` itself if it is a `steady_state` result, else its steady state in `regime`."""
+    return src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+
+
 def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[float]:
     """J_lb(R) = J_uc + min tr(Θ P) for each rate R (bits per slot over all sensors); inf if infeasible.
 
     `src`: a Scenario, a tuple (plant, C, W) (see `steady_state`) or a `steady_state` result.
     """
-    ss = src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+    ss = _steady(src, regime)
     return [ss["J_uc"] + v for v in rate_cost(ss["A_ctl"], ss["W_tilde"], ss["theta"], rates)]
 
 
@@ -300,7 +305,7 @@ def estimation_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> 
     fusion's error is the full filter's (tr P) plus its distance to the filter's estimate, whose process
     x̂_t+1 = F x̂_t + … + w̃ has w̃ ~ N(0, P⁻ − P); the SDP with Θ = I/8 gives the least of the latter.
     In the good regime a valid lower bound for the switching system, by the same argument as J_lb."""
-    ss = src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+    ss = _steady(src, regime)
     W = ss["P_pred"] - ss["P"]
     base = float(np.trace(ss["P"])) / N_X
     return base, [base + v for v in rate_cost(ss["F"], 0.5 * (W + W.T), np.eye(N_X) / N_X, rates)]

@@ -12,6 +12,7 @@ SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-
            "sdp-dpcm-l2")
 ALLOC_LEVEL = {"dpcm-alloc": "L3", "dpcm-alloc-l1": "L1", "dpcm-alloc-l2": "L2"}  # the error each one's bits serve
 ALLOC_SCHEME = {lv: scheme for scheme, lv in ALLOC_LEVEL.items()}  # level -> its own dpcm-alloc
+SDP_LEVEL = {"sdp-dpcm": "L3", "sdp-dpcm-l2": "L2"}  # the error each one's SDP weighs
 
 
 def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
@@ -27,7 +28,6 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return DPCMAlloc(sen.C, sen.n_z, scn.plant(), scn.sigma0, level=ALLOC_LEVEL[scheme])
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
-    if scheme in ("sdp-dpcm", "sdp-dpcm-l2"):
-        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad,
-                       "L2" if scheme.endswith("-l2") else "L3")
+    if scheme in SDP_LEVEL:
+        return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad, SDP_LEVEL[scheme])
     raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")

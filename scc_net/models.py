@@ -80,9 +80,15 @@ def build_codec(meta: dict[str, Any], scn: Scenario | None = None, s: int | None
         if scn is None or s is None:
             raise ValueError(f"a {meta['arch']} codec needs the scenario and sensor its {meta['base']} skip path codes")
         return KalmanAided(make_codec(meta["base"], scn, s), size=meta["size"], recurrent=ARCHS[meta["arch"]],
-                           memory=meta.get("memory", "path"))
+                           memory=memory_of(meta))
     return LearnedCodec(meta["n_y"], meta["n_z"], size=meta["size"], recurrent=ARCHS[meta["arch"]],
                         y_scale=meta["y_scale"], learned_w=meta["level"] != "L1")
+
+
+def memory_of(meta: dict[str, Any]) -> str:
+    """A Kalman-aided checkpoint's `kalman_aided.Corrector` layout: a kae's network is the "beside" layout
+    without its memory term; a kgru card from before the key has "path"."""
+    return "beside" if meta["arch"] == "kae" else meta.get("memory", "path")
 
 
 def kgru_from_kae(kae: KalmanAided, meta: dict[str, Any], scn: Scenario, s: int) -> KalmanAided:

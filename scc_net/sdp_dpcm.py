@@ -78,9 +78,8 @@ def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.
 @functools.lru_cache(maxsize=32)
 def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
             regimes: tuple[float, ...], level: str) -> tuple[slice, np.ndarray, np.ndarray]:
-    """(coded block, H (regime, r, directions, block size), bits (regime, r, directions)) for r = 0..6 (r = 0:
-    nothing),
-    from the disk cache (`diskcache`) when this code has solved them before."""
+    """(coded block, H (regime, r, directions, block size), bits (regime, r, directions)) for r = 0..6
+    (r = 0: nothing), from the disk cache (`diskcache`) when this code has solved them before."""
     from . import bound, plant, quantize
 
     key = (C_bytes, n_y, n_z, dt, q, q_goal, r_goal, regimes, level)
@@ -151,7 +150,7 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
             raise ValueError(f"level: expected L2 or L3, got {level!r}")
         self.C = torch.as_tensor(C)
         self.m = plant.t
-        self.sigma0, self.good, self.bad, self.level = sigma0, good, bad, level
+        self.sigma0, self.good, self.bad = sigma0, good, bad
         blk, H, bits = _tables(np.ascontiguousarray(C, dtype=np.float64).tobytes(), C.shape[0], n_z, plant.dt,
                                plant.q, plant.q_goal, plant.r_goal, (good, bad), level)
         H8 = np.zeros(H.shape[:-1] + (8,))

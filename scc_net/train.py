@@ -402,7 +402,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     if init_from is not None:
         codec, init_meta = models.load(init_from, full, cfg.sensor)
         if cfg.arch == "kgru" and init_meta["arch"] in models.KALMAN_AIDED:
-            has = "beside" if init_meta["arch"] == "kae" else init_meta.get("memory", "path")
+            has = models.memory_of(init_meta)
             if cfg.memory not in (None, has):
                 raise ValueError(f"--init {init_from}: gives a kgru with its memory {has}, not --memory {cfg.memory}")
             memory = has

@@ -37,11 +37,12 @@ def setup(ctx: Context):
         rec.write(topic, data, t_rx, t_pub)
         if topic == "plant/truth":
             rec.end_slot()
-        _ingest(col, key, data)
-        if not acked and col.complete():
-            rec.end_slot()
-            ctx.node.put("recorder/stats", wire.encode_json(ctx.spec.slots, {"messages": rec.count}))
-            acked = True
+        if not acked:  # after the acknowledgement only the stop is left to come: nothing more to fold
+            _ingest(col, key, data)
+            if col.complete():
+                rec.end_slot()
+                ctx.node.put("recorder/stats", wire.encode_json(ctx.spec.slots, {"messages": rec.count}))
+                acked = True
 
     async def run() -> None:
         try:

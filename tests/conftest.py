@@ -4,6 +4,7 @@ A run spawns 8 + S processes, most of its time is start-up, so the suite makes i
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import json
@@ -44,6 +45,21 @@ def readme_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
     sys.modules.pop(module, None)
+
+
+class FakeNode:
+    """Just enough of `transport.Node` for a service's body or an `Inbox`: a queue per subscribed suffix,
+    puts recorded."""
+
+    def __init__(self) -> None:
+        self.queues: dict[str, asyncio.Queue] = {}
+        self.sent: list[tuple[str, bytes]] = []
+
+    def inbox(self, suffix: str) -> asyncio.Queue:
+        return self.queues.setdefault(suffix, asyncio.Queue())
+
+    def put(self, suffix: str, data: bytes) -> None:
+        self.sent.append((suffix, data))
 
 
 @contextlib.contextmanager

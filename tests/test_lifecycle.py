@@ -28,6 +28,8 @@ from scc_net.scenario import dumps, load
 from scc_net.service import Context, RunSpec
 from services import link
 
+from .conftest import FakeNode
+
 SINGLE = ["--scenario", "paper-single", "--scheme", "dpcm", "--rate", "2"]  # 7 services
 N_SERVICES = 7
 
@@ -213,27 +215,13 @@ def test_a_stall_is_put_on_the_first_missing_message_of_the_slot(skip, who):
 
 # ---------------------------------------------------------------- item 3: a grant that comes after its codewords
 
-class _Node:
-    """Just enough of `transport.Node` for one service's body: queues in, puts recorded."""
-
-    def __init__(self):
-        self.queues: dict[str, asyncio.Queue] = {}
-        self.sent: list[tuple[str, bytes]] = []
-
-    def inbox(self, suffix: str) -> asyncio.Queue:
-        return self.queues.setdefault(suffix, asyncio.Queue())
-
-    def put(self, suffix: str, data: bytes) -> None:
-        self.sent.append((suffix, data))
-
-
 def test_the_shim_judges_a_codeword_by_its_own_slots_grant_even_when_the_grant_comes_later():
     """Realtime, under load: slot 0's codeword (6 bits at r = 2) reaches the shim in time, its grant only after
     the slot's end. It is admitted, not counted over budget against r = 0."""
     scn = load("paper-single")
     spec = RunSpec(run_id="t", scenario=tomllib.loads(dumps(scn)), scheme="dpcm", policy=None, rate=2, budget=None,
                    slots=1, seed=0, mode="realtime")
-    node, t0 = _Node(), time.time() - 10.0  # slot 0 is long over: everything is judged by its arrival time
+    node, t0 = FakeNode(), time.time() - 10.0  # slot 0 is long over: everything is judged by its arrival time
     p = spec.period
 
     async def body() -> None:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Awaitable, Callable
 
 import pytest
 from mcap.reader import make_reader
@@ -26,7 +27,7 @@ from scc_net.transport import Node
 
 from services import recorder
 
-from .conftest import RECORDED_SLOTS, copy_recording, run_processes
+from .conftest import RECORDED_SLOTS, FakeNode, copy_recording, run_processes
 
 SLOTS = RECORDED_SLOTS
 
@@ -230,27 +231,12 @@ def test_verify_reports_how_far_a_mismatch_is(monkeypatch):
 
 # ---------------------------------------------------------------- the recorder's end of the run
 
-class _Node:
-    """Just enough of `transport.Node` for the recorder's body: one inbox, puts recorded."""
-
-    def __init__(self):
-        self.q: asyncio.Queue | None = None
-        self.sent: list[tuple[str, bytes]] = []
-
-    def inbox(self, suffix: str) -> asyncio.Queue:
-        self.q = asyncio.Queue()
-        return self.q
-
-    def put(self, suffix: str, data: bytes) -> None:
-        self.sent.append((suffix, data))
-
-
-def _recorder(run: dict, path: Path) -> tuple[list[tuple[str, bytes]], "callable", _Node]:
+def _recorder(run: dict, path: Path) -> tuple[list[tuple[str, bytes]], Callable[[], Awaitable[None]], FakeNode]:
     """The recorded run's messages as (key, bytes), the recorder's body for a copy of its spec writing to
     `path`, and its node."""
     rec = recording.read(run["recording"])
     spec = RunSpec(**{**rec.spec, "record": str(path)})
-    node = _Node()
+    node = FakeNode()
     body = recorder.setup(Context(spec, spec.scn(), node, logging.getLogger("recorder"), None))
     return [(f"scc/{spec.run_id}/{r.topic}", r.raw) for r in rec], body, node
 
@@ -264,7 +250,7 @@ def test_the_recorder_says_its_file_holds_the_run_only_once_it_does(run, tmp_pat
         task = asyncio.ensure_future(body())
         acks = []
         for i, (key, data) in enumerate(msgs):
-            node.q.put_nowait((key, data, 0.0, 0.0))
+            node.queues["**"].put_nowait((key, data, 0.0, 0.0))
             await asyncio.sleep(0)
             acks += [i] * sum(k == "recorder/stats" for k, _ in node.sent[len(acks):])
         task.cancel()
@@ -284,12 +270,12 @@ def test_the_recorder_on_stop_keeps_what_is_still_arriving(run, tmp_path):
     async def go() -> None:
         task = asyncio.ensure_future(body())
         for key, data in msgs[:-20]:
-            node.q.put_nowait((key, data, 0.0, 0.0))
+            node.queues["**"].put_nowait((key, data, 0.0, 0.0))
         await asyncio.sleep(0.05)
         task.cancel()
         loop = asyncio.get_running_loop()
         for key, data in msgs[-20:]:
-            loop.call_soon(node.q.put_nowait, (key, data, 0.0, 0.0))
+            loop.call_soon(node.queues["**"].put_nowait, (key, data, 0.0, 0.0))
         await asyncio.gather(task, return_exceptions=True)
 
     asyncio.run(go())

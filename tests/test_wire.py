@@ -18,6 +18,8 @@ from scc_net.recording import SCHEMAS, schema_of, to_json
 from scc_net.service import Inbox
 from services.link import admit
 
+from .conftest import FakeNode
+
 MULTI = load("paper-multi")
 S = MULTI.S
 TOPICS = ["plant/truth", "plant/noise", "plant/obs/1", "rate/grant", "rate/queue", "sensor/2/tx", "link/rx/2",
@@ -78,26 +80,16 @@ def test_short_rx_and_obs_are_wire_errors():
         wire.decode_obs(wire.header(wire.T.OBS, 2) + b"\x00\x01")
 
 
-class _Node:
-    """Just enough of transport.Node for an Inbox: one queue."""
-
-    def __init__(self) -> None:
-        self.q: asyncio.Queue = asyncio.Queue()
-
-    def inbox(self, suffix: str) -> asyncio.Queue:
-        return self.q
-
-
 def test_out_of_window_slot_is_the_current_slots_message():
     """Garbage whose header says slot 3853596089 (--fault 1=garbage --seed 9) must not be held as early."""
 
     async def go() -> list[bytes]:
-        node = _Node()
+        node = FakeNode()
         inbox = Inbox(node, "sensor/1/tx", slots=300)
         early = wire.header(wire.T.CODEWORD, 300)  # the end-of-run slot is inside the window
         junk = wire.header(wire.T.CODEWORD, 3853596089) + b"\x00\x01"
         for data in (early, junk, wire.header(wire.T.CODEWORD, 1)):
-            node.q.put_nowait(("k", data, 0.0, 0.0))
+            node.queues["sensor/1/tx"].put_nowait(("k", data, 0.0, 0.0))
         got = [(await asyncio.wait_for(inbox.get(t), 2))[0] for t in (0, 1)]
         assert inbox.early == {300: [(early, 0.0)]}
         return got
