@@ -176,8 +176,10 @@ def _parser() -> argparse.ArgumentParser:
                          "as measured: with one sensor dpcm-alloc-l1 at L1, sdp-dpcm-l2 at L2, sdp-dpcm at L3; with "
                          "several dpcm)")
     tc.add_argument("--rates", default=None, metavar="r,r,...",
-                    help="bits per element drawn for the training episodes (default: 1..6); the held-out check "
-                         "always covers 1..6, so one codec still serves every rate")
+                    help="bits per element drawn for the training episodes (default: 1..6); a fraction below 1 "
+                         "(closed loop only) is time-shared as `equal` shares a budget below one bit per element: "
+                         "0.5 sends one bit every other slot. The held-out check always covers 1..6 and the "
+                         "fractions given, so one codec still serves every rate")
     tc.add_argument("--burn-in", type=int, default=None, metavar="N",
                     help="the rollout window starts after at most N slots of the episode, run without gradient "
                          "(default: anywhere in the episode for gru/ae, 50 for kgru/kae)")
@@ -426,18 +428,18 @@ def cmd_train(args: argparse.Namespace, argv: list[str]) -> int:
                       eval_every=args.eval_every, init=args.init, data=args.data,
                       burn_in=args.burn_in, base=args.base, share=args.share, gate_episodes=args.gate_episodes,
                       memory=args.memory,
-                      rates=None if args.rates is None else _int_list(args.rates, "--rates"))
+                      rates=None if args.rates is None else _float_list(args.rates, "--rates"))
     card = train_codec(cfg, args.out or DEFAULT_MODELS, progress=not args.no_progress, argv=argv)
     print(json.dumps({k: card[k] for k in ("scheme", "scenario", "sensor", "steps", "wall_time_s", "parameters",
                                            "final_heldout_loss")}))
     return 0
 
 
-def _int_list(text: str, flag: str) -> tuple[int, ...]:
+def _float_list(text: str, flag: str) -> tuple[float, ...]:
     try:
-        return tuple(int(v) for v in text.split(","))
+        return tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"{flag}: expected comma-separated integers, got {text!r}") from None
+        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
 
 
 def _json_safe(v):

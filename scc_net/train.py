@@ -27,7 +27,7 @@ from .codecs import Codec, Uncompressed
 from .gate import GATE_SEED, GATE_SEMS, paired_gate
 from .kalman import kf_predict, kf_update
 from .kalman_aided import MEMORY
-from .policies import RatePolicy
+from .policies import RatePolicy, diffuse
 from .rng import Tapes, draw_tapes
 from .scenario import MAX_BITS, Scenario
 from .sim import System, noise_variance, observation, reset, slot_noise, step
@@ -89,11 +89,21 @@ def collect(scn: Scenario, seed: int, episodes: int, slots: int) -> Trajectories
     return Trajectories(**{k: torch.stack(v, 1) for k, v in keep.items()})
 
 
-def random_rates(episodes: int, gen: torch.Generator, rates: tuple[int, ...] | None = None) -> torch.Tensor:
-    """r per episode, uniform over `rates` (default 1..6)."""
+def random_rates(episodes: int, gen: torch.Generator, rates: tuple[float, ...] | None = None) -> torch.Tensor:
+    """Bits per element per episode, uniform over `rates` (default 1..6; a fraction below 1 is time-shared,
+    `PerEpisodeRate`)."""
     if rates is None:
         return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
-    return torch.as_tensor(rates)[torch.randint(0, len(rates), (episodes,), generator=gen)]
+    return torch.as_tensor(rates, dtype=torch.float64)[torch.randint(0, len(rates), (episodes,), generator=gen)]
+
+
+def check_rates(rates: tuple[float, ...], flag: str = "--rates") -> tuple[float, ...]:
+    """Whole bits per element 1..6, or a fraction in (0, 1): the share `equal` gives a sensor of a budget below
+    one bit per element (R < S·N_z), sent as one bit in about every 1/e slots."""
+    if not rates or any(not (0 < r < 1 or (r == int(r) and 1 <= r <= MAX_BITS)) for r in rates):
+        raise ValueError(f"{flag}: expected bits per element, whole 1..{MAX_BITS} or a fraction in (0, 1), "
+                         f"got {list(rates)}")
+    return tuple(int(r) if r == int(r) else float(r) for r in rates)
 
 
 def _codec_pass(codec: Codec, data: Trajectories, r: torch.Tensor, t0: int = 0, window: int | None = None):
@@ -130,13 +140,18 @@ def l2_loss(codec: Codec, scn: Scenario, data: Trajectories, r: torch.Tensor, t0
 
 
 class PerEpisodeRate(RatePolicy):
-    """Each episode keeps its own r (one sensor)."""
+    """Each episode keeps its own rate e (one sensor): e bits every slot where e is whole; a fraction is
+    time-shared by error diffusion (`policies.diffuse`), so e = 0.5 sends one bit every other slot, the
+    schedule `equal` gives each of four one-element sensors at R = 2."""
 
-    def __init__(self, r: torch.Tensor):
-        self.r = r
+    def __init__(self, e: torch.Tensor):
+        self.e = e.to(torch.float64).unsqueeze(-1)
 
-    def act(self, obs, state):
-        return self.r.unsqueeze(-1), state
+    def init_state(self, batch):
+        return torch.zeros(batch, 1, dtype=torch.float64)
+
+    def act(self, obs, acc):
+        return diffuse(acc, self.e)
 
 
 def loop_loss(level: str, codec: Codec, scn: Scenario, seed: int, episodes: int, slots: int, r: torch.Tensor,
@@ -155,15 +170,15 @@ def episode_losses(level: str, codec: Codec, scn: Scenario, seed: int, episodes:
     sys_ = System(scn, [codec], budget=0.0)
     tapes = shared_channels(draw_tapes(scn, seed, episodes, burn_in + slots, first_episode=first_episode), share)
     pol = PerEpisodeRate(r)
-    st = reset(sys_, torch.as_tensor(tapes.x0))
+    st, acc = reset(sys_, torch.as_tensor(tapes.x0)), pol.init_state(episodes)
     cost = torch.zeros(episodes, dtype=torch.float64)
     for t in range(burn_in + slots):
         noise = slot_noise(tapes, t)
-        rr, _ = pol.act(observation(st, noise.bad), None)
+        rr, acc = pol.act(observation(st, noise.bad), acc)
         with torch.set_grad_enabled(t >= burn_in and torch.is_grad_enabled()):
             st, out = step(sys_, st, rr, noise)
-        if t >= burn_in:
-            cost = cost + {"L1": out.rec_err[:, 0], "L2": out.est_err, "L3": out.cost}[level]
+        if t >= burn_in:  # L1: only where a codeword was decoded (a silent slot has no ŷ to score)
+            cost = cost + {"L1": out.rec_err[:, 0] * out.sent[:, 0], "L2": out.est_err, "L3": out.cost}[level]
     return cost / slots
 
 
@@ -212,7 +227,7 @@ class TrainConfig:
     eval_every: int = 50
     heldout: int = 36  # held-out episodes (r = 1..6, six each)
     gate_episodes: int = 128  # Kalman-aided: the gate's paired episodes per rate (`gate_rates`, seed GATE_SEED)
-    rates: tuple[int, ...] | None = None  # bits per element drawn for training episodes (None: 1..6)
+    rates: tuple[float, ...] | None = None  # bits per element drawn for training episodes (None: 1..6; `check_rates`)
     init: str = "auto"  # auto | none | kae | PATH  (auto: the level below for gru/ae; the skip path alone for kgru/kae)
     data: str = "auto"  # auto | offline | closed-loop  (L1/L2; auto: offline for gru/ae, closed loop for kgru/kae)
     base: str | None = None  # kgru/kae: the skip path, `models.SKIP_SCHEMES` (None: `models.skip_scheme`)
@@ -227,9 +242,7 @@ class TrainConfig:
         if self.burn_in is None and self.arch in KALMAN_AIDED:
             self.burn_in = 50  # the skip path's covariances settle within tens of slots
         if self.rates is not None:
-            self.rates = tuple(int(r) for r in self.rates)
-            if not self.rates or any(not 1 <= r <= MAX_BITS for r in self.rates):
-                raise ValueError(f"--rates: expected bits per element in 1..{MAX_BITS}, got {list(self.rates)}")
+            self.rates = check_rates(tuple(self.rates))
         if self.memory is not None and self.memory not in MEMORY:
             raise ValueError(f"--memory: expected one of {', '.join(MEMORY)}, got {self.memory!r}")
         if self.data not in ("auto", "offline", "closed-loop"):
@@ -238,6 +251,9 @@ class TrainConfig:
             raise ValueError(f"--level: expected one of {', '.join(LEVELS)}, got {self.level!r}")
         self.steps = DEFAULT_STEPS[self.level] if self.steps is None else self.steps
         self.lr = DEFAULT_LR[self.level] if self.lr is None else self.lr
+        if self.fractions and not closed_loop(self):
+            raise ValueError(f"--rates: a fraction of a bit ({', '.join(map(str, self.fractions))}) is time-shared "
+                             "in closed-loop training only (--data offline codes every slot)")
         if self.share != 1 and not closed_loop(self):
             raise ValueError(f"--share: groups share channels only in closed-loop training, not offline (got {self.share})")
         for k in ("steps", "batch", "slots", "pool", "eval_every", "heldout", "gate_episodes", "share"):
@@ -245,8 +261,22 @@ class TrainConfig:
                 raise ValueError(f"--{k.replace('_', '-')}: expected a positive integer, got {getattr(self, k)}")
 
 
-def heldout_rates(n: int) -> torch.Tensor:
-    return torch.arange(n) % MAX_BITS + 1
+    @property
+    def fractions(self) -> tuple[float, ...]:
+        return time_shared(self.rates)
+
+
+def time_shared(rates: tuple[float, ...] | None) -> tuple[float, ...]:
+    """The training rates below one bit per element (time-shared): the held-out check and the gate add them."""
+    return tuple(sorted(r for r in rates or () if r < 1))
+
+
+def heldout_rates(n: int, fractions: tuple[float, ...] = ()) -> torch.Tensor:
+    """r = 1..6 in turn (and the time-shared fractions trained, before them) over n held-out episodes."""
+    if not fractions:
+        return torch.arange(n) % MAX_BITS + 1
+    cycle = torch.tensor([*fractions, *range(1, MAX_BITS + 1)], dtype=torch.float64)
+    return cycle[torch.arange(n) % len(cycle)]
 
 
 def level_loss(level: str, codec: Codec, scn: Scenario, data: Trajectories | None, r: torch.Tensor,
@@ -288,7 +318,7 @@ def evaluate(codec: Codec, scn: Scenario, episodes: int, seed: int = HELDOUT_SEE
 
 
 def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
-               seed: int = GATE_SEED) -> dict[str, dict]:
+               seed: int = GATE_SEED, fractions: tuple[float, ...] = ()) -> dict[str, dict]:
     """Switch a Kalman-aided codec's corrections on at a rate only where they lower the level's held-out
     closed-loop loss significantly, and off (the skip path, bit for bit) elsewhere.
 
@@ -297,18 +327,32 @@ def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
     the mean over episodes of (skip path − corrected). On iff gain > 0 and gain > GATE_SEMS · its standard
     error (of the paired difference): a mean that is merely lower let noise through (README, Kalman-aided
     codecs). Returns, per r, both mean losses, the gain, its SEM and the decision.
+
+    `fractions` (time-shared training rates below one bit, `PerEpisodeRate`) send their bits at r = 1 too, so
+    r = 1's gate weighs them with r = 1 itself: `episodes` episodes of each schedule, the gain and its SEM
+    over all of them pooled, and on only if, besides, no schedule alone loses significantly (gain below
+    −GATE_SEMS SEM): one rate's gain never buys another's loss. Their own numbers are kept under `by_rate`.
     """
     out = {}
     with torch.no_grad():
         for r in range(1, MAX_BITS + 1):
-            rates = torch.full((episodes,), r)
-            loss = {}
+            schedules = (*fractions, r) if r == 1 else (r,)
+            loss = {on: [] for on in (False, True)}
             for on in (False, True):
                 codec.active[r] = on
-                loss[on] = episode_losses(level, codec, scn, seed, episodes, scn.slots, rates)
-            g = paired_gate(loss[False], loss[True])
+                for e in schedules:
+                    loss[on].append(episode_losses(level, codec, scn, seed, episodes, scn.slots,
+                                                   torch.full((episodes,), e)))
+            g = paired_gate(torch.cat(loss[False]), torch.cat(loss[True]))
+            each = {str(e): paired_gate(a, b) for e, a, b in zip(schedules, loss[False], loss[True])}
+            g["on"] = g["on"] and all(v["gain"] >= -GATE_SEMS * v["gain_sem"] for v in each.values())
             codec.active[r] = g["on"]
-            out[str(r)] = {"skip_path": float(loss[False].mean()), "corrected": float(loss[True].mean()), **g}
+            out[str(r)] = {"skip_path": float(torch.cat(loss[False]).mean()),
+                           "corrected": float(torch.cat(loss[True]).mean()), **g}
+            if len(schedules) > 1:
+                out[str(r)]["by_rate"] = {e: {"skip_path": float(a.mean()), "corrected": float(b.mean()),
+                                              "gain": v["gain"], "gain_sem": v["gain_sem"]}
+                                          for (e, v), a, b in zip(each.items(), loss[False], loss[True])}
     return out
 
 
@@ -348,7 +392,8 @@ def regate(path: Path, argv: list[str] | None = None) -> dict:
     ge = card.get("gate_eval") or {"episodes": TrainConfig.gate_episodes, "seed": GATE_SEED}  # older cards: today's
     episodes, seed = ge["episodes"], ge["seed"]
     before = card.get("gate")
-    gate = gate_rates(codec, card["level"], scn, episodes, seed)
+    gate = gate_rates(codec, card["level"], scn, episodes, seed,
+                      time_shared(card["config"].get("rates")))
     models.save(path, codec, meta)
     commit, dirty = _git_state()
     card["gate"], card["gate_eval"] = gate, {"episodes": episodes, "seed": seed}
@@ -449,7 +494,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         torch.set_rng_state(blob["torch_rng"])
         step, curve, wall, best = blob["step"], blob["curve"], blob["wall"], blob.get("best")
         print(f"train: resuming {ckpt} at step {step}", file=sys.stderr)
-    h_rates = heldout_rates(cfg.heldout)
+    h_rates = heldout_rates(cfg.heldout, cfg.fractions)
 
     def heldout_loss() -> float:
         with torch.no_grad():
@@ -497,7 +542,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
     if best is not None:
         codec.load_state_dict(best["model"])
     if kalman_aided:
-        gate = gate_rates(codec, cfg.level, scn, cfg.gate_episodes)
+        gate = gate_rates(codec, cfg.level, scn, cfg.gate_episodes, fractions=cfg.fractions)
     codec.eval()
     models.save(path, codec, meta)
     commit, dirty = _git_state()

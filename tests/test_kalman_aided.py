@@ -279,3 +279,34 @@ def test_greedy_scores_a_kalman_aided_codec_by_its_skip_paths_rate_model():
     P = A @ A.transpose(-1, -2) / 8 + 0.1 * torch.eye(8, dtype=torch.float64)
     w = torch.ones(3, base.n_y, dtype=torch.float64)
     assert torch.equal(codec.rate_information(w, P), base.rate_information(w, P))
+
+
+@pytest.mark.parametrize("gain_at_1, want_on", [(0.0, True), (-0.5, False)])
+def test_the_gate_at_one_bit_weighs_the_time_shared_rates_too(monkeypatch, gain_at_1, want_on):
+    """A codec trained at 0.5 bit per element (one bit every other slot) uses r = 1's corrections there too, so
+    r = 1's gate pools both schedules; a gain at 0.5 switches it on where r = 1 alone shows none, but not where
+    r = 1 alone loses significantly (−0.5 = 3 SEM): one rate's gain does not buy another's loss."""
+    from scc_net import train
+    E = 36
+    gen = torch.Generator().manual_seed(0)
+    skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)
+    noise = torch.randn(E, generator=gen, dtype=torch.float64)
+    noise = (noise - noise.mean()) / noise.std()
+    mean_gain = {0.5: 2.0, 1.0: gain_at_1, 2.0: 1.0, 3.0: 0.0, 4.0: 0.0, 5.0: 0.0, 6.0: 0.0}
+    seen = []
+
+    def losses(level, codec, scn, seed, episodes, slots, r, first_episode=0, burn_in=0):
+        e = float(r[0])
+        seen.append(e)
+        return skip - (mean_gain[e] + noise) if codec.active[max(1, int(e))] else skip.clone()
+
+    monkeypatch.setattr(train, "episode_losses", losses)
+    scn = load("paper-single")
+    codec = KalmanAided(make_codec("sdp-dpcm", scn, 0))
+    gate = train.gate_rates(codec, "L3", scn, E, fractions=(0.5,))
+    assert seen.count(0.5) == 2 and seen.count(1.0) == 2  # both schedules, corrections off and on
+    assert gate["1"]["on"] == want_on == bool(codec.active[1])
+    assert gate["1"]["gain"] == pytest.approx((2.0 + gain_at_1) / 2)
+    assert set(gate["1"]["by_rate"]) == {"0.5", "1"}
+    assert gate["1"]["by_rate"]["0.5"]["gain"] == pytest.approx(2.0)
+    assert gate["2"]["on"] and "by_rate" not in gate["2"]  # the other rates alone, as without fractions

@@ -93,3 +93,43 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
             train_mod.draw_tapes = real
     with pytest.raises(ValueError, match="--share"):
         TrainConfig(scenario="paper-single", sensor=0, arch="gru", level="L1", share=2)
+
+
+def test_a_fraction_of_a_bit_is_time_shared_and_whole_bits_are_sent_every_slot():
+    """Training at e = 0.5 bit per element sends one bit every other slot (the share `equal` gives each of
+    paper-multi's sensors at R = 2); whole rates stay what they were, r every slot."""
+    from scc_net.train import PerEpisodeRate
+    pol = PerEpisodeRate(torch.tensor([0.5, 0.25, 2.0, 1.0], dtype=torch.float64))
+    acc, sent = pol.init_state(4), []
+    for _ in range(8):
+        r, acc = pol.act(None, acc)
+        sent.append(r[:, 0])
+    sent = torch.stack(sent, 1)
+    assert sent[0].tolist() == [0, 1] * 4 and sent[1].tolist() == [0, 0, 0, 1] * 2
+    assert sent[2].tolist() == [2] * 8 and sent[3].tolist() == [1] * 8
+
+
+def test_l1_scores_only_the_slots_that_were_decoded(setup):
+    """A silent slot has no ŷ: the L1 training loss takes nothing from it (the reported rec_mse counts it as
+    ŷ = 0, so a loss that did would reward a codec for shrinking y by control rather than for coding it)."""
+    from scc_net.classical import make_codec
+    from scc_net.train import episode_losses
+    scn, _ = setup
+    codec = make_codec("dpcm", scn, 0)
+    e = torch.full((4,), 0.5, dtype=torch.float64)  # silent at slot 0, one bit at slot 1
+    assert episode_losses("L1", codec, scn, 3, 4, 1, e).abs().max() == 0
+    assert (episode_losses("L1", codec, scn, 3, 4, 2, e) > 0).all()
+
+
+@pytest.mark.parametrize("rates, msg", [((1.5,), "--rates"), ((0,), "--rates"), ((7,), "--rates")])
+def test_bad_training_rates_are_refused_by_name(rates, msg):
+    from scc_net.train import TrainConfig
+    with pytest.raises(ValueError, match=msg):
+        TrainConfig(scenario="paper-multi", sensor=0, arch="kgru", level="L1", rates=rates)
+
+
+def test_a_fraction_of_a_bit_needs_closed_loop_training():
+    from scc_net.train import TrainConfig
+    with pytest.raises(ValueError, match="closed-loop"):
+        TrainConfig(scenario="paper-multi", sensor=0, arch="gru", level="L1", rates=(0.5, 1))
+    assert TrainConfig(scenario="paper-multi", sensor=0, arch="kgru", level="L1", rates=(0.5, 1.0)).rates == (0.5, 1)
