@@ -21,7 +21,6 @@ teacher on episodes of the gate's own by more than 2 SEM, the teacher bit for bi
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -36,6 +35,7 @@ from .envs import RateVectorEnv, features, level_scheme, n_features
 from .gate import GATE_SEED, GATE_SEMS, paired_gate
 from .models import DEFAULT_MODELS, read, torch_file
 from .policies import TEACHERS, BudgetGuard, PolicyObs, RatePolicy, diffuse, make_teacher
+from .provenance import git_state
 from .scenario import MAX_BITS, Scenario
 from .scenario import load as load_scenario
 
@@ -304,8 +304,9 @@ def regate(path: Path, argv: list[str] | None = None, episodes: int = PPOConfig.
     agent, _ = load_agent(path, scn)
     gate = gate_budgets(agent, meta, scn, budgets, episodes)
     _save_agent(path, {**meta, "gate": gate}, blob["state_dict"])
+    commit, dirty = git_state()
     card["regated"] = {"command": "scc-net " + " ".join(argv or ["train", "regate", str(path)]),
-                       "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
+                       "git_commit": commit, "git_dirty": dirty,
                        "gate_before": card.get("gate")}
     card["gate"] = gate_card(gate, episodes, GATE_SEED)
     card_path.write_text(json.dumps(card, indent=2) + "\n")
@@ -515,9 +516,10 @@ def train_rate(cfg: PPOConfig, out: Path, progress: bool = True, argv: list[str]
     if clone is not None:
         _save_agent(path.with_name("clone.pt"), meta, clone)
     _save_agent(path, meta if gate is None else {**meta, "gate": gate}, shipped)
+    commit, dirty = git_state()
     card = {"policy": name, "scenario": scn.name, "level": cfg.level, "codecs": envs.scheme,
             "command": "scc-net train rate " + " ".join(argv or []), "seed": cfg.seed,
-            "git_commit": _git("rev-parse", "HEAD"), "git_dirty": bool(_git("status", "--porcelain")),
+            "git_commit": commit, "git_dirty": dirty,
             "config": asdict(cfg), "parameters": sum(p.numel() for p in agent.parameters()),
             "env_slots": cfg.episodes * E * T, "wall_time_s": curve[-1]["wall_s"] if curve else None,
             "selected_episode": best["episode"],  # the shipped weights: the best held-out evaluation (0: the clone)
@@ -604,14 +606,6 @@ def cfg_min_envs() -> int:
 
 def _row(curve: list[dict], episode: int) -> dict:
     return next((r for r in curve if r["episode"] == episode), curve[-1])
-
-
-def _git(*args: str) -> str:
-    try:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return ""
 
 
 def _write_curve(path: Path, curve: list[dict], title: str, budget: float) -> None:

@@ -50,8 +50,11 @@ def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]
         return cmd + ["--steps", str(steps), "--batch", str(KA_BATCH), "--lr", "3e-4" if arch == "kae" else "1e-4"] + (
             ["--rates", "1,2"] if level == "L2" else []) + (["--init", "kae"] if arch == "kgru" else []) + [
             "--eval-every", "25", "--seed", "1"]
-    return cmd + ["--steps", str(KA_MULTI_STEPS), "--batch", str(KA_BATCH), "--lr", "1e-3", "--eval-every", "25",
-                  "--seed", "1"]
+    # paper-multi L1 trains where `equal` puts its sensors at the lowest budgets: half a bit per element (one bit
+    # every other slot, R = 2) and one bit (R = 4); over 1..6 it had found nothing at r = 1 alone.
+    rates = ["--rates", "0.5,1"] if level == "L1" else []
+    return cmd + ["--steps", str(KA_MULTI_STEPS), "--batch", str(KA_BATCH), "--lr", "1e-3", *rates, "--eval-every",
+                  "25", "--seed", "1"]
 
 
 def chains(which: str = "all") -> list[list[list[str]]]:

@@ -28,6 +28,7 @@ from .gate import GATE_SEED, GATE_SEMS, paired_gate
 from .kalman import kf_predict, kf_update
 from .kalman_aided import MEMORY
 from .policies import RatePolicy, diffuse
+from .provenance import git_state
 from .rng import Tapes, draw_tapes
 from .scenario import MAX_BITS, Scenario
 from .sim import System, noise_variance, observation, reset, slot_noise, step
@@ -356,17 +357,6 @@ def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
     return out
 
 
-def _git_state() -> tuple[str | None, bool | None]:
-    """(HEAD, whether scc_net/ has uncommitted changes), for a card; (None, None) outside a git checkout."""
-    import subprocess
-    try:
-        git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=Path(__file__).parent,
-                                        check=True).stdout.strip()
-        return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no", "--", "scc_net"))
-    except (OSError, subprocess.CalledProcessError):
-        return None, None
-
-
 def regate(path: Path, argv: list[str] | None = None) -> dict:
     """Re-run the per-rate gate of a trained Kalman-aided checkpoint without retraining (the weights stay),
     on the gate's own episodes (its card's `gate_eval`; a card from before it: `TrainConfig.gate_episodes` of
@@ -395,7 +385,7 @@ def regate(path: Path, argv: list[str] | None = None) -> dict:
     gate = gate_rates(codec, card["level"], scn, episodes, seed,
                       time_shared(card["config"].get("rates")))
     models.save(path, codec, meta)
-    commit, dirty = _git_state()
+    commit, dirty = git_state()
     card["gate"], card["gate_eval"] = gate, {"episodes": episodes, "seed": seed}
     held = card["heldout_eval"]
     held["by_bits_per_slot"] = evaluate(codec, scn, held["episodes"], held["seed"])
@@ -545,7 +535,7 @@ def train_codec(cfg: TrainConfig, out: Path, progress: bool = True, argv: list[s
         gate = gate_rates(codec, cfg.level, scn, cfg.gate_episodes, fractions=cfg.fractions)
     codec.eval()
     models.save(path, codec, meta)
-    commit, dirty = _git_state()
+    commit, dirty = git_state()
     card = {
         "scheme": scheme, **{k: meta[k] for k in ("scenario", "sensor", "arch", "size", "level", "n_y", "n_z")},
         **({"base": meta["base"]} if "base" in meta else {}),  # a Kalman-aided codec's skip path
