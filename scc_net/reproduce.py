@@ -208,6 +208,13 @@ def claims(res: dict) -> list[dict]:
             add(f"[paper-multi] kgru-{lv} stable under equal: LQR cost within 2x of uncompressed at budgets "
                 f"{', '.join(map(str, MULTI_BUDGETS))}", ok,
                 ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))['lqr_cost']:.4g}" for R in MULTI_BUDGETS))
+        for lv in ("l1", "l2"):  # L3's floor is the target below
+            m = LEVEL_METRIC[lv]
+            ok = [at(f"kgru-{lv}", float(R))[m] <= at("dpcm", float(R))[m] for R in MULTI_BUDGETS]
+            add(f"[paper-multi] Floor: kgru-{lv} at or below its skip path dpcm on {m} at every budget "
+                "(each sensor's gate judges it alone, this the four together)", ok,
+                ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))[m]:.5g} vs {at('dpcm', float(R))[m]:.5g}"
+                          for R in MULTI_BUDGETS))
         ok = [at("kgru-l3", float(R))["lqr_cost_excess"] <= at("dpcm", float(R))["lqr_cost_excess"]
               for R in MULTI_BUDGETS]
         add("[paper-multi] Target: kgru-l3 paired excess at or below dpcm's (its skip path)", ok, ", ".join(

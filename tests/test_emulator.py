@@ -41,6 +41,7 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-single", "kgru-l3", ["--rate", "2"]),  # Kalman-aided: the fusion decodes from the bytes alone
     ("paper-single", "kgru-l2", ["--rate", "1"]),  # over sdp-dpcm-l2: 3 bits over 8 directions, corrections on
     ("paper-multi", "kgru-l3", ["--budget", "6"]),
+    ("paper-multi", "kgru-l1", ["--policy", "equal", "--budget", "2"]),  # one bit every other slot, corrections on
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
     args = ["--scenario", preset, "--scheme", scheme, *rate, "--slots", SLOTS, "--seed", "7"]
