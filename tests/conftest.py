@@ -103,6 +103,20 @@ def run_processes(run_id: str) -> dict[int, str]:
     return out
 
 
+def kill_run(proc, run_id: str | None) -> None:
+    """SIGKILL a launcher (its process group) and every process of its run still alive: a test that fails
+    before its run ends must not leave a 100 000-slot run loading the machine for the tests after it."""
+    import signal
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    for pid in run_processes(run_id) if run_id else ():
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def cli_json(capsys, *argv: str) -> dict:
     """`scc-net <argv> --json --no-progress`, which must succeed, as its JSON."""
     assert main(list(argv) + ["--json", "--no-progress"]) == 0

@@ -17,7 +17,7 @@ import pytest
 from scc_net import wire
 from scc_net.cli import main
 
-from .conftest import run_processes
+from .conftest import kill_run, run_processes
 
 SLOTS = "25"
 
@@ -127,15 +127,19 @@ def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--out", str(tmp_path),
          "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.time() + 60
-    while time.time() < deadline and not list(tmp_path.glob("*/logs/*.log")):
-        time.sleep(0.1)
-    run_id = next(tmp_path.iterdir()).name
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=60)
-    assert proc.returncode == 130
-    time.sleep(0.5)
-    assert not _leftovers(run_id)
+    run_id = None
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not list(tmp_path.glob("*/logs/*.log")):
+            time.sleep(0.1)
+        run_id = next(tmp_path.iterdir()).name
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=60)
+        assert proc.returncode == 130
+        time.sleep(0.5)
+        assert not _leftovers(run_id)
+    finally:
+        kill_run(proc, run_id)
 
 
 def test_ctrl_c_shuts_everything_down(tmp_path):
@@ -145,17 +149,20 @@ def test_ctrl_c_shuts_everything_down(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 120
     run_id = None
-    while time.time() < deadline:
-        runs = list(tmp_path.iterdir())
-        if runs and (runs[0] / "logs" / "plant.log").exists() and "ready" in (runs[0] / "logs" / "plant.log").read_text():
-            run_id = runs[0].name
-            break
+    try:
+        while time.time() < deadline:
+            runs = list(tmp_path.iterdir())
+            if runs and (runs[0] / "logs" / "plant.log").exists() and "ready" in (runs[0] / "logs" / "plant.log").read_text():
+                run_id = runs[0].name
+                break
+            time.sleep(0.5)
+        assert run_id, "services never became ready"
+        assert _leftovers(run_id)
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=60)
+        assert proc.returncode == 130
         time.sleep(0.5)
-    assert run_id, "services never became ready"
-    assert _leftovers(run_id)
-    time.sleep(1.0)
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=60)
-    assert proc.returncode == 130
-    time.sleep(0.5)
-    assert not _leftovers(run_id)
+        assert not _leftovers(run_id)
+    finally:
+        kill_run(proc, run_id)
