@@ -126,18 +126,15 @@ def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
 def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--out", str(tmp_path),
-         "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+         "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+        preexec_fn=_interruptible)
     run_id = None
     try:
         deadline = time.time() + 60
         while time.time() < deadline and not list(tmp_path.glob("*/logs/*.log")):
             time.sleep(0.1)
         run_id = next(tmp_path.iterdir()).name
-        os.killpg(proc.pid, signal.SIGINT)
-        proc.wait(timeout=60)
-        assert proc.returncode == 130
-        time.sleep(0.5)
-        assert not _leftovers(run_id)
+        _ctrl_c(proc, run_id)
     finally:
         kill_run(proc, run_id)
 
@@ -146,7 +143,7 @@ def test_ctrl_c_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",
          "--out", str(tmp_path), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, preexec_fn=_interruptible)
     deadline = time.time() + 120
     run_id = None
     try:
@@ -159,10 +156,21 @@ def test_ctrl_c_shuts_everything_down(tmp_path):
         assert run_id, "services never became ready"
         assert _leftovers(run_id)
         time.sleep(1.0)
-        os.killpg(proc.pid, signal.SIGINT)
-        proc.wait(timeout=60)
-        assert proc.returncode == 130
-        time.sleep(0.5)
-        assert not _leftovers(run_id)
+        _ctrl_c(proc, run_id)
     finally:
         kill_run(proc, run_id)
+
+
+def _interruptible() -> None:
+    """In the launcher's child before exec: Ctrl-C as a terminal gives it. A suite started in the background
+    by a non-interactive shell (`pytest &`) passes SIGINT down ignored, and Python keeps it so."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _ctrl_c(proc: subprocess.Popen, run_id: str) -> None:
+    """Ctrl-C to the launcher's terminal group: it exits 130 within a minute and leaves no process behind."""
+    os.killpg(proc.pid, signal.SIGINT)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    time.sleep(0.5)
+    assert not _leftovers(run_id)
