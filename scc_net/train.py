@@ -95,7 +95,9 @@ def random_rates(episodes: int, gen: torch.Generator, rates: tuple[float, ...] |
     `PerEpisodeRate`)."""
     if rates is None:
         return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
-    return torch.as_tensor(rates, dtype=torch.float64)[torch.randint(0, len(rates), (episodes,), generator=gen)]
+    whole = all(r == int(r) for r in rates)  # whole bits stay integers: offline training indexes with them
+    values = torch.as_tensor(rates, dtype=torch.int64 if whole else torch.float64)
+    return values[torch.randint(0, len(rates), (episodes,), generator=gen)]
 
 
 def check_rates(rates: tuple[float, ...], flag: str = "--rates") -> tuple[float, ...]:

@@ -133,3 +133,10 @@ def test_a_fraction_of_a_bit_needs_closed_loop_training():
     with pytest.raises(ValueError, match="closed-loop"):
         TrainConfig(scenario="paper-multi", sensor=0, arch="gru", level="L1", rates=(0.5, 1))
     assert TrainConfig(scenario="paper-multi", sensor=0, arch="kgru", level="L1", rates=(0.5, 1.0)).rates == (0.5, 1)
+
+
+def test_whole_training_rates_stay_integers():
+    """Offline training (gru/ae) indexes quantizer tables with r: `--rates 1,2` must draw integers as it did."""
+    gen = torch.Generator().manual_seed(0)
+    assert random_rates(8, gen, (1, 2)).dtype == torch.int64
+    assert random_rates(8, gen, (0.5, 1)).dtype == torch.float64
