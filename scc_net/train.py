@@ -95,16 +95,16 @@ def random_rates(episodes: int, gen: torch.Generator, rates: tuple[float, ...] |
     `PerEpisodeRate`)."""
     if rates is None:
         return torch.randint(1, MAX_BITS + 1, (episodes,), generator=gen)
-    whole = all(r == int(r) for r in rates)  # whole bits stay integers: offline training indexes with them
-    values = torch.as_tensor(rates, dtype=torch.int64 if whole else torch.float64)
+    # whole bits stay integers: offline training indexes with them
+    values = torch.as_tensor(rates, dtype=torch.float64 if time_shared(rates) else torch.int64)
     return values[torch.randint(0, len(rates), (episodes,), generator=gen)]
 
 
-def check_rates(rates: tuple[float, ...], flag: str = "--rates") -> tuple[float, ...]:
+def check_rates(rates: tuple[float, ...]) -> tuple[float, ...]:
     """Whole bits per element 1..6, or a fraction in (0, 1): the share `equal` gives a sensor of a budget below
     one bit per element (R < S·N_z), sent as one bit in about every 1/e slots."""
     if not rates or any(not (0 < r < 1 or (r == int(r) and 1 <= r <= MAX_BITS)) for r in rates):
-        raise ValueError(f"{flag}: expected bits per element, whole 1..{MAX_BITS} or a fraction in (0, 1), "
+        raise ValueError(f"--rates: expected bits per element, whole 1..{MAX_BITS} or a fraction in (0, 1), "
                          f"got {list(rates)}")
     return tuple(int(r) if r == int(r) else float(r) for r in rates)
 
@@ -346,12 +346,12 @@ def gate_rates(codec: KalmanAided, level: str, scn: Scenario, episodes: int,
                 for e in schedules:
                     loss[on].append(episode_losses(level, codec, scn, seed, episodes, scn.slots,
                                                    torch.full((episodes,), e)))
-            g = paired_gate(torch.cat(loss[False]), torch.cat(loss[True]))
+            skip, corrected = torch.cat(loss[False]), torch.cat(loss[True])
+            g = paired_gate(skip, corrected)
             each = {str(e): paired_gate(a, b) for e, a, b in zip(schedules, loss[False], loss[True])}
             g["on"] = g["on"] and all(v["gain"] >= -GATE_SEMS * v["gain_sem"] for v in each.values())
             codec.active[r] = g["on"]
-            out[str(r)] = {"skip_path": float(torch.cat(loss[False]).mean()),
-                           "corrected": float(torch.cat(loss[True]).mean()), **g}
+            out[str(r)] = {"skip_path": float(skip.mean()), "corrected": float(corrected.mean()), **g}
             if len(schedules) > 1:
                 out[str(r)]["by_rate"] = {e: {"skip_path": float(a.mean()), "corrected": float(b.mean()),
                                               "gain": v["gain"], "gain_sem": v["gain_sem"]}

@@ -104,13 +104,16 @@ def run_processes(run_id: str) -> dict[int, str]:
 
 
 def kill_run(proc, run_id: str | None) -> None:
-    """SIGKILL a launcher (its process group) and every process of its run still alive: a test that fails
-    before its run ends must not leave a 100 000-slot run loading the machine for the tests after it."""
+    """SIGKILL a launcher (its process group) and every process of its run still alive, no clean shutdown: a
+    test that fails before its run ends must not leave a 100 000-slot run loading the machine for the tests
+    after it. The services are listed first and the launcher goes first: seeing one killed, it would stop the
+    rest cleanly."""
     import signal
+    services = run_processes(run_id) if run_id else {}
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
-    for pid in run_processes(run_id) if run_id else ():
+    for pid in services:
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:

@@ -5,8 +5,6 @@ import asyncio
 import base64
 import json
 import logging
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -27,7 +25,7 @@ from scc_net.transport import Node
 
 from services import recorder
 
-from .conftest import RECORDED_SLOTS, FakeNode, copy_recording, run_processes
+from .conftest import RECORDED_SLOTS, FakeNode, copy_recording, kill_run
 
 SLOTS = RECORDED_SLOTS
 
@@ -112,20 +110,9 @@ def test_killed_run_is_readable_up_to_the_kill(tmp_path):
                 break
             time.sleep(0.5)
         assert path, "the run never recorded 10 complete slots"
-        run_id = path.parent.name
-        # Kill every process of the run at once, recorder included: no clean shutdown. The launcher goes first:
-        # it would see the first killed service and stop the rest cleanly while this loop is still going.
-        services = run_processes(run_id)
-        os.killpg(proc.pid, signal.SIGKILL)
-        for pid in services:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_run(proc, path.parent.name)  # every process of the run at once, recorder included
     finally:
-        if proc.poll() is None:  # an assertion before the kill: the run must not outlive the test
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        kill_run(proc, None)  # an assertion before the kill: the run must not outlive the test
     rec = recording.read(path)
     assert rec.truncated is not None and rec.complete_slots > 5
     res = replay.verify(rec)
