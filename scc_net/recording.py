@@ -27,6 +27,7 @@ from mcap.writer import MCAP0_MAGIC as MAGIC
 from mcap.writer import CompressionType, Writer
 
 from . import __version__, wire
+from .provenance import machine
 
 PROFILE = "scc-net"
 SAMPLES = Path(__file__).resolve().parents[1] / "recordings" / "samples"  # shipped, tracked by git
@@ -147,19 +148,6 @@ def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
     return out
 
 
-def cpu_model() -> str:
-    """The processor's model name: BLAS and MKL pick kernels by CPU, so floats can differ in their last bits
-    between machines (`replay --verify` is bit-exact on the machine kind that made the file)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 class Recorder:
     """Writes one run's messages to MCAP; `end_slot` closes a chunk so a crash loses at most one slot."""
 
@@ -178,7 +166,8 @@ class Recorder:
         self.w.add_metadata("versions", {"scc-net": __version__, "python": platform.python_version(),
                                          **{p: version(p) for p in ("torch", "numpy", "scipy", "eclipse-zenoh",
                                                                      "mcap", "control")},
-                                         "cpu": cpu_model(), "wire": str(wire.VERSION)})
+                                         "wire": str(wire.VERSION)})
+        self.w.add_metadata("machine", machine())  # what decides the floats' last bits (`replay --verify`)
         self.w.flush()
         self.count = 0
 

@@ -7,9 +7,10 @@
   router: it issues the replayed run's credentials (`scc_net.security`) into a folder
   (`--credentials DIR`, or a temporary one, named on stderr) or reuses those there,
   and after its last message routes on until the services have gone quiet.
-- `verify` re-decodes the recorded admitted codewords through the run's codecs,
-  Kalman filter and controller, offline, and checks every decoded ŷ, estimate,
-  covariance and control against the record, bit for bit.
+- `verify` re-runs the shim's admission on the recorded codewords and grants, and re-decodes what it
+  admitted through the run's codecs, Kalman filter and controller, offline. What is discrete or copied
+  (codewords, acknowledgements, counters, which sensors counted) must match the record exactly; the
+  recomputed floats (ŷ, x̂, Σ, u) within `RTOL` of their scale, or bit for bit with `exact`.
 - `info` summarizes a recording: scenario, duration, channels, bits, metrics.
 
 `verify` and `info` take a `recording.Stream` (one slot in memory at a time) or a whole `Recording`.
@@ -28,11 +29,12 @@ import torch
 
 from . import security, wire
 from .emulator import _ingest, collector, summarize
-from .fusion import FusionCentre
+from .fusion import FusionCentre, received
 from .plant import mv
 from .recording import Recording, Stream
-from .rng import initial_state
+from .rng import initial_state, link_losses
 from .service import RunSpec, service_names
+from .shim import COUNTED, ON_LINK, admit, lose
 from .sim import System, control_law
 from .transport import Node
 
@@ -47,14 +49,119 @@ def _spec(rec: Source) -> RunSpec:
 _PER_SLOT = ("plant/noise", "rate/grant", "fusion/estimate", "controller/u")
 VERIFY_LAG = 64  # slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores)
 QUIET_S = 2.0  # replay routes on after its last message until the run has been this quiet: services caught up
+# Recomputed floats agree within |Δ| <= RTOL (1 + |x|) across BLAS kernels: docs/verify.md derives it from the
+# filter's conditioning (python bench/verify_tolerance.py prints the terms), and says why it still catches damage.
+RTOL = 1e-9
 
 
-def verify(rec: Source) -> dict:
-    """Re-run fusion and controller on the recorded link traffic; compare with the record.
+class _Checks:
+    """Mismatches (the first few named) and the largest float differences: exact or within RTOL."""
 
-    Reads once, front to back: slot t is checked as soon as all its messages are in (or VERIFY_LAG
-    slots later, missing what is missing), so only the slots in flight are held. Damage before the end
-    of the file fails; a clean cut of its tail checks the complete slots before it.
+    def __init__(self, exact: bool, rtol: float = RTOL):
+        self.exact, self.rtol = exact, rtol
+        self.first: list[str] = []
+        self.n = 0
+        self.max_abs = self.max_rel = 0.0
+
+    def fail(self, what: str) -> None:
+        self.n += 1
+        if len(self.first) < 5:
+            self.first.append(what)
+
+    def same(self, what: str, got, want) -> None:
+        """Discrete or copied things: equal, always."""
+        if got != want:
+            self.fail(f"{what}: {got!r} in the recomputation, {want!r} in the record")
+
+    def close(self, what: str, got: np.ndarray, want: np.ndarray | None) -> None:
+        """Floats recomputed through linear algebra: equal bit for bit under `exact`, else within the tolerance."""
+        if want is None or got.shape != want.shape:
+            self.fail(f"{what}: {'missing' if want is None else f'shape {want.shape}, recomputed {got.shape}'}")
+            return
+        got, want = np.asarray(got, float), np.asarray(want, float)
+        same_nan = np.array_equal(np.isnan(got), np.isnan(want))
+        diff = np.where(np.isnan(got) | np.isnan(want), 0.0, np.abs(got - want))
+        rel = diff / (1.0 + np.abs(np.nan_to_num(want)))
+        if diff.size:
+            self.max_abs, self.max_rel = max(self.max_abs, float(diff.max())), max(self.max_rel, float(rel.max()))
+        ok = np.array_equal(got, want, equal_nan=True) if self.exact else same_nan and bool((rel <= self.rtol).all())
+        if not ok:
+            self.fail(f"{what}: off by {float(rel.max()) if rel.size else 0:.3g} of 1 + |x|")
+
+
+class _Shim:
+    """Re-runs the shim's admission on the recorded codewords and grants, exactly: what reached fusion, its
+    acknowledgement, and (at the end) the shim's counters."""
+
+    def __init__(self, spec: RunSpec, scn, codecs, checks: _Checks):
+        self.spec, self.codecs, self.checks = spec, codecs, checks
+        self.lost = link_losses(scn, spec.seed, 0, spec.slots)
+        self.grants: dict[int, np.ndarray] = {}
+        self.tx: dict[tuple[int, int], bytes] = {}
+        self.acks: dict[tuple[int, int], int] = {}
+        self.count = [dict.fromkeys(("admitted_bits", *COUNTED.values()), 0) for _ in codecs]
+
+    def take(self, topic: str, slot: int, raw: bytes) -> None:
+        if topic == "rate/grant":
+            self.grants[slot] = wire.decode_grant(raw, len(self.codecs))[1]
+        elif topic.startswith("sensor/"):
+            self.tx[(slot, int(topic.split("/")[1]))] = raw
+        elif topic.startswith("link/ack/"):
+            _, s, rate = wire.decode_ack(raw)
+            self.acks[(slot, s)] = rate
+
+    def tally(self, raw: bytes) -> None:
+        """Every link/rx of the run, in flight at its end included, into the recount of the shim's counters."""
+        cw, status, _ = wire.decode_rx(raw)
+        if cw.slot == wire.NO_SLOT:
+            return
+        if status == wire.RxStatus.IN_FLIGHT:
+            status = wire.RxStatus.LOST if self.lost[cw.slot, cw.sensor] else wire.RxStatus.ADMITTED
+        c = self.count[cw.sensor]
+        if status in (*ON_LINK, wire.RxStatus.LOST):
+            c["admitted_bits"] += cw.bits
+        if key := COUNTED.get(status):
+            c[key] += 1
+
+    def check(self, s: int, cw: wire.Codeword, status: wire.RxStatus) -> None:
+        """One codeword that reached fusion (origin slot cw.slot) against the shim's rule on what was sent."""
+        k, codec = cw.slot, self.codecs[s]
+        if status in (wire.RxStatus.DEADLINE, wire.RxStatus.IN_FLIGHT):  # timing: not in the record to re-judge
+            return
+        r, data = self.grants.get(k), self.tx.pop((k, s), None)
+        if r is None or data is None:
+            self.checks.fail(f"slot {k}: no {'rate/grant' if r is None else f'sensor/{s}/tx'} in the record")
+            return
+        granted = int(codec.bits(torch.tensor([int(r[s])]))[0])
+        if not self.spec.faults.get(str(s)) and (sent := wire.decode_codeword(data)).bits != granted:
+            self.checks.same(f"slot {k}: bits sensor {s} declared under its grant", granted, sent.bits)
+        truncate = self.spec.over_budget == "truncate" and codec.prefix_decodable
+        want_cw, want_status, _ = admit(data, s, k, granted, truncate)
+        want_cw, want_status = lose(want_cw, want_status, self.lost[k, s])
+        self.checks.same(f"slot {k}: link/rx/{s}", (cw, status), (want_cw, want_status))
+        ack = received(codec, cw, status, int(r[s]))[0] or 0
+        self.checks.same(f"slot {k}: link/ack/{s}", ack, self.acks.pop((k, s), None))
+
+    def forget(self, before: int) -> None:
+        for d in (self.grants, self.tx, self.acks):
+            for key in [key for key in d if (key if isinstance(key, int) else key[0]) < before]:
+                del d[key]
+
+    def check_counters(self, stats: list[dict]) -> None:
+        for s, (want, got) in enumerate(zip(stats, self.count)):
+            for key, n in got.items():
+                self.checks.same(f"link/stats: sensor {s} {key}", n, want.get(key))
+
+
+def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
+    """Re-run the shim's admission, fusion and controller on the recorded traffic; compare with the record.
+
+    What is discrete or copied (codewords as admitted, acknowledgements, the shim's counters, which sensors
+    counted) must match exactly; what is recomputed through floating-point linear algebra (ŷ, x̂, Σ, u)
+    within |Δ| <= rtol (1 + |x|), or bit for bit with `exact` (the same machine). Reads once, front to back:
+    slot t is checked as soon as all its messages are in (or VERIFY_LAG slots later, missing what is
+    missing), so only the slots in flight are held. Damage before the end of the file fails; a clean cut of
+    its tail checks the complete slots before it.
     """
     spec = _spec(rec)
     scn = spec.scn()
@@ -62,62 +169,62 @@ def verify(rec: Source) -> dict:
     x0 = torch.as_tensor(initial_state(scn, spec.seed, 0)).unsqueeze(0)
     fc = FusionCentre(scn, spec.scheme, x0, spec.models)
     ctl = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
+    checks = _Checks(exact, rtol)
+    shim = _Shim(spec, scn, fc.sys.codecs, checks)
     held: dict[int, dict[str, bytes]] = {}  # slot -> topic (link/rx/<s> by delivery slot) -> wire bytes
     decoded: dict[tuple[int, int], np.ndarray] = {}  # (origin slot, sensor) -> [s, sent, ŷ...]
-    mismatches: list[str] = []  # the first few
-    n_mismatches = checked = 0
+    link_stats = None
+    checked = 0
     x_des = x0.clone()
-
-    def mismatch(what: str) -> None:
-        nonlocal n_mismatches
-        n_mismatches += 1
-        if len(mismatches) < 5:
-            mismatches.append(what)
-
-    max_diff = 0.0  # the largest |recomputed − recorded| among same-shaped values: last-bit drift or real damage
-
-    def check(what: str, got: np.ndarray, want: np.ndarray | None) -> None:
-        nonlocal max_diff
-        if want is None or got.shape != want.shape or not np.array_equal(got, want):
-            mismatch(what)
-            if want is not None and got.shape == want.shape:
-                max_diff = max(max_diff, float(np.nanmax(np.abs(np.asarray(got, float) - np.asarray(want, float)))))
 
     def check_slot(t: int, by: dict[str, bytes]) -> None:
         nonlocal x_des
         missing = [k for k in _PER_SLOT if k not in by]
         if missing:
-            mismatch(f"slot {t}: no {', '.join(missing)} in the record")
+            checks.fail(f"slot {t}: no {', '.join(missing)} in the record")
             return
         fc.begin(t, wire.decode_flags(by["plant/noise"], wire.T.NOISE)[1], wire.decode_grant(by["rate/grant"], S)[1])
         for s in range(S):
             if f"link/rx/{s}" not in by:
-                mismatch(f"slot {t}: no link/rx/{s} in the record")
+                checks.fail(f"slot {t}: no link/rx/{s} in the record")
                 continue
             cw, status, _ = wire.decode_rx(by[f"link/rx/{s}"])
+            if cw.slot != wire.NO_SLOT:
+                shim.check(s, cw, status)
             got = fc.receive(s, cw, status)
             if got is not None:
                 k, ok, y_hat = got
-                check(f"slot {k}: ŷ of sensor {s}", np.array([s, float(ok), *y_hat]), decoded.pop((k, s), None))
+                want = decoded.pop((k, s), None)
+                checks.same(f"slot {k}: sensor {s} decoded", (s, ok), None if want is None else (int(want[0]), bool(want[1])))
+                checks.close(f"slot {k}: ŷ of sensor {s}", y_hat, None if want is None else want[2:])
         x_hat, P, flags = fc.estimate()
+        n = x_hat.size
         est = wire.decode_floats(by["fusion/estimate"], wire.T.ESTIMATE)[1]
-        check(f"slot {t}: x̂", x_hat, est[:8])
-        check(f"slot {t}: Σ", P.reshape(-1), est[8:72])
-        u_rec = wire.decode_floats(by["controller/u"], wire.T.CONTROL, 2)[1]
+        checks.close(f"slot {t}: x̂", x_hat, est[:n])
+        checks.close(f"slot {t}: Σ", P.reshape(-1), est[n : n + n * n])
+        checks.same(f"slot {t}: sensors counted", flags.tolist(), est[n + n * n :].tolist())
+        u_rec = wire.decode_floats(by["controller/u"], wire.T.CONTROL, ctl.m["K"].shape[-2])[1]
         u = control_law(ctl, torch.as_tensor(x_hat).unsqueeze(0), x_des)[0].numpy()
-        check(f"slot {t}: u", u, u_rec)
+        checks.close(f"slot {t}: u", u, u_rec)
         fc.end(u_rec)
         x_des = mv(ctl.m["A"], x_des)
+        shim.forget(t - fc.sys.D - 1)
 
     needed = {*_PER_SLOT, *(f"link/rx/{s}" for s in range(S))}
     newest = -1
     for r in rec:
         slot = r.body.get("slot", -1)
+        if r.topic.startswith("link/rx/"):
+            shim.tally(r.raw)
+        elif r.topic == "link/stats":
+            link_stats = r.body.get("body", {}).get("sensors")
         if not checked <= slot < spec.slots:
             continue
         if r.topic == "fusion/decoded":
             decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
-        elif r.topic in needed:
+        elif r.topic == "rate/grant" or r.topic.startswith(("sensor/", "link/ack/")):
+            shim.take(r.topic, slot, r.raw)
+        if r.topic in needed:
             held.setdefault(slot, {})[r.topic] = r.raw
             newest = max(newest, slot)
         # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
@@ -127,8 +234,12 @@ def verify(rec: Source) -> dict:
     while checked < rec.complete_slots:  # the last slots, as far as the file is complete
         check_slot(checked, held.pop(checked, {}))
         checked += 1
-    return {"ok": not n_mismatches and checked > 0 and not rec.damaged, "slots_checked": checked,
-            "mismatches": n_mismatches, "first_mismatches": mismatches, "max_abs_diff": max_diff,
+    if link_stats is not None and not rec.truncated:  # the shim's counters cover the whole run
+        shim.check_counters(link_stats)
+    return {"ok": not checks.n and checked > 0 and not rec.damaged, "slots_checked": checked,
+            "mismatches": checks.n, "first_mismatches": checks.first,
+            "max_abs_diff": checks.max_abs, "max_rel_diff": checks.max_rel,
+            "tolerance": "exact" if exact else f"|Δ| <= {rtol:g} (1 + |x|)",
             "damaged": rec.truncated if rec.damaged else None,
             "truncated": None if rec.damaged else rec.truncated}
 
@@ -156,6 +267,7 @@ def info(rec: Source) -> dict:
         "messages": sum(counts.values()), "channels": dict(sorted(counts.items())),
         "damaged": rec.truncated if rec.damaged else None, "truncated": None if rec.damaged else rec.truncated,
         "versions": rec.metadata.get("versions", {}),
+        "machine": rec.metadata.get("machine", {}),
     }
     if rec.complete_slots:
         m = summarize(col, spec.seed, rec.complete_slots)

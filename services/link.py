@@ -1,8 +1,7 @@
 """Link shim: every codeword crosses it; it admits only what fits the slot's grant.
 
-For each sensor and slot it checks the bytes themselves (parsable, version,
-length consistent with the declared bits, zero padding, the right slot, the
-right sensor) and the budget (declared payload bits <= the bits granted). Over-
+For each sensor and slot it applies `scc_net.shim.admit` (the bytes parse, name the right slot and
+sensor, and declare no more bits than granted). Over-
 budget or malformed messages are dropped and counted (over-budget ones are
 truncated instead where the spec says so and the codec is prefix-decodable);
 they never reach fusion. Seeded Bernoulli / Gilbert-Elliott loss from the
@@ -25,31 +24,7 @@ from scc_net.fusion import received
 from scc_net.rng import link_losses
 from scc_net.schemes import codecs_for
 from scc_net.service import Context, serve
-
-ON_LINK = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED)  # admitted onto the link
-COUNTERS = ("offered_bits", "admitted_bits", "dropped", "truncated", "malformed", "lost", "deadline_misses",
-            "header_bytes")
-
-
-def admit(data: bytes, s: int, t: int, granted: int, truncate: bool) -> tuple[wire.Codeword, wire.RxStatus, int]:
-    """(codeword to forward, status, offered bits) for one message from sensor s's topic."""
-    empty = wire.Codeword(t, s, 0, b"")
-    try:
-        cw = wire.decode_codeword(data)
-    except wire.WireError:
-        return empty, wire.RxStatus.MALFORMED, 0
-    if cw.slot != t or cw.sensor != s:
-        return empty, wire.RxStatus.MALFORMED, 0
-    if cw.bits > granted:
-        if not truncate:
-            return empty, wire.RxStatus.OVER_BUDGET, cw.bits
-        keep = bytearray(cw.payload[: (granted + 7) // 8])
-        if granted % 8:
-            keep[-1] &= 0xFF << (8 - granted % 8) & 0xFF
-        return wire.Codeword(t, s, granted, bytes(keep)), wire.RxStatus.TRUNCATED, cw.bits
-    if cw.bits == 0:
-        return cw, wire.RxStatus.EMPTY, 0
-    return cw, wire.RxStatus.ADMITTED, cw.bits
+from scc_net.shim import COUNTED, COUNTERS, ON_LINK, admit, lose
 
 
 def setup(ctx: Context):
@@ -73,7 +48,6 @@ def setup(ctx: Context):
                 granted = int(codec.bits(torch.tensor([int(r[s])]))[0])
                 msg = await tx[s].get(t, deadline=deadline)
                 if msg is None:
-                    st["deadline_misses"] += 1
                     cw, status = wire.Codeword(t, s, 0, b""), wire.RxStatus.DEADLINE
                 else:
                     data = msg[0]
@@ -82,12 +56,9 @@ def setup(ctx: Context):
                     st["offered_bits"] += offered
                     if status in ON_LINK:
                         st["admitted_bits"] += cw.bits
-                        if lost[t, s]:  # the bits were spent, nothing arrives
-                            cw, status = wire.Codeword(t, s, cw.bits, b""), wire.RxStatus.LOST
-                    key = {wire.RxStatus.MALFORMED: "malformed", wire.RxStatus.OVER_BUDGET: "dropped",
-                           wire.RxStatus.TRUNCATED: "truncated", wire.RxStatus.LOST: "lost"}.get(status)
-                    if key:
-                        st[key] += 1
+                    cw, status = lose(cw, status, lost[t, s])
+                if key := COUNTED.get(status):
+                    st[key] += 1
                 pipes[s].append((cw, status))
                 node.put(f"link/ack/{s}", wire.encode_ack(t, s, received(codec, cw, status, int(r[s]))[0] or 0))
                 st["header_bytes"] += wire.ACK_BYTES

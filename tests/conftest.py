@@ -63,10 +63,11 @@ class FakeNode:
 
 
 @contextlib.contextmanager
-def copy_recording(src: Path, dst: Path):
-    """A copy of a recording's schemas, channels and metadata in dst; yields (messages, write): the source's
-    (channel, message) pairs in file order, and write(channel_id, message, data=None) to pass one on,
-    with other bytes if given. The copy is finished on leaving."""
+def copy_recording(src: Path, dst: Path, metadata: dict[str, dict] | None = None):
+    """A copy of a recording's schemas, channels and metadata (records named in `metadata` replaced) in dst;
+    yields (messages, write): the source's (channel, message) pairs in file order, and
+    write(channel_id, message, data=None) to pass one on, with other bytes if given. The copy is finished
+    on leaving."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         reader = make_reader(f)
         w = Writer(g)
@@ -76,7 +77,7 @@ def copy_recording(src: Path, dst: Path):
         cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
                 for cid, c in summary.channels.items()}
         for m in reader.iter_metadata():
-            w.add_metadata(m.name, m.metadata)
+            w.add_metadata(m.name, (metadata or {}).get(m.name, m.metadata))
 
         def write(channel_id: int, msg, data: bytes | None = None) -> None:
             w.add_message(cids[channel_id], msg.log_time, msg.data if data is None else data, msg.publish_time)

@@ -176,7 +176,9 @@ def _free_port() -> int:
 
 
 def test_shipped_sample_verifies_against_current_code():
-    """recordings/samples/ must stay decodable by today's codecs, filter and controller, bit for bit."""
+    """recordings/samples/ must stay decodable by today's codecs, filter and controller (floats within the
+    verify tolerance on any machine; tests/test_verify.py has the bit-for-bit check on the kernels that made it),
+    and its codewords are the simulator's."""
     sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
     rec = recording.read(sample)
     assert rec.truncated is None and rec.complete_slots == 100
@@ -193,27 +195,6 @@ def test_shipped_sample_verifies_against_current_code():
     ref = json.loads(buf.getvalue())
     assert m["codewords_sha256"] == ref["codewords_sha256"]
     assert m["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-9)
-
-
-def test_verify_reports_how_far_a_mismatch_is(monkeypatch):
-    """A recomputed value off by a last-bit amount (another CPU's BLAS kernels) fails --verify like any other
-    mismatch, and `max_abs_diff` says how far off it was; the file records the CPU and numpy / scipy versions."""
-    from scc_net import wire
-
-    sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
-    rec = recording.read(sample)
-    assert {"numpy", "scipy", "cpu"} <= set(replay.info(rec)["versions"])
-    assert replay.verify(rec)["max_abs_diff"] == 0.0
-    real = wire.decode_floats
-
-    def nudged(data, kind, *a):
-        t, v = real(data, kind, *a)
-        return t, (v + 1e-15 if kind == wire.T.ESTIMATE else v)
-
-    monkeypatch.setattr(wire, "decode_floats", nudged)
-    res = replay.verify(recording.read(sample))
-    assert not res["ok"] and res["first_mismatches"][0].startswith("slot 0: x̂")
-    assert 0 < res["max_abs_diff"] < 1e-12
 
 
 # ---------------------------------------------------------------- the recorder's end of the run

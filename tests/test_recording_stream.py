@@ -22,9 +22,10 @@ SAMPLE = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mca
 
 
 def _verify(capsys, path: Path) -> tuple[int, dict, list[str]]:
+    """rc, the report, and stderr's lines but the note a machine of other kernels adds (tests/test_verify.py)."""
     rc = main(["replay", str(path), "--verify", "--json"])
     out, err = capsys.readouterr()
-    return rc, json.loads(out), err.strip().splitlines()
+    return rc, json.loads(out), [ln for ln in err.strip().splitlines() if not ln.startswith("scc-net: note:")]
 
 
 def test_one_flipped_bit_mid_file_fails_naming_the_slot(capsys, tmp_path):

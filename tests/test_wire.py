@@ -16,7 +16,7 @@ from scc_net.emulator import _ingest, collector
 from scc_net.scenario import load
 from scc_net.recording import SCHEMAS, schema_of, to_json
 from scc_net.service import Inbox
-from services.link import admit
+from scc_net.shim import admit
 
 from .conftest import FakeNode
 
