@@ -23,7 +23,7 @@ import torch
 from . import __version__
 from .policies import POLICIES
 from .rng import draw_tapes
-from .scenario import PRESETS, ScenarioError, dumps, load
+from .scenario import MAX_SLOTS, PRESETS, ScenarioError, dumps, load
 from .assemble import build
 from .models import SKIP_SCHEMES
 from .schemes import SCHEMES
@@ -73,9 +73,11 @@ def _parser() -> argparse.ArgumentParser:
                      help="skip the uncompressed run on the same noise behind lqr_cost_excess (cost minus uc's)")
 
     run = sub.add_parser("run", help="multi-process emulation over Zenoh", description=(
-        "Spawn the plant, one sensor per sensor, the link shim, fusion, controller and rate agent as separate "
-        "processes talking over Zenoh (peer mode, loopback, no multicast), run one episode and print the same "
-        "metrics as `scc-net sim --episodes 1` plus the link shim's per-sensor counters under `shim`."))
+        "Spawn the plant, one process per sensor, the link shim, fusion, controller and rate agent as separate "
+        "processes talking over Zenoh, run one episode and print the same metrics as `scc-net sim --episodes 1` "
+        "plus the link shim's per-sensor counters under `shim`. The transport is a star: the launcher is the "
+        "run's Zenoh router (with --zenohd, your zenohd is) and each service an authenticated client of it on "
+        "explicit endpoints, loopback by default (--listen, --connect), with multicast scouting off."))
     _add_run_args(run)
     run.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                      help="lockstep: each slot completes before the next (deterministic, fast); "
@@ -257,6 +259,27 @@ def check_budget(args: argparse.Namespace) -> None:
         raise ValueError(f"--budget: expected a finite, non-negative number of bits per slot, got {args.budget:g}")
 
 
+def _check_flag(ok: bool, flag: str, expected: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{flag} must be {expected}, got {value}")
+
+
+def check_run_args(args: argparse.Namespace) -> None:
+    """The flags `sim` and `run` share, checked before any work: `run` would otherwise start every service
+    only to have each fail on the flag."""
+    _check_flag(args.seed >= 0, "--seed", ">= 0", args.seed)
+    if args.slots is not None:
+        _check_flag(1 <= args.slots <= MAX_SLOTS, "--slots", f"in 1..{MAX_SLOTS} (scenario.MAX_SLOTS)", args.slots)
+    check_budget(args)
+
+
+def check_realtime_args(args: argparse.Namespace) -> None:
+    """`run`'s own timing flags; `not` around each range also refuses NaN."""
+    _check_flag(math.isfinite(args.time_scale) and args.time_scale > 0, "--time-scale", "a finite number > 0",
+                args.time_scale)
+    _check_flag(0 < args.deadline <= 1, "--deadline", "a fraction of the period in (0, 1]", args.deadline)
+
+
 def parse_faults(specs: list[str], n_sensors: int) -> dict[str, str]:
     """--fault S=KIND by sensor index, each checked here, so no service fails on one later."""
     faults = {}
@@ -276,11 +299,11 @@ def parse_faults(specs: list[str], n_sensors: int) -> dict[str, str]:
 
 
 def run_sim(args: argparse.Namespace) -> dict:
-    check_budget(args)
+    check_run_args(args)
+    _check_flag(args.episodes >= 1, "--episodes", ">= 1", args.episodes)
+    _check_flag(args.batch >= 1, "--batch", ">= 1", args.batch)
     scn = load(args.scenario)
     slots = scn.slots if args.slots is None else args.slots
-    if slots < 1 or args.episodes < 1 or args.batch < 1:
-        raise ValueError("--slots, --episodes and --batch: expected positive integers")
     args.scheme = default_scheme(args, scn)
     system, policy = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models, slots)
     paired = None if args.scheme == "uc" or args.no_paired else build(scn, "uc", rate=0)
@@ -316,7 +339,8 @@ def run_emulation(args: argparse.Namespace) -> dict:
     from .emulator import new_run_id, run
     from .service import RunSpec
 
-    check_budget(args)
+    check_run_args(args)
+    check_realtime_args(args)
     if args.rerun == "web":
         from .viewer import check_port_args
         check_port_args(args)  # before the slow part
@@ -326,13 +350,9 @@ def run_emulation(args: argparse.Namespace) -> dict:
                 raise ValueError(f"{flag}: only with --rerun web")
     scn = load(args.scenario)
     slots = scn.slots if args.slots is None else args.slots
-    if slots < 1:
-        raise ValueError("--slots: expected a positive integer")
     args.scheme = default_scheme(args, scn)
     system, _ = build(scn, args.scheme, args.policy, args.rate, args.budget, args.models, slots)  # validates it all
     faults = parse_faults(args.fault, scn.S)
-    if not (math.isfinite(args.time_scale) and args.time_scale > 0) or not 0 < args.deadline <= 1:
-        raise ValueError("--time-scale: expected > 0; --deadline: expected a fraction in (0, 1]")
     run_id = new_run_id(args.scheme, args.seed)
     record = None if args.no_record else str(args.record or args.out / run_id / "run.mcap")
     spec = RunSpec(
@@ -374,11 +394,18 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
             live.close()
 
 
+def check_recording(path: Path) -> None:
+    """FILE of `replay`, `replay --verify` and `info`: an existing file, or one line saying what it is instead."""
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, expected an MCAP file (a run folder's is run.mcap)")
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+
+
 def run_recording_cmd(args: argparse.Namespace) -> int:
     from . import recording, replay
 
-    if not args.file.is_file():
-        raise ValueError(f"{args.file}: no such file")
+    check_recording(args.file)
     if args.cmd == "info" or args.verify:  # one pass over the file, a slot at a time
         rec = recording.Stream(args.file)
         m = replay.info(rec) if args.cmd == "info" else replay.verify(rec)

@@ -21,6 +21,21 @@ PRESETS = ("paper-single", "paper-multi")
 MAX_BITS = 6  # bits per latent element, r in 0..6 (paper)
 # Largest |C| entry: y = C x and the filter's C P Cᵀ stay far from float64 overflow (the paper's are 0.2).
 C_MAX = 1e6
+# Upper limits on the keys that size arrays, so that a scenario too big for memory is refused by its key
+# rather than by torch failing to allocate. Sized against a 24 GiB machine:
+# sensors[i].n_y (C's rows): dpcm holds (B, n_y, n_y) float64 per sensor and slot, 8 MB an episode at 1000,
+# 2 GB at the sim's batch of 256; at 4096 a single one would be 32 GiB. (uc's 64 n_y bits must also fit the
+# wire's 16-bit count: n_y <= 1023.)
+MAX_N_Y = 1000
+# sensors: in `run` each is a process (about 20 MB of its own, forked from the zygote) with a Zenoh session on
+# the launcher's router, and the sim holds a codec each (dpcm: 7 (n_y, n_y) matrices); 256 are about 5 GB.
+MAX_SENSORS = 256
+# slots (also --slots, and the noise schedule's total): the plant draws an episode's noise up front,
+# (slots, 8 + Σ n_y) float64, 0.7 GB for 10⁶ slots at paper-multi's Σ n_y = 80; the sim holds --batch of them.
+MAX_SLOTS = 1_000_000
+# link.delay: the fusion keeps the last `delay` slots' decoded observations of every sensor, (B, n_y) each
+# (and dpcm's (B, n_y, n_y) precisions), and re-fuses them every slot.
+MAX_DELAY = 1000
 
 
 class ScenarioError(ValueError):
@@ -144,6 +159,13 @@ def _prob(v: float, key: str, where: str) -> float:
     return v
 
 
+def _at_most(v: int, limit: int, key: str, where: str, what: str = "") -> int:
+    """A size key within its limit from memory (MAX_N_Y and the others above)."""
+    if v > limit:
+        raise ScenarioError(f"{where}{key}: expected at most {limit}{what} (a limit from memory), got {v!r}")
+    return v
+
+
 def _finite(a: Any, bound: float = math.inf) -> bool:
     """A real number (not a bool), finite, of magnitude at most `bound`. TOML has nan and inf."""
     return isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and abs(a) <= bound
@@ -170,6 +192,7 @@ def _parse_link(d: dict, where: str) -> Link:
     delay = _take(d, "delay", where, int, 0)
     if delay < 0:
         raise ScenarioError(f"{where}delay: expected a non-negative number of slots, got {delay!r}")
+    _at_most(delay, MAX_DELAY, "delay", where)
     return Link(loss=loss, delay=delay, **probs)
 
 
@@ -193,6 +216,7 @@ def _parse_sensor(d: dict, i: int) -> Sensor:
         ):
             raise ScenarioError(f"{where}C: expected a non-empty list of rows, each a list of {N_X} finite numbers "
                                 f"of magnitude at most {C_MAX:g} (y = C x)")
+        _at_most(len(rows), MAX_N_Y, "C", where, " rows")
         for k in ("n_y", "sees"):
             if k in d:
                 raise ScenarioError(f"{where}{k}: only used with c_seed, not with an explicit C")
@@ -204,6 +228,7 @@ def _parse_sensor(d: dict, i: int) -> Sensor:
         n_y = _take(d, "n_y", where, int)
         if n_y < 1:
             raise ScenarioError(f"{where}n_y: expected a positive integer, got {n_y!r}")
+        _at_most(n_y, MAX_N_Y, "n_y", where)
         sees = _take(d, "sees", where, str, "both")
         if sees not in ("both", "ctl", "unctl"):
             raise ScenarioError(f"{where}sees: expected one of both, ctl, unctl, got {sees!r}")
@@ -241,7 +266,7 @@ def _parse_noise(d: dict, n_sensors: int) -> Noise:
     segs = _take(d, "segments", where, list)
     if not segs:
         raise ScenarioError("noise.segments: expected a non-empty list of {slots = N, states = [...]} tables")
-    out = []
+    out, total = [], 0
     for j, seg in enumerate(segs):
         w = f"noise.segments[{j}]."
         if not isinstance(seg, dict):
@@ -250,6 +275,8 @@ def _parse_noise(d: dict, n_sensors: int) -> Noise:
         n = _take(seg, "slots", w, int)
         if n < 1:
             raise ScenarioError(f"{w}slots: expected a positive integer, got {n!r}")
+        total += n  # the whole table is built, so its total counts
+        _at_most(total, MAX_SLOTS, "slots", w, " slots in all segments up to this one")
         states = _take(seg, "states", w, list)
         if len(states) != n_sensors or any(s not in ("good", "bad") for s in states):
             raise ScenarioError(f'{w}states: expected {n_sensors} entries, each "good" or "bad", got {states!r}')
@@ -270,6 +297,7 @@ def parse(doc: dict) -> Scenario:
     slots = _take(doc, "slots", "", int, 500)
     if slots < 1:
         raise ScenarioError(f"slots: expected a positive integer, got {slots!r}")
+    _at_most(slots, MAX_SLOTS, "slots", "")
     dt = _positive(_take(doc, "dt", "", float, 0.1), "dt", "")
     q = _positive(_take(doc, "process_noise", "", float, 1.0), "process_noise", "")
     sigma0 = _positive(_take(doc, "sigma0", "", float, 1e-4), "sigma0", "")
@@ -292,6 +320,7 @@ def parse(doc: dict) -> Scenario:
     raw_sensors = _take(doc, "sensors", "", list)
     if not raw_sensors:
         raise ScenarioError("sensors: expected at least one [[sensors]] table")
+    _at_most(len(raw_sensors), MAX_SENSORS, "sensors", "", " [[sensors]] tables")
     sensors = tuple(_parse_sensor(s, i) for i, s in enumerate(raw_sensors))
     noise = _parse_noise(_take(doc, "noise", "", dict), len(sensors))
     downlink = _take(doc, "downlink", "", bool, False)
@@ -319,12 +348,21 @@ def load(name_or_path: str | Path) -> Scenario:
         p = Path(s)
         if not p.is_file():
             raise ScenarioError(f"scenario {s!r}: neither a preset ({', '.join(PRESETS)}) nor a readable file")
-        text, origin = p.read_text(), str(p)
+        text, origin = _read_utf8(p), str(p)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{origin}: not valid TOML ({e})") from None
     return parse(doc)
+
+
+def _read_utf8(p: Path) -> str:
+    """The file's text: TOML is UTF-8 whatever the locale says."""
+    try:
+        return p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{p}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); "
+                            "TOML files are UTF-8") from None
 
 
 def dumps(scn: Scenario) -> str:

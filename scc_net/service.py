@@ -177,6 +177,11 @@ class Context:
 Setup = Callable[["Context"], Callable[[], Awaitable[None]]]
 
 
+class ServiceError(Exception):
+    """A failure the service can say in one line (a full disk, a file it cannot write): `serve` exits with that
+    line, which the launcher shows as the service's last, instead of a traceback excerpt."""
+
+
 def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
     ap = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"scc-net {name} service")
     ap.add_argument("--spec", required=True, type=Path, help="run spec JSON written by `scc-net run`")
@@ -205,6 +210,8 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
                           args.standalone))
     except KeyboardInterrupt:
         pass
+    except ServiceError as e:
+        sys.exit(f"{node_name}: {e}")
     except Exception:
         log.exception("failed")
         sys.exit(1)

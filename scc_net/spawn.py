@@ -136,19 +136,29 @@ def _child(req: dict) -> None:
     sys.stdout = open(1, "w", buffering=1)
     sys.stderr = open(2, "w", buffering=1)
     sys.argv = [req["module"], *req["argv"]]
-    code = 0
+    code = run_main(req["module"])
+    sys.stdout.flush(), sys.stderr.flush()
+    os._exit(code)
+
+
+def run_main(module: str) -> int:
+    """Run an imported `module` as `__main__`, as `python -m module` would; its exit code."""
+    # PRELOAD imported it under its own name; runpy would execute it beside that copy and warn, first thing in
+    # every service's log, that it found it in sys.modules. `python -m` starts from a module not yet imported.
+    sys.modules.pop(module, None)
     try:
-        runpy.run_module(req["module"], run_name="__main__", alter_sys=True)
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
     except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if e.code is None or isinstance(e.code, int):
+            return e.code or 0
+        print(e.code, file=sys.stderr)  # sys.exit("why"): the interpreter prints the why, so must we
+        return 1
     except BaseException:
         import traceback
 
         traceback.print_exc()
-        code = 1
-    finally:
-        sys.stdout.flush(), sys.stderr.flush()
-    os._exit(code)
+        return 1
+    return 0
 
 
 def _serve() -> None:

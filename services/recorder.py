@@ -10,6 +10,7 @@ it takes what is still arriving until the line goes quiet, then writes the summa
 from __future__ import annotations
 
 import asyncio
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
@@ -17,13 +18,15 @@ from scc_net import wire
 from scc_net.emulator import _ingest, collector
 from scc_net.recording import Recorder
 from scc_net.scenario import dumps
-from scc_net.service import Context, serve
+from scc_net.service import Context, ServiceError, serve
 
 QUIET_S = 0.2  # on stop: this long without a message and nothing more is in flight
 
 
 def setup(ctx: Context):
-    rec = Recorder(Path(ctx.spec.record), asdict(ctx.spec), dumps(ctx.scn))
+    path = Path(ctx.spec.record)
+    with _writing(path):
+        rec = Recorder(path, asdict(ctx.spec), dumps(ctx.scn))
     inbox = ctx.node.inbox("**")
     col = collector(ctx.scn, ctx.spec.slots, ctx.realtime)
     acked = False
@@ -44,7 +47,7 @@ def setup(ctx: Context):
                 ctx.node.put("recorder/stats", wire.encode_json(ctx.spec.slots, {"messages": rec.count}))
                 acked = True
 
-    async def run() -> None:
+    async def record() -> None:
         try:
             while True:
                 write(await inbox.get())
@@ -58,7 +61,21 @@ def setup(ctx: Context):
                 rec.close()
                 ctx.log.info("wrote %d messages to %s", rec.count, ctx.spec.record)
 
+    async def run() -> None:
+        with _writing(path):
+            await record()
+
     return run
+
+
+@contextmanager
+def _writing(path: Path):
+    """A write that fails (a full disk, a vanished mount) as one line naming the file. What is on disk stays
+    readable up to its last complete slot: every slot's chunk was flushed when it ended."""
+    try:
+        yield
+    except OSError as e:
+        raise ServiceError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 if __name__ == "__main__":
