@@ -123,6 +123,10 @@ def _parser() -> argparse.ArgumentParser:
         "estimate and control against the record."))
     rp.add_argument("file", type=Path, metavar="FILE")
     rp.add_argument("--verify", action="store_true", help="check the record offline instead of publishing")
+    rp.add_argument("--exact", action="store_true",
+                    help="with --verify: recomputed floats must match bit for bit, as they do on a machine with the "
+                         "recording's CPU and BLAS kernels (default: within |Δ| <= 1e-9 (1 + |x|); codewords, "
+                         "acknowledgements and counters are always compared exactly)")
     rp.add_argument("--speed", type=float, default=1.0, metavar="X", help="time factor; 0 = as fast as possible")
     rp.add_argument("--topics", default=None, metavar="A,B", help="topic prefixes to publish (default: all)")
     rp.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
@@ -394,6 +398,20 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
             live.close()
 
 
+def _say_machine(made: dict | None, exact: bool) -> None:
+    """One line when the floats were made with other kernels than this machine's (so they differ in last bits)."""
+    from .provenance import describe, machine, same_machine
+    from .replay import RTOL
+
+    here = machine()
+    if made and same_machine(made, here):
+        return
+    where = f"on {describe(made)}" if made else "on a machine it does not name"
+    how = "bit for bit (--exact): expect last-bit mismatches" if exact else f"within |Δ| <= {RTOL:g} (1 + |x|)"
+    print(f"scc-net: note: recorded {where}; verifying on {describe(here)}, recomputed floats {how}",
+          file=sys.stderr)
+
+
 def check_recording(path: Path) -> None:
     """FILE of `replay`, `replay --verify` and `info`: an existing file, or one line saying what it is instead."""
     if path.is_dir():
@@ -406,9 +424,13 @@ def run_recording_cmd(args: argparse.Namespace) -> int:
     from . import recording, replay
 
     check_recording(args.file)
+    if args.cmd == "replay" and args.exact and not args.verify:
+        raise ValueError("--exact is a way to --verify: give both")
     if args.cmd == "info" or args.verify:  # one pass over the file, a slot at a time
         rec = recording.Stream(args.file)
-        m = replay.info(rec) if args.cmd == "info" else replay.verify(rec)
+        m = replay.info(rec) if args.cmd == "info" else replay.verify(rec, exact=args.exact)
+        if args.cmd == "replay":
+            _say_machine(rec.metadata.get("machine"), args.exact)
     else:
         rec = recording.read(args.file)
         topics = args.topics.split(",") if args.topics else None
