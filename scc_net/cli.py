@@ -384,6 +384,11 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
         out = run(spec, args.out, listen=args.listen, progress=not args.no_progress, live=live, external=args.external,
                   zenohd=args.zenohd)
         m = {"scenario": scn.name, "scheme": args.scheme, "policy": policy_name(args), "budget": system.budget, **out}
+        for name, st in m.get("stalls", {}).items():
+            at = "" if st["from_slot"] is None else f" from slot {st['from_slot']}"
+            print(f"scc-net: warning: {name} stood still for {st['seconds']:.1f} s{at} (stopped or starved); "
+                  f"estimates late: {m['estimates_late']}, controls missed: {m['controller_missed']}, plant coasted: "
+                  f"{m['control_misses']} slots", file=sys.stderr)
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
         if live is not None and live.server is not None:  # show the result, then keep serving the view
             _emit(m, args.json)

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from . import security, wire
 from .scenario import Scenario
 from .service import RunSpec, service_names
+from .shim import Once
 from .sim import Rollout, metrics, slot_errors
 from .spawn import Service
 from .transport import ROOT, Node, write_router_config
@@ -103,7 +104,9 @@ class Collected:
     delays: list[int]  # per sensor, in slots: slot t of sensor s is decoded iff t + delay < slots
     realtime: bool = False
     reporters: frozenset[str] = frozenset(REPORTERS)  # whose counters complete the run; + recorder if recorded
+    services: frozenset[str] = frozenset()  # whose health reports complete the run (every one but the recorder)
     stats: dict[str, dict] = field(default_factory=dict)
+    health: dict[str, dict] = field(default_factory=dict)  # by service: its longest freeze and its counters
     pending: dict[int, _Slot] = field(default_factory=dict)
     folded: int = 0  # slots 0..folded-1 are in the sums
     last_truth: int = -1  # the latest slot the plant has finished
@@ -111,7 +114,10 @@ class Collected:
     cost: float = 0.0
     est: torch.Tensor = field(default_factory=lambda: torch.zeros(1, dtype=torch.float64))
     rec: torch.Tensor = field(init=False)  # (1, S)
-    bits: np.ndarray = field(init=False)  # (S,) bits spent
+    n_est: int = 0  # slots folded with an estimate: est and rec are means over those (all of them in lockstep)
+    bits: np.ndarray = field(init=False)  # (S,) bits spent in the folded slots
+    bits_ahead: dict[int, np.ndarray] = field(default_factory=dict)  # bits of slots not folded yet
+    rx_counted: Once = field(init=False)  # the (sensor, origin slot) link messages whose bits are counted
     words: "hashlib._Hash" = field(default_factory=hashlib.sha256)  # every codeword sent, slot and sensor order
 
     def __post_init__(self) -> None:
@@ -119,6 +125,7 @@ class Collected:
         self.tx_seen = [0] * S
         self.rec = torch.zeros(1, S, dtype=torch.float64)
         self.bits = np.zeros(S)
+        self.rx_counted = Once(S)
 
     @property
     def S(self) -> int:
@@ -142,7 +149,10 @@ class Collected:
             self._fold()
 
     def _left_behind(self, t: int) -> bool:
-        return self.realtime and self.last_truth > t + max(self.delays) + 2
+        """Realtime: the plant is well past slot t, whose other pieces may never come (a codeword late, a
+        control missed). Not before its truth is in: a plant back from a stop publishes it again."""
+        p = self.pending.get(t)
+        return self.realtime and p is not None and p.truth is not None and self.last_truth > t + max(self.delays) + 2
 
     def waiting_on(self) -> str:
         """The service a stalled run waits on: the first piece missing, in the order a slot's messages are made."""
@@ -160,6 +170,8 @@ class Collected:
         """Add the oldest pending slot to the sums, as the simulator does; missing pieces count as nothing."""
         t = self.folded
         p = self.pending.pop(t, None) or _Slot()
+        if p.truth is not None:  # the cost is the plant's, whether or not the fusion's estimate came
+            self.cost += float(p.truth[8])
         if p.truth is not None and p.x_hat is not None:
             x, x_hat = torch.as_tensor(p.truth[:8]).unsqueeze(0), torch.as_tensor(p.x_hat).unsqueeze(0)
             y_hats, ys = [], []
@@ -169,17 +181,26 @@ class Collected:
                 y_hats.append(torch.as_tensor(d[1:] if sent else np.zeros(self.n_y[s])).unsqueeze(0))
                 ys.append(torch.as_tensor(p.obs.get(s, np.zeros(self.n_y[s]))).unsqueeze(0))
             e, r = slot_errors(x, x_hat, ys, y_hats)
-            self.cost += float(p.truth[8])
-            self.est, self.rec = self.est + e, self.rec + r
+            self.est, self.rec, self.n_est = self.est + e, self.rec + r, self.n_est + 1
         for s in range(self.S):
             self.words.update(p.tx.get(s, b""))
-            n_bits, status = p.rx.get(s, (0, wire.RxStatus.EMPTY))  # absent: a cut recording
-            if status in SPENT:
-                self.bits[s] += n_bits
+        if (ahead := self.bits_ahead.pop(t, None)) is not None:
+            self.bits += ahead
         self.folded += 1
 
+    def count_bits(self, cw: wire.Codeword, status: wire.RxStatus) -> None:
+        """A codeword's link message, counted once (the link may send one again, to a reader that missed it),
+        whenever it comes: before its slot folds or after (realtime folds a slot the plant has left behind
+        with what it has)."""
+        if not self.rx_counted.first(cw.sensor, cw.slot):
+            return
+        if status in SPENT:
+            into = self.bits if cw.slot < self.folded else self.bits_ahead.setdefault(cw.slot, np.zeros(self.S))
+            into[cw.sensor] += cw.bits
+
     def complete(self) -> bool:
-        return (self.realtime or self.folded == self.slots) and self.reporters <= set(self.stats)
+        return ((self.realtime or self.folded == self.slots) and self.reporters <= set(self.stats)
+                and self.services <= set(self.health))
 
 
 def _ingest(c: Collected, key: str, data: bytes) -> None:
@@ -192,6 +213,7 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
             slot, v = wire.decode_floats(data, wire.T.TRUTH, 20)
             if p := c.slot(slot):
                 p.truth = np.append(v[:8], v[18])
+                p.u = p.u or v[19] > 0  # the control missed the slot and the vehicle coasted: none will count
                 c.last_truth = max(c.last_truth, slot)
         elif topic == "rate/grant":
             if p := c.slot(wire.decode_grant(data, S)[0]):
@@ -225,7 +247,9 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
                 p.tx[s] = cw.payload if cw is not None and cw.slot == slot else b""
         elif topic.startswith("link/rx/"):
             cw, status, _ = wire.decode_rx(data)
-            if cw.sensor < S and (p := c.slot(cw.slot)):  # NO_SLOT is outside the run
+            if cw.sensor < S and 0 <= cw.slot < c.slots:  # NO_SLOT is outside the run
+                c.count_bits(cw, status)
+            if cw.sensor < S and (p := c.slot(cw.slot)):
                 p.rx[cw.sensor] = (cw.bits, status)
         elif topic == "fusion/decoded":
             slot, v = wire.decode_floats(data, wire.T.DECODED)
@@ -234,6 +258,8 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
                 p.decoded[s] = v[1:]
         elif topic.endswith("/stats"):
             c.stats[topic.split("/")[0]] = wire.decode_json(data)[1]
+        elif topic.endswith("/health"):
+            c.health[service_of(topic.removesuffix("/health"))] = wire.decode_json(data)[1]
     except (wire.WireError, ValueError):
         pass  # the launcher only observes; the link counts malformed traffic
     c.fold_ready()
@@ -247,7 +273,12 @@ SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wi
 def collector(scn: Scenario, slots: int, realtime: bool = False, recorded: bool = False) -> Collected:
     """The launcher's reduction of a run; a `recorded` run is complete only once the recorder has it all too."""
     return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors], realtime,
-                     frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS))
+                     frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS), frozenset(service_names(scn.S)))
+
+
+def service_of(prefix: str) -> str:
+    """The service that publishes under a topic prefix (`sensor/3` -> sensor-3, `rate` -> rate_agent)."""
+    return {"rate": "rate_agent"}.get(prefix, prefix.replace("/", "-"))
 
 
 def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
@@ -260,7 +291,8 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
     c.fold_ready()
     while c.folded < T:
         c._fold()
-    ro = Rollout(cost=torch.tensor([c.cost / T], dtype=torch.float64), est=c.est / T, rec=c.rec / T,
+    n = c.n_est or T
+    ro = Rollout(cost=torch.tensor([c.cost / T], dtype=torch.float64), est=c.est / n, rec=c.rec / n,
                  bits=torch.as_tensor(c.bits / T).unsqueeze(0), codewords=None, traj=None)
     out = metrics(ro, seed, T)
     out["codewords_sha256"] = c.words.hexdigest()
@@ -350,8 +382,12 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         _reap(procs)
         node.close()
     out = summarize(col, spec.seed)
-    if silent := sorted(REPORTERS - set(col.stats)):
+    if silent := sorted((REPORTERS - set(col.stats)) | (col.services - set(col.health))):
         out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
+    if stalls := stalled(col.health, spec.period if spec.mode == "realtime" else 0.0):
+        out["stalls"] = stalls
+    out["estimates_late"] = col.stats.get("fusion", {}).get("late_slots")
+    out["controller_missed"] = col.health.get("controller", {}).get("missed")
     out["shim"] = col.stats.get("link", {}).get("sensors")
     if "downlink_bits" in col.stats.get("fusion", {}):
         out["downlink_bits_per_slot"] = col.stats["fusion"]["downlink_bits"] / spec.slots
@@ -364,6 +400,17 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         out["slot_start_jitter_ms"] = {"median": float(np.median(late)), "p99": float(np.percentile(late, 99)),
                                        "max": float(late.max())}
     return out
+
+
+STALL_REPORT_S = 0.5  # an event loop that stood still longer than this (and two slots) was stopped or starved
+
+
+def stalled(health: dict[str, dict], period: float) -> dict[str, dict]:
+    """The services whose event loop stood still for longer than STALL_REPORT_S and two slots: for how long,
+    and from which slot on (realtime)."""
+    limit = max(STALL_REPORT_S, 2 * period)
+    return {name: {"seconds": h["frozen_s"], "from_slot": h.get("frozen_at_slot")}
+            for name, h in sorted(health.items()) if h.get("frozen_s", 0.0) > limit}
 
 
 async def _first(main, watcher: asyncio.Task):

@@ -51,6 +51,7 @@ class FusionCentre:
     def __init__(self, scn: Scenario, scheme: str, x0: torch.Tensor, models: str | None = None):
         self.sys = System(scn, codecs_for(scheme, scn, models), budget=0.0)
         self.S = scn.S
+        self.n_u = self.sys.m["K"].shape[0]
         self.dec = [c.init_state(x0)[1] for c in self.sys.codecs]
         self.x_prior = x0
         self.P_prior = scn.sigma0 * torch.eye(8, dtype=torch.float64).unsqueeze(0)

@@ -30,6 +30,9 @@ from . import __version__, wire
 from .provenance import machine
 
 PROFILE = "scc-net"
+# 2: the plant says what it applied (`plant/applied`) and the fusion predicts with that; a slot the control
+# missed is complete without one.
+FORMAT = 2
 SAMPLES = Path(__file__).resolve().parents[1] / "recordings" / "samples"  # shipped, tracked by git
 
 
@@ -79,7 +82,7 @@ def schema_of(topic: str) -> str:
     """The schema name of a topic (relative to scc/<run-id>/)."""
     fixed = {"plant/truth": "scc.Truth", "plant/noise": "scc.Noise", "rate/grant": "scc.Grant",
              "rate/queue": "scc.Queue", "fusion/estimate": "scc.Estimate", "fusion/decoded": "scc.Decoded",
-             "controller/u": "scc.Control", "fusion/downlink": "scc.Downlink"}
+             "controller/u": "scc.Control", "plant/applied": "scc.Control", "fusion/downlink": "scc.Downlink"}
     if topic in fixed:
         return fixed[topic]
     if topic.startswith("plant/obs/"):
@@ -160,7 +163,7 @@ class Recorder:
         self.schemas = {name: self.w.register_schema(name, "jsonschema", json.dumps(s).encode())
                         for name, s in SCHEMAS.items()}
         self.channels: dict[str, int] = {}
-        self.w.add_metadata("run", {"spec": json.dumps(spec), "run_id": spec["run_id"]})
+        self.w.add_metadata("run", {"spec": json.dumps(spec), "run_id": spec["run_id"], "format": str(FORMAT)})
         self.w.add_metadata("scenario", {"toml": scenario_toml})
         from importlib.metadata import version
         self.w.add_metadata("versions", {"scc-net": __version__, "python": platform.python_version(),
@@ -214,7 +217,7 @@ class Recording:
     metadata: dict[str, dict[str, str]]
     records: list[Record]
     truncated: str | None = None  # None for a complete file, else what went wrong and where
-    complete_slots: int = 0  # slots whose truth, estimate and control are all in the file
+    complete_slots: int = 0  # slots whose truth, estimate and control (or the plant's coasting) are all in
     damaged: bool = False  # the problem is damage before the end, not a clean cut of the tail
 
     def __iter__(self) -> Iterator[Record]:
@@ -250,7 +253,7 @@ class Recording:
             b = r.body
             if 0 <= b["origin_slot"] < T and b["status"] in ("ADMITTED", "TRUNCATED", "LOST", "IN_FLIGHT"):
                 admitted[b["origin_slot"], b["sensor"]] = b["bits"]
-        for r in self.topic("sensor/"):
+        for r in (r for r in self.topic("sensor/") if r.topic.endswith("/tx")):
             b = r.body
             if 0 <= b.get("slot", -1) < T:
                 offered[b["slot"], b["sensor"]] = b["bits"]
@@ -272,7 +275,8 @@ class _Prefix:
             self.n += 1
 
 
-_COMPLETE = ("plant/truth", "fusion/estimate", "controller/u")  # a slot with all three is complete
+# A slot with all three is complete; a slot whose control missed it (the plant coasted) needs none.
+_COMPLETE = ("plant/truth", "fusion/estimate", "controller/u")
 
 
 class Stream:
@@ -283,7 +287,7 @@ class Stream:
     before the end (a CRC or decompression error with more data after it, or any error in a file that
     has its closing magic) from a clean cut of the tail (a killed run), which reading can only find at
     the very end of the file. `complete_slots` counts, as far as read, the slots whose truth, estimate
-    and control are all in.
+    and control (unless the truth says it missed the slot) are all in.
     """
 
     def __init__(self, path: Path | str):
@@ -328,6 +332,8 @@ class Stream:
                     self._read += 1
                     if r.topic in self._done and isinstance(r.body.get("slot"), int):
                         self._done[r.topic].add(r.body["slot"])
+                        if r.topic == "plant/truth" and r.body.get("control_missed"):
+                            self._done["controller/u"].add(r.body["slot"])
                     yield r
                     continue
                 elif isinstance(rec, Metadata):

@@ -34,7 +34,8 @@ from .plant import mv
 from .recording import Recording, Stream
 from .rng import initial_state, link_losses
 from .service import RunSpec, service_names
-from .shim import COUNTED, ON_LINK, admit, lose
+from .shim import COUNTED, ON_LINK, Once, admit, lose
+from .kalman import kf_predict_mean
 from .sim import System, control_law
 from .transport import Node
 
@@ -46,7 +47,6 @@ def _spec(rec: Source) -> RunSpec:
     return RunSpec(**rec.spec)
 
 
-_PER_SLOT = ("plant/noise", "rate/grant", "fusion/estimate", "controller/u")
 VERIFY_LAG = 64  # slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores)
 QUIET_S = 2.0  # replay routes on after its last message until the run has been this quiet: services caught up
 # Recomputed floats agree within |Δ| <= RTOL (1 + |x|) across BLAS kernels: docs/verify.md derives it from the
@@ -97,14 +97,18 @@ class _Shim:
         self.spec, self.codecs, self.checks = spec, codecs, checks
         self.lost = link_losses(scn, spec.seed, 0, spec.slots)
         self.grants: dict[int, np.ndarray] = {}
+        self.no_grant: set[int] = set()  # slots the shim had no grant for in time (realtime): it took r = 0
         self.tx: dict[tuple[int, int], bytes] = {}
         self.acks: dict[tuple[int, int], int] = {}
         self.count = [dict.fromkeys(("admitted_bits", *COUNTED.values()), 0) for _ in codecs]
+        self.tallied = Once(len(codecs))  # the link messages counted (a copy sent again is not)
 
     def take(self, topic: str, slot: int, raw: bytes) -> None:
         if topic == "rate/grant":
             self.grants[slot] = wire.decode_grant(raw, len(self.codecs))[1]
-        elif topic.startswith("sensor/"):
+        elif topic == "link/inputs" and not wire.decode_json(raw)[1].get("grant", True):
+            self.no_grant.add(slot)
+        elif topic.startswith("sensor/") and topic.endswith("/tx"):
             self.tx[(slot, int(topic.split("/")[1]))] = raw
         elif topic.startswith("link/ack/"):
             _, s, rate = wire.decode_ack(raw)
@@ -113,7 +117,7 @@ class _Shim:
     def tally(self, raw: bytes) -> None:
         """Every link/rx of the run, in flight at its end included, into the recount of the shim's counters."""
         cw, status, _ = wire.decode_rx(raw)
-        if cw.slot == wire.NO_SLOT:
+        if cw.slot == wire.NO_SLOT or not self.tallied.first(cw.sensor, cw.slot):
             return
         if status == wire.RxStatus.IN_FLIGHT:
             status = wire.RxStatus.LOST if self.lost[cw.slot, cw.sensor] else wire.RxStatus.ADMITTED
@@ -128,13 +132,16 @@ class _Shim:
         k, codec = cw.slot, self.codecs[s]
         if status in (wire.RxStatus.DEADLINE, wire.RxStatus.IN_FLIGHT):  # timing: not in the record to re-judge
             return
-        r, data = self.grants.get(k), self.tx.pop((k, s), None)
+        sent_r, data = self.grants.get(k), self.tx.pop((k, s), None)
+        r = np.zeros(len(self.codecs), dtype=np.int64) if k in self.no_grant else sent_r
         if r is None or data is None:
             self.checks.fail(f"slot {k}: no {'rate/grant' if r is None else f'sensor/{s}/tx'} in the record")
             return
         granted = int(codec.bits(torch.tensor([int(r[s])]))[0])
-        if not self.spec.faults.get(str(s)) and (sent := wire.decode_codeword(data)).bits != granted:
-            self.checks.same(f"slot {k}: bits sensor {s} declared under its grant", granted, sent.bits)
+        if sent_r is not None and not self.spec.faults.get(str(s)):  # the sensor codes under the grant it got
+            declared = int(codec.bits(torch.tensor([int(sent_r[s])]))[0])
+            if (sent := wire.decode_codeword(data)).bits != declared:
+                self.checks.same(f"slot {k}: bits sensor {s} declared under its grant", declared, sent.bits)
         truncate = self.spec.over_budget == "truncate" and codec.prefix_decodable
         want_cw, want_status, _ = admit(data, s, k, granted, truncate)
         want_cw, want_status = lose(want_cw, want_status, self.lost[k, s])
@@ -143,6 +150,7 @@ class _Shim:
         self.checks.same(f"slot {k}: link/ack/{s}", ack, self.acks.pop((k, s), None))
 
     def forget(self, before: int) -> None:
+        self.no_grant = {k for k in self.no_grant if k >= before}
         for d in (self.grants, self.tx, self.acks):
             for key in [key for key in d if (key if isinstance(key, int) else key[0]) < before]:
                 del d[key]
@@ -176,18 +184,40 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
     link_stats = None
     checked = 0
     x_des = x0.clone()
+    x_des_prev = x0.clone()
+    ctl_x, ctl_u = x0.clone(), None  # what the controller controlled the last slot on, and with
+
+    applied = int(rec.metadata["run"].get("format", 1)) >= 2  # the plant says what it applied
+    base = {"plant/noise", "fusion/estimate", *(f"link/rx/{s}" for s in range(S)),
+            *(("plant/applied", "plant/truth") if applied else ("rate/grant", "controller/u"))}
+
+    def coasted(by: dict[str, bytes]) -> bool:
+        return applied and wire.decode_floats(by["plant/truth"], wire.T.TRUTH)[1][19] > 0
+
+    def no_grant(by: dict[str, bytes]) -> bool:
+        return "fusion/inputs" in by and not wire.decode_json(by["fusion/inputs"])[1].get("grant", True)
+
+    def ready(by: dict[str, bytes]) -> bool:
+        """All of a slot's messages are in: a grant unless the fusion went without, a control unless it missed
+        (one the controller predicted it always sent)."""
+        return (base <= by.keys() and ("rate/grant" in by or no_grant(by))
+                and ("controller/u" in by or (coasted(by) and "controller/inputs" not in by)))
 
     def check_slot(t: int, by: dict[str, bytes]) -> None:
-        nonlocal x_des
-        missing = [k for k in _PER_SLOT if k not in by]
+        nonlocal x_des, x_des_prev, ctl_x, ctl_u
+        missing = sorted(k for k in base if k not in by)
         if missing:
             checks.fail(f"slot {t}: no {', '.join(missing)} in the record")
             return
-        fc.begin(t, wire.decode_flags(by["plant/noise"], wire.T.NOISE)[1], wire.decode_grant(by["rate/grant"], S)[1])
+        if "rate/grant" in by:
+            r = wire.decode_grant(by["rate/grant"], S)[1]
+        elif no_grant(by):  # the fusion waited for it to the end of the next slot, then took r = 0
+            r = np.zeros(S, dtype=np.int64)
+        else:
+            checks.fail(f"slot {t}: no rate/grant in the record")
+            return
+        fc.begin(t, wire.decode_flags(by["plant/noise"], wire.T.NOISE)[1], r)
         for s in range(S):
-            if f"link/rx/{s}" not in by:
-                checks.fail(f"slot {t}: no link/rx/{s} in the record")
-                continue
             cw, status, _ = wire.decode_rx(by[f"link/rx/{s}"])
             if cw.slot != wire.NO_SLOT:
                 shim.check(s, cw, status)
@@ -203,14 +233,27 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
         checks.close(f"slot {t}: x̂", x_hat, est[:n])
         checks.close(f"slot {t}: Σ", P.reshape(-1), est[n : n + n * n])
         checks.same(f"slot {t}: sensors counted", flags.tolist(), est[n + n * n :].tolist())
-        u_rec = wire.decode_floats(by["controller/u"], wire.T.CONTROL, ctl.m["K"].shape[-2])[1]
-        u = control_law(ctl, torch.as_tensor(x_hat).unsqueeze(0), x_des)[0].numpy()
-        checks.close(f"slot {t}: u", u, u_rec)
-        fc.end(u_rec)
-        x_des = mv(ctl.m["A"], x_des)
+        u_ctl = None
+        if "controller/inputs" in by:  # no estimate in time: the controller predicted from what it had
+            ctl_x = kf_predict_mean(ctl_x, ctl_u, x_des_prev, ctl.m)
+        else:
+            ctl_x = torch.as_tensor(x_hat).unsqueeze(0)
+        if "controller/u" in by:
+            u_ctl = wire.decode_floats(by["controller/u"], wire.T.CONTROL, fc.n_u)[1]
+            checks.close(f"slot {t}: u", control_law(ctl, ctl_x, x_des)[0].numpy(), u_ctl)
+            ctl_u = torch.as_tensor(u_ctl).unsqueeze(0)
+        elif not coasted(by):
+            checks.fail(f"slot {t}: no controller/u in the record, and the plant did not coast")
+        u_act = u_ctl
+        if applied:  # the control as sent, or nothing where it missed the slot: copied, so exact
+            u_act = wire.decode_floats(by["plant/applied"], wire.T.CONTROL, fc.n_u)[1]
+            want = np.zeros(fc.n_u) if coasted(by) else u_ctl
+            checks.same(f"slot {t}: control the plant applied", u_act.tolist(), want.tolist())
+        fc.end(u_act)
+        x_des_prev, x_des = x_des, mv(ctl.m["A"], x_des)
         shim.forget(t - fc.sys.D - 1)
 
-    needed = {*_PER_SLOT, *(f"link/rx/{s}" for s in range(S))}
+    topics = {*base, "rate/grant", "controller/u", "controller/inputs", "fusion/inputs", "plant/truth"}
     newest = -1
     for r in rec:
         slot = r.body.get("slot", -1)
@@ -222,13 +265,13 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             continue
         if r.topic == "fusion/decoded":
             decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
-        elif r.topic == "rate/grant" or r.topic.startswith(("sensor/", "link/ack/")):
+        elif r.topic in ("rate/grant", "link/inputs") or r.topic.startswith(("sensor/", "link/ack/")):
             shim.take(r.topic, slot, r.raw)
-        if r.topic in needed:
+        if r.topic in topics:
             held.setdefault(slot, {})[r.topic] = r.raw
             newest = max(newest, slot)
         # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
-        while checked in held and (needed <= held[checked].keys() or newest - checked > VERIFY_LAG):
+        while checked in held and (ready(held[checked]) or newest - checked > VERIFY_LAG):
             check_slot(checked, held.pop(checked))
             checked += 1
     while checked < rec.complete_slots:  # the last slots, as far as the file is complete

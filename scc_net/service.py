@@ -28,13 +28,25 @@ import torch
 from . import wire
 from .rng import initial_state
 from .scenario import Scenario, parse
-from .security import Credentials, CredentialsError, load
+from .security import Credentials, CredentialsError, load, topics
 from .transport import Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
 # Seconds the launcher's token may be gone before we stop: a service resumed after a stop longer than the
 # lease loses its sessions, and Zenoh reconnects at once or after 1 s, 3 s (measured: 6 ms, 1.01 s).
 LAUNCHER_GRACE = 4.0
+# A message is lost only when a stopped process's session lapses (the 1 s lease) and is then gone for good: a
+# reader that cannot go on without it asks its publisher again once it is this many seconds overdue.
+RESEND_AFTER = 1.0
+RESEND_EVERY = 0.25  # s between requests while it stays missing (the first may go out before a session is back)
+NEED_POLL_S = 0.02  # how often a reader waiting for a needed message looks whether later ones came first
+HISTORY_SLOTS = 36_000  # slots a publisher keeps to send again: an hour of the paper's 0.1 s slots
+MAX_RESEND = 4_096  # messages one request is answered with; a longer gap asks again from where it got to
+HEARTBEAT_S = 0.05  # a service's event loop ticks this often; a longer gap is time it was stopped or starved
+# A service stopped this long may come back to a lapsed session (the lease is 1 s): it publishes again what it
+# put since just before the stop, once its router is back and again after each of Zenoh's reconnect backoffs.
+LAPSE_S = 0.5
+PUT_AGAIN_AFTER = (0.0, 1.5, 3.5)  # s after it is back (and connected): past each of Zenoh's reconnect tries (1 s, 3 s)
 
 
 @dataclass
@@ -78,6 +90,12 @@ def service_names(n_sensors: int, record: bool = False) -> list[str]:
     return names + ["recorder"] if record else names
 
 
+def needed_together(*inboxes: "Inbox") -> None:
+    """Inboxes a reader needs together, slot by slot: one found lost asks again for all of them."""
+    for box in inboxes:
+        box.group = list(inboxes)
+
+
 class Inbox:
     """Messages of one topic, handed out by slot: early ones wait, stale ones are counted and dropped.
 
@@ -86,12 +104,44 @@ class Inbox:
     as malformed, instead of being held for a slot that never comes while the reader waits forever.
     """
 
-    def __init__(self, node: Node, suffix: str, slots: int):
+    def __init__(self, node: Node, suffix: str, slots: int, asker: str | None = None):
         self.q = node.inbox(suffix)
-        self.suffix = suffix
-        self.slots = slots
+        self.node, self.suffix, self.slots = node, suffix, slots
+        self.asker = asker  # the reader's own topic prefix, under which it asks the publisher again
         self.early: dict[int, list[tuple[bytes, float]]] = {}
         self.stale = 0
+        self.asked = 0  # requests to send again
+        self.group: list[Inbox] = []  # inboxes a reader needs together (`needed_together`)
+        self._asked_at: dict[int, float] = {}
+
+    def ask(self, slot: int, with_group: bool = True) -> None:
+        """Ask the publisher to send this topic again from `slot` on (at most once per RESEND_EVERY per slot),
+        and the other inboxes of its `group`: what made one lose a message (a lapsed session) lost theirs too."""
+        now = time.time()
+        if self.asker is None or now - self._asked_at.get(slot, -RESEND_EVERY) < RESEND_EVERY:
+            return
+        self._asked_at = {slot: now}
+        self.asked += 1
+        self.node.put(f"{self.asker}/resend", wire.encode_json(slot, {"topic": self.suffix, "from": slot}))
+        for other in self.group if with_group else ():
+            if other is not self:
+                other.ask(slot, with_group=False)
+
+    async def need(self, slot: int, timeout: float | None = None) -> tuple[bytes, float]:
+        """The message for `slot` however late it comes, for a reader whose state cannot go on without it
+        (a decoder's codewords): once later ones have come first, or it is RESEND_AFTER s overdue, its
+        publisher is asked for it again, every RESEND_EVERY s until it comes.
+        `timeout`: seconds to give up after (None: wait as long as the run lasts)."""
+        start = time.time()
+        while True:
+            got = await self.get(slot, time.time() + NEED_POLL_S, late_ok=True)
+            if got is not None:
+                return got
+            now = time.time()
+            if timeout is not None and now - start > timeout:
+                raise TimeoutError(f"no message on {self.suffix} for slot {slot} within {timeout:.0f} s")
+            if now - start > RESEND_AFTER or any(k > slot for k in self.early):  # later ones came first: lost
+                self.ask(slot)
 
     async def _next(self, slot: int, deadline: float | None) -> tuple[str, bytes, float, float] | None:
         try:
@@ -118,6 +168,8 @@ class Inbox:
         still handed out). An unparseable message, or one for a slot outside the run, counts as the
         current slot's.
         """
+        for old in [k for k in self.early if k < slot]:  # copies sent again of what was handed out already
+            del self.early[old]
         while True:
             if self.early.get(slot):
                 data, t_rx = self.early[slot].pop(0)
@@ -133,7 +185,9 @@ class Inbox:
                 if s > self.slots:
                     s = slot
                 if s > slot:
-                    self.early.setdefault(s, []).append((data, t_rx))
+                    held = self.early.setdefault(s, [])
+                    if all(data != d for d, _ in held):  # a copy sent again is the same message
+                        held.append((data, t_rx))
                     continue
                 if s < slot:
                     self.stale += 1
@@ -153,8 +207,23 @@ class Context:
     sensor: int | None
     t0: float = 0.0  # realtime: wall-clock start of slot 0
 
+    history: "History | None" = None
+
     def inbox(self, suffix: str) -> Inbox:
-        return Inbox(self.node, suffix, self.spec.slots)
+        """Slot-ordered messages of `suffix`; the reader may ask their publisher to send them again."""
+        return Inbox(self.node, suffix, self.spec.slots, own_prefix(self.node.name))
+
+    def keep(self, *prefixes: str) -> "History":
+        """Publish through the returned history the topics under `prefixes`, which readers cannot do without
+        (a decoder's codewords, its acknowledgements): it sends them again when a reader asks."""
+        self.history = History(self.node, prefixes)
+        return self.history
+
+    @property
+    def need_timeout(self) -> float | None:
+        """How long a reader waits for a message it cannot do without: lockstep gives up (and says where)
+        after LOCKSTEP_TIMEOUT; realtime waits as long as the run lasts (a stalled publisher resumes)."""
+        return None if self.realtime else LOCKSTEP_TIMEOUT
 
     @property
     def realtime(self) -> bool:
@@ -175,6 +244,83 @@ class Context:
 
 
 Setup = Callable[["Context"], Callable[[], Awaitable[None]]]
+
+
+def own_prefix(name: str) -> str:
+    """The topic tree service `name` publishes under (`security.topics`), without its `/**`."""
+    return topics(name)[0].removesuffix("/**")
+
+
+class History:
+    """A publisher's messages on the topics readers cannot do without, by slot, to send again on request."""
+
+    def __init__(self, node: Node, prefixes: tuple[str, ...]):
+        self.node, self.prefixes = node, prefixes
+        self.kept: dict[str, dict[int, bytes]] = {}
+        self.resent = 0
+
+    def put(self, topic: str, data: bytes) -> None:
+        self.node.put(topic, data)
+        if topic.startswith(self.prefixes):
+            kept = self.kept.setdefault(topic, {})
+            slot = wire.parse_header(data)[1]
+            kept[slot] = data
+            kept.pop(slot - HISTORY_SLOTS, None)
+
+    def answer(self, data: bytes) -> None:
+        """One request (`<reader>/resend`: topic, from slot): that topic's messages from there, in slot order."""
+        try:
+            req = wire.decode_json(data)[1]
+            kept, first = self.kept.get(str(req["topic"]), {}), int(req["from"])
+        except (wire.WireError, KeyError, TypeError, ValueError):
+            return
+        for slot in sorted(k for k in kept if k >= first)[:MAX_RESEND]:
+            self.node.put(req["topic"], kept[slot])
+            self.resent += 1
+
+
+class Health:
+    """The longest time this service stood still (SIGSTOP, a starved CPU), and when; after one long enough
+    for its session to lapse, it publishes again what it put since just before it."""
+
+    def __init__(self, node: Node | None = None) -> None:
+        self.node = node
+        self.frozen_s, self.frozen_at = 0.0, None
+        self.put_again = 0  # messages it published again after coming back from a stop
+        self._again: set[asyncio.Task] = set()
+
+    async def watch(self) -> None:
+        loop = asyncio.get_running_loop()
+        last, cpu = loop.time(), time.process_time()
+        while True:
+            await asyncio.sleep(HEARTBEAT_S)
+            now, now_cpu = loop.time(), time.process_time()
+            # Time the process could not run (stopped, or starved of a core); a loop busy working through a
+            # backlog ticks late too, but uses the CPU all the while.
+            gap = now - last - HEARTBEAT_S - (now_cpu - cpu)
+            cpu = now_cpu
+            if gap > self.frozen_s:
+                self.frozen_s, self.frozen_at = gap, time.time() - gap
+            if gap > LAPSE_S and self.node is not None:
+                task = asyncio.create_task(self._publish_again(time.time() - gap - 2 * HEARTBEAT_S))
+                self._again.add(task)
+                task.add_done_callback(self._again.discard)
+            last = now
+
+    async def _publish_again(self, since: float) -> None:
+        """What this service published since `since` (just before its stop), again: readers drop copies."""
+        back = time.time()
+        while not self.node.connected() and time.time() - back < LAUNCHER_GRACE:
+            await asyncio.sleep(0.01)
+        for after in PUT_AGAIN_AFTER:
+            await asyncio.sleep(max(0.0, back + after - time.time()))
+            self.put_again += self.node.put_again(since)
+
+    def report(self, ctx: "Context", counters: dict) -> bytes:
+        """`<service>/health`: the longest freeze, the slot it began in (realtime), and the service's counters."""
+        at = None if self.frozen_at is None or not ctx.realtime else int((self.frozen_at - ctx.t0) // ctx.spec.period)
+        return wire.encode_json(ctx.spec.slots, {"frozen_s": round(self.frozen_s, 3), "frozen_at_slot": at,
+                                                 "put_again": self.put_again, **counters})
 
 
 class ServiceError(Exception):
@@ -249,17 +395,33 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, cred
         log.warning("the launcher is gone: stopping")
         stop.set()
 
+    health = Health(node)
+
+    requests = node.inbox("**/resend") if ctx.history is not None else None  # declared before announcing
+
+    async def answer_resends() -> None:
+        while requests is not None:
+            _, data, _, _ = await requests.get()
+            ctx.history.answer(data)
+
     async def lifecycle() -> None:
         peers = {"launcher"} if standalone else set(service_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
         log.info("ready (pid %d)", os.getpid())  # which process is which, for whoever has to signal one
         await started.wait()
-        await body()
+        watch = asyncio.create_task(health.watch())
+        try:
+            counters = await body() or {}
+        finally:
+            watch.cancel()
+        if name != "recorder":  # the recorder's body runs until stop; its word is recorder/stats
+            node.put(f"{own_prefix(name)}/health", health.report(ctx, counters))
         log.info("done")
         # Stay until the launcher says stop, so late readers still get our messages.
         await asyncio.wait_for(stop.wait(), LOCKSTEP_TIMEOUT)
 
-    tasks = [asyncio.create_task(c) for c in (lifecycle(), stop.wait(), read_ctl(), watch_launcher())]
+    tasks = [asyncio.create_task(c) for c in (lifecycle(), stop.wait(), read_ctl(), watch_launcher(),
+                                              answer_resends())]
     life, stopper = tasks[:2]
     try:
         await asyncio.wait([life, stopper], return_when=asyncio.FIRST_COMPLETED)

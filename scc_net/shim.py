@@ -41,3 +41,23 @@ def lose(cw: wire.Codeword, status: wire.RxStatus, lost: bool) -> tuple[wire.Cod
     if status in ON_LINK and lost:
         return wire.Codeword(cw.slot, cw.sensor, cw.bits, b""), wire.RxStatus.LOST
     return cw, status
+
+
+class Once:
+    """Which (sensor, origin slot) link messages have been counted, whatever order their copies come in (a
+    copy the link sends again to a reader that missed one may come before or after its neighbours): per
+    sensor a watermark below which all are in, and the slots above it."""
+
+    def __init__(self, n_sensors: int):
+        self.below = [0] * n_sensors
+        self.above: list[set[int]] = [set() for _ in range(n_sensors)]
+
+    def first(self, s: int, slot: int) -> bool:
+        """True the first time (s, slot) is seen."""
+        if slot < self.below[s] or slot in self.above[s]:
+            return False
+        self.above[s].add(slot)
+        while self.below[s] in self.above[s]:
+            self.above[s].remove(self.below[s])
+            self.below[s] += 1
+        return True

@@ -21,6 +21,7 @@ import asyncio
 import json
 import re
 import time
+from collections import deque
 from pathlib import Path
 from typing import Iterable
 
@@ -30,6 +31,9 @@ from .security import Credentials, write_private
 
 ROOT = "scc"
 CONNECT_TIMEOUT_MS = 30_000  # a client started before its router (replay's standalone services) keeps trying this long
+# Seconds of its own publications a node can put again: a process stopped past the lease comes back to a
+# lapsed session, and what it publishes before Zenoh has reconnected (6 ms or 1 s later, measured) is lost.
+RECENT_S = 10.0
 
 
 class TransportError(RuntimeError):
@@ -51,7 +55,7 @@ def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = 
         cfg.insert_json5("scouting/delay", "0")  # no one to scout for: open now, not after 500 ms
     else:
         cfg.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
-        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
+        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 10, "period_max_ms": 250,
                                                        "period_increase_factor": 2}))
     for key, value in credentials.zenoh(prefix).items():
         cfg.insert_json5(key, value)
@@ -103,6 +107,7 @@ class Node:
         self._alive: set[str] = set()
         self._ready: set[str] = set()
         self._live_changed = asyncio.Event()
+        self._recent: deque[tuple[float, str, bytes]] = deque()  # (time, suffix, payload) of the last RECENT_S
         self._subs.append(self.session.liveliness().declare_subscriber(
             f"{self.prefix}/alive/**", self._on_live(self._alive), history=True))
         self._subs.append(self.session.liveliness().declare_subscriber(
@@ -120,6 +125,21 @@ class Node:
                 self.key(suffix), congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE, express=True)
         pub.put(data)
+        now = time.time()
+        self._recent.append((now, suffix, data))
+        while self._recent[0][0] < now - RECENT_S:
+            self._recent.popleft()
+
+    def put_again(self, since: float) -> int:
+        """Publish again everything put since `since` (wall clock), in its order; how many."""
+        again = [(suffix, data) for t, suffix, data in self._recent if t >= since]
+        for suffix, data in again:
+            self._pubs[suffix].put(data)
+        return len(again)
+
+    def connected(self) -> bool:
+        """Whether this client's session has its router (false while a lapsed session reconnects)."""
+        return bool(list(self.session.info.routers_zid()))
 
     def inbox(self, suffix: str) -> asyncio.Queue:
         """A queue of (key, payload bytes, receive time, publish time) for every sample under `suffix`."""

@@ -1,19 +1,26 @@
 """Fusion centre: decodes every admitted codeword and runs the Kalman filter. Never sees the true state.
 
-Per slot it waits for the noise state, the grant and one `link/rx/<s>` per
-sensor, decodes what arrived (a dropped, lost or late codeword counts as nothing
-sent; a delayed link's codeword belongs to an earlier slot and is decoded with
-that slot's noise state and grant), fuses with the simulator's `fuse_window`,
-publishes `fusion/estimate` (x̂_t, Σ_t|t, which sensors counted) and one
-`fusion/decoded` (ŷ) per decoded codeword, then takes u_t from the controller. With the scenario's
-downlink it then publishes `fusion/downlink`: all it took in the slot, from which each sensor's
-replica of this fusion reaches the next prior, which the codes run against.
+Per slot it takes the noise state, the grant and one `link/rx/<s>` per sensor, decodes what arrived (a
+dropped, lost or late codeword counts as nothing sent; a delayed link's codeword belongs to an earlier slot
+and is decoded with that slot's noise state and grant), fuses with the simulator's `fuse_window`, publishes
+`fusion/estimate` (x̂_t, Σ_t|t, which sensors counted) and one `fusion/decoded` (ŷ) per decoded codeword,
+then predicts with the control the plant applied (`plant/applied`). With the scenario's downlink it then
+publishes `fusion/downlink`: all it took in the slot, from which each sensor's replica of this fusion
+reaches the next prior, which the codes run against.
 
-In realtime every wait ends with the slot (the grant's a slot later, as the shim's):
-a noise state not in time counts as good, a grant as r = 0, a link message as
-nothing sent and a control as u = 0 (the plant coasts).
+Its decoders must see every codeword the link delivered, in order: the link has told each sensor's
+encoder at what rate its decoder decodes it, and an encoder and decoder that part there stay apart for
+the rest of the run. So the fusion never gives up on a `link/rx`, a noise state or an applied control,
+however late: one it missed (its session lapsed while it was stopped) it asks for again
+(`service.Inbox.need`). In realtime a late fusion is late: its estimates after a stall come after their
+slots' ends, the controller skips them (the plant coasts), and the fusion catches up as fast as the
+backlog decodes. Only a grant it waits for to the end of the next slot, then takes as r = 0 (it only sets
+the rate of codecs that always send, which keep no state), and says so in `fusion/inputs`, for
+`replay --verify`. `fusion/stats` counts the slots it estimated late.
 """
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import torch
@@ -21,12 +28,7 @@ import torch
 from scc_net import wire
 from scc_net.fusion import FusionCentre
 from scc_net.sim import downlink_bits
-from scc_net.service import Context, serve, warm_up
-
-
-def missed(t: int, s: int, delay: int) -> tuple[wire.Codeword, wire.RxStatus, int]:
-    """A link message not in time, taken as the shim's own notice of a missed deadline for what was due."""
-    return wire.Codeword(t - delay if t >= delay else wire.NO_SLOT, s, 0, b""), wire.RxStatus.DEADLINE, t
+from scc_net.service import Context, needed_together, serve, warm_up
 
 
 def setup(ctx: Context):
@@ -34,22 +36,26 @@ def setup(ctx: Context):
     fc = FusionCentre(scn, spec.scheme, ctx.x0(), spec.models)
     for c in fc.sys.codecs:
         warm_up(c, ctx.x0())
-    noise_in, grants, controls = ctx.inbox("plant/noise"), ctx.inbox("rate/grant"), ctx.inbox("controller/u")
+    noise_in, grants, applied = ctx.inbox("plant/noise"), ctx.inbox("rate/grant"), ctx.inbox("plant/applied")
     rx = [ctx.inbox(f"link/rx/{s}") for s in range(scn.S)]
+    needed_together(noise_in, applied, *rx)
+    wait = ctx.need_timeout
 
     async def run() -> None:
         down = 0.0  # downlink bits sent (scenario downlink)
+        late, behind = 0, 0.0  # slots estimated after their end; the most seconds behind
         for t in range(spec.slots):
-            end = ctx.tick(t + 1) if ctx.realtime else None
-            got = await noise_in.get(t, end)
-            bad = wire.decode_flags(got[0], wire.T.NOISE)[1] if got else np.zeros(scn.S)
-            got = await grants.get(t, ctx.grant_deadline(t))
-            r = wire.decode_grant(got[0], scn.S)[1] if got else np.zeros(scn.S, dtype=np.int64)
+            bad = wire.decode_flags((await noise_in.need(t, wait))[0], wire.T.NOISE)[1]
+            got = await grants.get(t, ctx.grant_deadline(t), late_ok=True)
+            if got is None:
+                r = np.zeros(scn.S, dtype=np.int64)
+                node.put("fusion/inputs", wire.encode_json(t, {"grant": False}))
+            else:
+                r = wire.decode_grant(got[0], scn.S)[1]
             fc.begin(t, bad, r)
             took = []
             for s in range(scn.S):
-                got = await rx[s].get(t, end)
-                cw, status, _ = wire.decode_rx(got[0]) if got else missed(t, s, scn.sensors[s].link.delay)
+                cw, status, _ = wire.decode_rx((await rx[s].need(t, wait))[0])
                 took.append((cw, status))
                 got = fc.receive(s, cw, status)
                 if got is not None:
@@ -57,14 +63,17 @@ def setup(ctx: Context):
                     node.put("fusion/decoded", wire.encode_floats(wire.T.DECODED, k, np.array([s, float(ok)]), y_hat))
             x_hat, P, flags = fc.estimate()
             node.put("fusion/estimate", wire.encode_floats(wire.T.ESTIMATE, t, x_hat, P, flags))
-            got = await controls.get(t, end)
-            u = wire.decode_floats(got[0], wire.T.CONTROL, 2)[1] if got else np.zeros(2)
+            if ctx.realtime and (over := time.time() - ctx.tick(t + 1)) > 0:
+                late, behind = late + 1, max(behind, over)
+            u = wire.decode_floats((await applied.need(t, wait))[0], wire.T.CONTROL, fc.n_u)[1]
             fc.end(u)
             if scn.downlink:
                 node.put("fusion/downlink", wire.encode_downlink(t, bad, r, u, took))
                 bits = torch.tensor([[cw.bits for cw, _ in took]])
                 down += float(downlink_bits(bits, torch.as_tensor(flags > 0).unsqueeze(0))[0])
-        stats = {"undecodable": fc.undecodable, **({"downlink_bits": down} if scn.downlink else {})}
+        stats = {"undecodable": fc.undecodable, "late_slots": late, "max_behind_s": round(behind, 3),
+                 "asked_again": sum(q.asked for q in (noise_in, applied, *rx)),
+                 **({"downlink_bits": down} if scn.downlink else {})}
         node.put("fusion/stats", wire.encode_json(spec.slots, stats))
 
     return run

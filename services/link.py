@@ -13,7 +13,8 @@ Exactly one `link/rx/<s>` message per sensor and slot goes to fusion, so fusion
 never waits on a dead sensor. With it goes one `link/ack/<s>` to the sensor: the rate its decoder
 will decode that slot's codeword at (0 when nothing usable gets through), so that a stateful
 encoder whose codeword was lost, late, dropped or truncated moves on exactly as its decoder does.
-Its bytes count with the header bytes.
+Its bytes count with the header bytes. Both are kept (`service.History`) and sent again to a reader that
+missed one (a fusion or sensor whose session lapsed while it was stopped).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ def setup(ctx: Context):
     tx = [ctx.inbox(f"sensor/{s}/tx") for s in range(scn.S)]
     stats = [dict.fromkeys(COUNTERS, 0) for _ in range(scn.S)]
     delays = [sen.link.delay for sen in scn.sensors]
+    kept = ctx.keep("link/rx/", "link/ack/")  # fusion's decoders and the sensors' replicas cannot miss one
 
     async def run() -> None:
         pipes: list[list[tuple[wire.Codeword, wire.RxStatus]]] = [[] for _ in range(scn.S)]
@@ -43,6 +45,8 @@ def setup(ctx: Context):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
             got = await grants.get(t, deadline=ctx.grant_deadline(t))
             r = wire.decode_grant(got[0], scn.S)[1] if got else [0] * scn.S
+            if got is None:  # realtime: none in time, so nothing is admitted; said for `replay --verify`
+                node.put("link/inputs", wire.encode_json(t, {"grant": False}))
             for s, codec in enumerate(codecs):
                 st = stats[s]
                 granted = int(codec.bits(torch.tensor([int(r[s])]))[0])
@@ -60,18 +64,18 @@ def setup(ctx: Context):
                 if key := COUNTED.get(status):
                     st[key] += 1
                 pipes[s].append((cw, status))
-                node.put(f"link/ack/{s}", wire.encode_ack(t, s, received(codec, cw, status, int(r[s]))[0] or 0))
+                kept.put(f"link/ack/{s}", wire.encode_ack(t, s, received(codec, cw, status, int(r[s]))[0] or 0))
                 st["header_bytes"] += wire.ACK_BYTES
                 # Deliver what is due now (slot t - d_s), or a placeholder while the pipe fills.
                 if pipes[s][0][0].slot + delays[s] == t:
-                    node.put(f"link/rx/{s}", wire.encode_rx(*pipes[s].pop(0), delivered=t))
+                    kept.put(f"link/rx/{s}", wire.encode_rx(*pipes[s].pop(0), delivered=t))
                 else:
                     none = wire.Codeword(wire.NO_SLOT, s, 0, b"")
-                    node.put(f"link/rx/{s}", wire.encode_rx(none, wire.RxStatus.EMPTY, delivered=t))
+                    kept.put(f"link/rx/{s}", wire.encode_rx(none, wire.RxStatus.EMPTY, delivered=t))
         for s, pipe in enumerate(pipes):  # the run ends before these arrive
             for cw, status in pipe:
                 out = wire.RxStatus.IN_FLIGHT if status in (*ON_LINK, wire.RxStatus.LOST) else status
-                node.put(f"link/rx/{s}", wire.encode_rx(cw, out, delivered=spec.slots))
+                kept.put(f"link/rx/{s}", wire.encode_rx(cw, out, delivered=spec.slots))
         node.put("link/stats", wire.encode_json(spec.slots, {"sensors": stats}))
         ctx.log.info("shim counters: %s", stats)
 

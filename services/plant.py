@@ -3,7 +3,9 @@
 Owns the run's plant and sensor noise streams (`scc_net.rng`), so it draws the
 same numbers as the in-process simulator. Publishes per slot: `plant/noise`
 (noise state of every sensor), `plant/obs/<s>` (y_t^s for sensor s only) and,
-for the launcher and recorder, `plant/truth` (x_t, x_des,t, u_t, J_t).
+for the launcher and recorder, `plant/truth` (x_t, x_des,t, u_t, J_t). Once it has acted it publishes
+`plant/applied`: the control it applied, u = 0 when the control missed the slot (realtime) and the
+vehicle coasted; the fusion predicts with that, as a real one hears back from its actuator.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ def setup(ctx: Context):
     sys_ = System(scn, codecs=[], budget=0.0)
     tapes = draw_tapes(scn, spec.seed, 1, spec.slots)
     controls = ctx.inbox("controller/u")
+    kept = ctx.keep("plant/noise", "plant/applied")  # the fusion's filter cannot miss either
 
     async def run() -> None:
         x = ctx.x0()
@@ -39,7 +42,7 @@ def setup(ctx: Context):
             noise = slot_noise(tapes, t)
             ys, _ = observe(sys_, x, noise)
             bad = noise.bad[0].numpy()
-            node.put("plant/noise", wire.encode_flags(wire.T.NOISE, t, bad))
+            kept.put("plant/noise", wire.encode_flags(wire.T.NOISE, t, bad))
             for s, y in enumerate(ys):
                 node.put(f"plant/obs/{s}", wire.encode_obs(t, s, bool(bad[s]), y[0].numpy()))
             got = await controls.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
@@ -48,6 +51,7 @@ def setup(ctx: Context):
                 misses += 1
             else:
                 u = as_batch(wire.decode_floats(got[0], wire.T.CONTROL, 2)[1])
+            kept.put("plant/applied", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))  # the actuator's word
             cost = stage_cost(x, x_des, u, scn.q_goal, scn.r_goal)
             node.put("plant/truth", wire.encode_floats(wire.T.TRUTH, t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(),
                                                        np.array([float(cost[0]), float(got is None)])))

@@ -9,7 +9,8 @@ The link acknowledges every slot (`link/ack/<s>`: the rate the decoder will deco
 codeword at, 0 when nothing usable got through). A predictive encoder holds a replica of its
 decoder, so before it codes slot t it waits for slot t-1's acknowledgement and, if the codeword
 was lost, late, dropped or cut, re-runs that slot at the acknowledged rate: encoder and decoder
-stay in step whatever the link did.
+stay in step whatever the link did. An acknowledgement it never got (its session lapsed while it was
+stopped) it asks the link for again; until it has it, it sends nothing.
 
 In realtime a slot whose observation, grant or previous acknowledgement has not come by the
 codeword's deadline is skipped (nothing sent, the shim counts a deadline miss, the decoder runs
@@ -34,7 +35,7 @@ from scc_net import wire
 from scc_net.fusion import FusionCentre
 from scc_net.rng import stream
 from scc_net.schemes import codec_for
-from scc_net.service import Context, as_batch, serve, warm_up
+from scc_net.service import LOCKSTEP_TIMEOUT, RESEND_AFTER, Context, as_batch, serve, warm_up
 
 
 class Sent(NamedTuple):
@@ -77,6 +78,16 @@ def setup(ctx: Context):
             fusion.replay(got[0])
         return True
 
+    async def acknowledgement(slot: int, deadline: float | None):
+        """Slot `slot`'s acknowledgement: lockstep waits for it; realtime until this slot's deadline, and asks
+        the link again for one long overdue (lost while this sensor's session lapsed), which still settles."""
+        if deadline is None:
+            return await acks.need(slot, LOCKSTEP_TIMEOUT)
+        got = await acks.get(slot, deadline, late_ok=True)
+        if got is None and time.time() > ctx.tick(slot + 1) + RESEND_AFTER:
+            acks.ask(slot)
+        return got
+
     async def run() -> None:
         state, _ = codec.init_state(ctx.x0())
         y = torch.zeros(1, codec.n_y, dtype=torch.float64)  # only until the first observation comes
@@ -89,7 +100,7 @@ def setup(ctx: Context):
             # working on it while that is on its way keeps it off the slot's critical path.
             if fusion is not None:  # the downlink: code against the fusion's own prior, no acknowledgement needed
                 caught_up = await catch_up(t, deadline)
-            elif sent is not None and (ack := await acks.get(sent.slot, deadline)) is not None:
+            elif sent is not None and (ack := await acknowledgement(sent.slot, deadline)) is not None:
                 state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
             got, grant = await obs.get(t, deadline), await grants.get(t, deadline)
             if got is not None:

@@ -174,7 +174,8 @@ def test_a_fusion_hung_to_the_end_is_reported_silent_with_the_others_counters(tm
     assert rc == 0, err
     m = json.loads(out)
     assert m["silent"] == ["fusion"] and m["slots"] == slots
-    assert m["shim"][0]["admitted_bits"] > 0 and m["control_misses"] >= slots // 2  # no estimate: the plant coasts
+    # No estimate after the first second: the controller acts on its own prediction from the last one.
+    assert m["shim"][0]["admitted_bits"] > 0 and m["controller_missed"] >= slots // 2
 
 
 def test_a_service_that_exits_early_with_code_0_fails_the_run_naming_it(tmp_path):
