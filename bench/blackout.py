@@ -17,11 +17,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net.policies import Fixed, RatePolicy  # noqa: E402
-from scc_net.rng import draw_tapes  # noqa: E402
-from scc_net.scenario import load  # noqa: E402
-from scc_net.schemes import codecs_for  # noqa: E402
-from scc_net.sim import System, rollout  # noqa: E402
+from scc_net.core.policy import Fixed, RatePolicy  # noqa: E402
+from scc_net.core.rng import draw_tapes  # noqa: E402
+from scc_net.core.scenario import load  # noqa: E402
+from scc_net.codecs.schemes import codecs_for  # noqa: E402
+from scc_net.core.sim import System, rollout  # noqa: E402
 
 
 class Blackout(RatePolicy):

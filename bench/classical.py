@@ -11,7 +11,7 @@ import argparse
 import json
 import time
 
-from scc_net.cli import _parser, run_sim
+from scc_net.cli.main import _parser, run_sim
 
 
 def main() -> None:

@@ -17,10 +17,10 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net.assemble import build  # noqa: E402
-from scc_net.ppo import level_loss  # noqa: E402
-from scc_net.scenario import load  # noqa: E402
-from scc_net.sim import evaluate  # noqa: E402
+from scc_net.rate.assemble import build  # noqa: E402
+from scc_net.rate.ppo import level_loss  # noqa: E402
+from scc_net.core.scenario import load  # noqa: E402
+from scc_net.core.sim import evaluate  # noqa: E402
 
 # (agent, its codecs, its teacher, budget, level)
 CASES = [("ppo-l1-dpcm", "dpcm", "equal", 16.0, "L1"),

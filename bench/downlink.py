@@ -21,7 +21,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net import assemble, scenario, sim  # noqa: E402
+from scc_net.rate import assemble
+from scc_net.core import scenario
+from scc_net.core import sim  # noqa: E402
 
 SEED = 7
 

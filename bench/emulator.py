@@ -8,7 +8,7 @@
    Start-up: from the command to the start of slot 0 (the launcher's start message).
 2. Hop floor, measured in the same run of this script: the same processes and
    chain of hops (plant -> S sensors -> link shim -> fusion -> controller ->
-   plant) over the same `scc_net.transport.Node`s, passing empty messages with no
+   plant) over the same `scc_net.emulator.transport.Node`s, passing empty messages with no
    compute. The ratio lockstep / floor says what the codecs, the filter and
    Python cost on top of the transport.
 3. Realtime: `scc-net run --mode realtime` at dt = 0.1 s, slot-start lateness
@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from scc_net.emulator import free_port, new_run_id
+from scc_net.emulator.launcher import free_port, new_run_id
 
 ROLES = ("plant", "link", "fusion", "controller")
 
@@ -36,10 +36,10 @@ async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int, keys:
     """One process of the floor chain: wait for the upstream message(s) of slot t, pass an empty one on.
 
     Same topics and credentials as the emulator's services, so the launcher's router filters them alike."""
-    from scc_net.security import load
-    from scc_net.service import Inbox
-    from scc_net.transport import Node
-    from scc_net.wire import header, T
+    from scc_net.emulator.security import load
+    from scc_net.emulator.service import Inbox
+    from scc_net.emulator.transport import Node
+    from scc_net.emulator.wire import header, T
 
     names = [*ROLES, *[f"sensor-{s}" for s in range(S)]]
     node = Node(run_id, role, load(Path(keys) / f"{role}.json", run_id, role), connect=[endpoint])
@@ -81,8 +81,8 @@ async def _role(role: str, run_id: str, endpoint: str, slots: int, S: int, keys:
 
 
 async def _floor(slots: int, keys: str, S: int = 4) -> float:
-    from scc_net.security import issue
-    from scc_net.transport import Node
+    from scc_net.emulator.security import issue
+    from scc_net.emulator.transport import Node
 
     run_id, port = new_run_id("floor", 0), free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

@@ -13,10 +13,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net.policies import Equal  # noqa: E402
-from scc_net.scenario import load  # noqa: E402
-from scc_net.schemes import codecs_for  # noqa: E402
-from scc_net.sim import System, evaluate  # noqa: E402
+from scc_net.rate.policies import Equal  # noqa: E402
+from scc_net.core.scenario import load  # noqa: E402
+from scc_net.codecs.schemes import codecs_for  # noqa: E402
+from scc_net.core.sim import System, evaluate  # noqa: E402
 
 
 def main() -> None:

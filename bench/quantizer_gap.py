@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net.quantize import gauss_step  # noqa: E402
+from scc_net.core.quantize import gauss_step  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,9 +20,9 @@ import torch
 from gymnasium.vector import SyncVectorEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net import ppo  # noqa: E402
-from scc_net.envs import RateEnv, RateVectorEnv  # noqa: E402
-from scc_net.models import DEFAULT_MODELS  # noqa: E402
+from scc_net.rate import ppo  # noqa: E402
+from scc_net.rate.envs import RateEnv, RateVectorEnv  # noqa: E402
+from scc_net.codecs.models import DEFAULT_MODELS  # noqa: E402
 
 
 def slots_per_s(env, steps: int) -> float:

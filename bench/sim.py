@@ -1,7 +1,7 @@
 """Throughput of the batched torch simulator against a plain numpy one-episode loop.
 
 What it measures: episode-slots per second (episodes stepped together x slots,
-divided by wall time) of `scc_net.sim.rollout` with the `dpcm` codec under the
+divided by wall time) of `scc_net.core.sim.rollout` with the `dpcm` codec under the
 `equal` policy, for batches of B episodes stepped together, on two problems:
 paper-multi at 4 bits per slot (1 bit per latent element per sensor; noise on a
 fixed schedule, so all episodes share their covariances) and paper-single at 6
@@ -41,10 +41,10 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.reference
 
-from scc_net.rng import draw_tapes  # noqa: E402
-from scc_net.scenario import load  # noqa: E402
-from scc_net.assemble import build  # noqa: E402
-from scc_net.sim import rollout  # noqa: E402
+from scc_net.core.rng import draw_tapes  # noqa: E402
+from scc_net.core.scenario import load  # noqa: E402
+from scc_net.rate.assemble import build  # noqa: E402
+from scc_net.core.sim import rollout  # noqa: E402
 from tests.reference import equal_schedule, run_episode  # noqa: E402
 
 SCHEME, SEED = "dpcm", 0

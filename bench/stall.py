@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net import recording, replay  # noqa: E402
+from scc_net.record import recording
+from scc_net.record import replay  # noqa: E402
 
 SERVICES = ("fusion", "link", "sensor-0", "controller", "plant")
 TAIL = slice(120, 200)

@@ -23,8 +23,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from scc_net import fusion, recording, replay  # noqa: E402
-from scc_net.provenance import describe, machine, same_machine  # noqa: E402
+from scc_net.emulator import fusion
+from scc_net.record import recording
+from scc_net.record import replay  # noqa: E402
+from scc_net.core.provenance import describe, machine, same_machine  # noqa: E402
 
 U = 2.0 ** -53
 DELTA = 1e-12

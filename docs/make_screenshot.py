@@ -8,7 +8,7 @@ the layout is made for (`rerun_convert.SMALL_PANEL_HEIGHT`), `--size 1920x1080` 
 
 Needs Debian's `chromium` (apt-get install chromium) and `playwright` (the `test` extra:
 .venv/bin/pip install -e '.[test]'; no `playwright install`: the system browser is used). Everything
-stays on 127.0.0.1: `scc_net.rerun_server.WebServer` serves the viewer and the data, as
+stays on 127.0.0.1: `scc_net.record.rerun_server.WebServer` serves the viewer and the data, as
 `scc-net view --web` does, and Chromium renders on WebGL2 through SwiftShader. The first render takes ~20 s on 2 cores, so the page is polled until the plane's
 trajectory colours show up and two screenshots in a row agree.
 """
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from scc_net.rerun_convert import COLORS, convert, layout_of
-from scc_net.rerun_server import WebServer
+from scc_net.record.rerun_convert import COLORS, convert, layout_of
+from scc_net.record.rerun_server import WebServer
 
 CHROMIUM = "/usr/bin/chromium"
 

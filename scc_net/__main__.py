@@ -1,3 +1,3 @@
-from .entry import main
+from scc_net.cli.entry import main
 
 raise SystemExit(main())

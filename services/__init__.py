@@ -1,1 +1,1 @@
-"""Emulator services: one process each, talking only over Zenoh (see scc_net.service)."""
+"""Emulator services: one process each, talking only over Zenoh (see scc_net.emulator.service)."""

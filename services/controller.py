@@ -12,11 +12,11 @@ those it controlled on a prediction (`predicted`).
 """
 from __future__ import annotations
 
-from scc_net import wire
-from scc_net.kalman import kf_predict_mean
-from scc_net.plant import mv
-from scc_net.service import Context, as_batch, serve
-from scc_net.sim import System, control_law
+from scc_net.emulator import wire
+from scc_net.core.kalman import kf_predict_mean
+from scc_net.core.plant import mv
+from scc_net.emulator.service import Context, as_batch, serve
+from scc_net.core.sim import System, control_law
 
 
 PREDICT_MARGIN = 0.1  # of a slot: an estimate not in by then is predicted, so the control still reaches the plant

@@ -25,10 +25,10 @@ import time
 import numpy as np
 import torch
 
-from scc_net import wire
-from scc_net.fusion import FusionCentre
-from scc_net.sim import downlink_bits
-from scc_net.service import Context, needed_together, serve, warm_up
+from scc_net.emulator import wire
+from scc_net.emulator.fusion import FusionCentre
+from scc_net.core.sim import downlink_bits
+from scc_net.emulator.service import Context, needed_together, serve, warm_up
 
 
 def setup(ctx: Context):

@@ -1,6 +1,6 @@
 """Link shim: every codeword crosses it; it admits only what fits the slot's grant.
 
-For each sensor and slot it applies `scc_net.shim.admit` (the bytes parse, name the right slot and
+For each sensor and slot it applies `scc_net.emulator.shim.admit` (the bytes parse, name the right slot and
 sensor, and declare no more bits than granted). Over-
 budget or malformed messages are dropped and counted (over-budget ones are
 truncated instead where the spec says so and the codec is prefix-decodable);
@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import torch
 
-from scc_net import wire
-from scc_net.fusion import received
-from scc_net.rng import link_losses
-from scc_net.schemes import codecs_for
-from scc_net.service import Context, serve
-from scc_net.shim import COUNTED, COUNTERS, ON_LINK, admit, lose
+from scc_net.emulator import wire
+from scc_net.emulator.fusion import received
+from scc_net.core.rng import link_losses
+from scc_net.codecs.schemes import codecs_for
+from scc_net.emulator.service import Context, serve
+from scc_net.emulator.shim import COUNTED, COUNTERS, ON_LINK, admit, lose
 
 
 def setup(ctx: Context):

@@ -1,6 +1,6 @@
 """Plant service: true state, desired trajectories and noise states; raw observations out, control in.
 
-Owns the run's plant and sensor noise streams (`scc_net.rng`), so it draws the
+Owns the run's plant and sensor noise streams (`scc_net.core.rng`), so it draws the
 same numbers as the in-process simulator. Publishes per slot: `plant/noise`
 (noise state of every sensor), `plant/obs/<s>` (y_t^s for sensor s only) and,
 for the launcher and recorder, `plant/truth` (x_t, x_des,t, u_t, J_t). Once it has acted it publishes
@@ -15,11 +15,11 @@ import time
 import numpy as np
 import torch
 
-from scc_net import wire
-from scc_net.plant import plant_step, stage_cost
-from scc_net.rng import draw_tapes
-from scc_net.service import Context, as_batch, serve
-from scc_net.sim import System, observe, slot_noise
+from scc_net.emulator import wire
+from scc_net.core.plant import plant_step, stage_cost
+from scc_net.core.rng import draw_tapes
+from scc_net.emulator.service import Context, as_batch, serve
+from scc_net.core.sim import System, observe, slot_noise
 
 
 def setup(ctx: Context):

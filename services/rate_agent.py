@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import torch
 
-from scc_net import wire
-from scc_net.plant import mv
-from scc_net.policies import PolicyObs
-from scc_net.assemble import build
-from scc_net.service import Context, as_batch, serve
-from scc_net.sim import queue_step
+from scc_net.emulator import wire
+from scc_net.core.plant import mv
+from scc_net.core.policy import PolicyObs
+from scc_net.rate.assemble import build
+from scc_net.emulator.service import Context, as_batch, serve
+from scc_net.core.sim import queue_step
 
 
 def setup(ctx: Context):

@@ -1,4 +1,4 @@
-"""Recorder: every message under scc/<run-id>/** into one MCAP file (`scc_net.recording`).
+"""Recorder: every message under scc/<run-id>/** into one MCAP file (`scc_net.record.recording`).
 
 A chunk is closed at every plant update, so a killed run leaves a file that is
 readable up to its last completed slot. It folds what it writes with the launcher's
@@ -14,11 +14,11 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
-from scc_net import wire
-from scc_net.emulator import _ingest, collector
-from scc_net.recording import Recorder
-from scc_net.scenario import dumps
-from scc_net.service import Context, ServiceError, serve
+from scc_net.emulator import wire
+from scc_net.emulator.launcher import _ingest, collector
+from scc_net.record.recording import Recorder
+from scc_net.core.scenario import dumps
+from scc_net.emulator.service import Context, ServiceError, serve
 
 QUIET_S = 0.2  # on stop: this long without a message and nothing more is in flight
 

@@ -31,11 +31,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from scc_net import wire
-from scc_net.fusion import FusionCentre
-from scc_net.rng import stream
-from scc_net.schemes import codec_for
-from scc_net.service import LOCKSTEP_TIMEOUT, RESEND_AFTER, Context, as_batch, serve, warm_up
+from scc_net.emulator import wire
+from scc_net.emulator.fusion import FusionCentre
+from scc_net.core.rng import stream
+from scc_net.codecs.schemes import codec_for
+from scc_net.emulator.service import LOCKSTEP_TIMEOUT, RESEND_AFTER, Context, as_batch, serve, warm_up
 
 
 class Sent(NamedTuple):

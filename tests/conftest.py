@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from scc_net.cli import main
+from scc_net.cli.main import main
 
 RECORDED_SLOTS = 40
 
@@ -88,7 +88,7 @@ def copy_recording(src: Path, dst: Path, metadata: dict[str, dict] | None = None
 
 def run_processes(run_id: str) -> dict[int, str]:
     """Live processes of a run, pid -> what names it: its command line or, for a service forked by the
-    zygote (`scc_net.spawn`, whose command line it keeps), an open file in the run's folder (its log)."""
+    zygote (`scc_net.emulator.spawn`, whose command line it keeps), an open file in the run's folder (its log)."""
     out = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():

@@ -4,10 +4,10 @@ Written from the paper's equations ("Case Study: Rate-limited LQR System"),
 not from scc_net's torch code: it imports nothing of scc_net's plant, Kalman
 filter, codecs or simulator. What it takes from scc_net are inputs only: the
 scenario (C matrices, noise levels, weights), the noise tapes of
-`scc_net.rng.draw_tapes`, the quantizer constants `gauss_step` and the wire
+`scc_net.core.rng.draw_tapes`, the quantizer constants `gauss_step` and the wire
 format `pack`.
 
-The loop, one slot t (the order of `scc_net.sim.step`):
+The loop, one slot t (the order of `scc_net.core.sim.step`):
 
   1. y_t^s = C^s x_t + w_t^s,  W_t^s = good·I or bad·I by the noise state;
   2. each sensor's codec turns y into what the fusion center receives;
@@ -23,7 +23,7 @@ state into the dynamics (G = [B4; 0], H = blkdiag(0, B4 K)).
 
 Schemes:
   uc    y passes unchanged; H = C^s, R = W^s, z = y^s.
-  dpcm  predictive coding of the Kalman innovation (as `scc_net.codecs.DPCM`
+  dpcm  predictive coding of the Kalman innovation (as `scc_net.codecs.linear.DPCM`
         specifies it). Each sensor runs a local KF on its own decoded data (the
         encoder and the decoder run the same filter on the same data, so a
         single copy stands for both). Per slot, with the local prior x̃, Σ̃:
@@ -46,7 +46,7 @@ import control
 import numpy as np
 import scipy.linalg as sla
 
-from scc_net.quantize import gauss_step, pack
+from scc_net.core.quantize import gauss_step, pack
 
 MSE_WEIGHT = 0.1  # DPCM's weight of the plain state MSE in the direction criterion
 
@@ -135,7 +135,7 @@ def canonical_sign(D: np.ndarray) -> np.ndarray:
 
     An eigenvector's sign is arbitrary and LAPACK builds differ (MKL in torch,
     OpenBLAS in numpy pick opposite signs for some columns), so the codeword
-    indices are only defined once a sign is fixed. `scc_net.codecs.DPCM` fixes
+    indices are only defined once a sign is fixed. `scc_net.codecs.linear.DPCM` fixes
     it the same way; flipping a direction maps every index q to 2^r − 1 − q and leaves ŷ
     and the filter unchanged.
     """
@@ -220,8 +220,8 @@ def run_episode(scn, tapes, episode: int, slots: int, scheme: str = "uc", rates:
                 align: list[np.ndarray] | None = None) -> dict:
     """One closed-loop episode.
 
-    scn: an `scc_net.scenario.Scenario` (only its numbers are read); tapes: the
-    `scc_net.rng.Tapes` of the run, row `episode`; rates: (slots, S) bits per
+    scn: an `scc_net.core.scenario.Scenario` (only its numbers are read); tapes: the
+    `scc_net.core.rng.Tapes` of the run, row `episode`; rates: (slots, S) bits per
     element for dpcm (ignored by uc), e.g. `np.full((slots, S), 2)` or
     `equal_schedule(...)`; align: for dpcm, optional per sensor (slots, n_y, n_z)
     directions of another implementation whose signs D adopts (see `RefDPCM.slot`).

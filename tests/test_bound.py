@@ -1,4 +1,4 @@
-"""Steady-state rate-cost lower bound (scc_net.bound, issue 7)."""
+"""Steady-state rate-cost lower bound (scc_net.core.bound, issue 7)."""
 from __future__ import annotations
 
 import argparse
@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from scc_net import bound, scenario
-from scc_net.plant import Plant
+from scc_net.core import bound
+from scc_net.core import scenario
+from scc_net.core.plant import Plant
 
 C8 = np.random.default_rng(0).uniform(-0.2, 0.2, (8, 8))
 
@@ -131,10 +132,10 @@ def test_bound_lies_below_every_codec(r):
     cost of every compressed scheme, classical and shipped learned, at R = 3 r bits per slot."""
     import torch
 
-    from scc_net.models import LEARNED_SCHEMES
-    from scc_net.rng import draw_tapes
-    from scc_net.assemble import build
-    from scc_net.sim import rollout
+    from scc_net.codecs.models import LEARNED_SCHEMES
+    from scc_net.core.rng import draw_tapes
+    from scc_net.rate.assemble import build
+    from scc_net.core.sim import rollout
 
     torch.set_num_threads(1)
     scn = scenario.load("paper-single")
@@ -190,7 +191,7 @@ def test_cli_level(capsys, level, head):
 
 def test_bits_to_bound_matches_excess_to_excess():
     """R − R_lb where the bound's excess equals the scheme's paired excess; limits at both ends of the grid."""
-    from scc_net.bound import bits_to_bound
+    from scc_net.core.bound import bits_to_bound
 
     grid = np.array([1.0, 2.0, 4.0])
     excess = np.array([8.0, 4.0, 1.0])  # the bound's J_lb − J_uc, falling with R

@@ -8,8 +8,9 @@ import sys
 import pytest
 import torch
 
-from scc_net import classical, scenario
-from scc_net.cli import main
+from scc_net.codecs import classical
+from scc_net.core import scenario
+from scc_net.cli.main import main
 
 torch.set_num_threads(1)
 

@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net import assemble, recording, replay, rng, scenario, sim
-from scc_net.scenario import ScenarioError
+from scc_net.rate import assemble
+from scc_net.record import recording
+from scc_net.record import replay
+from scc_net.core import rng
+from scc_net.core import scenario
+from scc_net.core import sim
+from scc_net.core.scenario import ScenarioError
 
 from .conftest import cli_json
 

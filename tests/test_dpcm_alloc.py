@@ -10,10 +10,14 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scc_net import assemble, quantize, rng, scenario, sim
-from scc_net.classical import make_codec
-from scc_net.codecs import DPCMAlloc
-from scc_net.scenario import MAX_BITS
+from scc_net.rate import assemble
+from scc_net.core import quantize
+from scc_net.core import rng
+from scc_net.core import scenario
+from scc_net.core import sim
+from scc_net.codecs.classical import make_codec
+from scc_net.codecs.linear import DPCMAlloc
+from scc_net.core.scenario import MAX_BITS
 
 torch.set_num_threads(1)
 GAIN = 1.0 - quantize.gauss_tables(MAX_BITS)[1]  # g(b) = 1 − δ_b: what a b-bit coefficient keeps
@@ -126,7 +130,7 @@ def test_l1_spends_bits_on_the_noise_of_y_too(noise):
     """L1 reconstructs y, noise and all: at 18 bits a slot dpcm-alloc-l1 may code up to 18 of y's 20 whitened
     directions, not only the state's 8, which lowers the one-slot rec error in both regimes (most in the
     bad one, where every direction is noisy); with reverse water-filling on Cov(y) = C P Cᵀ + W (`bound.water_filling`) below it."""
-    from scc_net.bound import water_filling
+    from scc_net.core.bound import water_filling
 
     scn = scenario.load("paper-single")
     g = torch.Generator().manual_seed(1)
@@ -161,8 +165,8 @@ def test_dpcm_alloc_runs_where_dpcm_runs():
 def test_a_greedy_teacher_scores_bits_with_the_code_it_teaches_over():
     """A PPO agent over dpcm-alloc clones the greedy that `sim --policy greedy-l3` runs over dpcm-alloc (the code's
     own model), not greedy's dpcm model, which grants otherwise."""
-    from scc_net.envs import RateVectorEnv
-    from scc_net.policies import Greedy, BETA
+    from scc_net.rate.envs import RateVectorEnv
+    from scc_net.rate.policies import Greedy, BETA
 
     env = RateVectorEnv("paper-multi", "L3", num_envs=4, budget=4.0, codecs="dpcm-alloc", teacher="greedy", horizon=12)
     env.reset(seed=3)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from scc_net import wire
-from scc_net.cli import main
+from scc_net.emulator import wire
+from scc_net.cli.main import main
 
 from .conftest import kill_run, run_processes
 

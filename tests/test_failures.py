@@ -9,11 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from scc_net import cli, scenario
-from scc_net.cli import main
+from scc_net.cli import main as cli
+from scc_net.core import scenario
+from scc_net.cli.main import main
 
 ROOT = Path(__file__).parents[1]
-SAMPLE = ROOT / "recordings/samples/paper-multi-dpcm-b6.mcap"
+SAMPLE = ROOT / "scc_net/samples/paper-multi-dpcm-b6.mcap"
 QUICK = ["--slots", "3", "--no-progress"]
 
 
@@ -85,7 +86,7 @@ def test_json_output_is_always_json(capsys):
 
 @pytest.mark.parametrize("damage", ["garbage", "empty", "truncated"])
 def test_bad_checkpoint_is_one_line_naming_the_file(capsys, tmp_path, damage):
-    good = ROOT / "models/paper-single/gru-l3/s0.pt"
+    good = ROOT / "scc_net/models/paper-single/gru-l3/s0.pt"
     bad = tmp_path / "paper-single/gru-l3/s0.pt"
     bad.parent.mkdir(parents=True)
     shutil.copy(good.with_suffix(".json"), bad.with_suffix(".json"))

@@ -8,16 +8,17 @@ import json
 import pytest
 import torch
 
-from scc_net import models
-from scc_net.classical import make_codec
-from scc_net.kalman_aided import KalmanAided
-from scc_net.learned import LearnedCodec
-from scc_net.policies import Equal, Fixed
-from scc_net.rng import draw_tapes
-from scc_net.scenario import load
-from scc_net.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
-from scc_net.gate import GATE_SEED
-from scc_net.train import GATE_SEMS, loop_loss, random_rates, regate, training_scenario
+from scc_net.codecs import models
+from scc_net.codecs.classical import make_codec
+from scc_net.codecs.kalman_aided import KalmanAided
+from scc_net.codecs.learned import LearnedCodec
+from scc_net.core.policy import Fixed
+from scc_net.rate.policies import Equal
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import load
+from scc_net.core.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
+from scc_net.rate.gate import GATE_SEED
+from scc_net.study.train import GATE_SEMS, loop_loss, random_rates, regate, training_scenario
 
 torch.set_num_threads(1)
 
@@ -77,7 +78,7 @@ def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
     paired difference) leaves the rate's corrections off, where the old rule `corrected < skip path` took it;
     a clear gain switches them on. Per-episode losses are constructed: skip path ~ 100 ± 10, and per rate a
     paired difference of a chosen mean plus noise of standard deviation exactly 1 (SEM 1/6 on 36 episodes)."""
-    from scc_net import train
+    from scc_net.study import train
     E = 36
     gen = torch.Generator().manual_seed(0)
     skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)
@@ -174,7 +175,7 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     """Step 0 (the skip path) is a candidate: training never ships weights that are worse on the held-out loss."""
     from pathlib import Path
 
-    from scc_net.train import TrainConfig, train_codec
+    from scc_net.study.train import TrainConfig, train_codec
     text = (Path(__file__).parents[1] / "scc_net/presets/paper-single.toml").read_text()
     short = tmp_path / "short.toml"
     short.write_text(text.replace("slots = 500", "slots = 60").replace('name = "paper-single"', 'name = "short"'))
@@ -210,7 +211,7 @@ def test_a_kgru_started_from_a_kae_is_that_kae_bit_for_bit(tmp_path):
     what the kae ships, gate and all."""
     from pathlib import Path
 
-    from scc_net.train import TrainConfig, train_codec
+    from scc_net.study.train import TrainConfig, train_codec
     scn = load("paper-single")
     kae = _perturbed(KalmanAided(make_codec("sdp-dpcm-l2", scn, 0), recurrent=False), std=0.2)
     kgru = models.kgru_from_kae(kae, models.meta_for(scn, 0, "kae", "small", "L2", 1.0), scn, 0)
@@ -286,7 +287,7 @@ def test_the_gate_at_one_bit_weighs_the_time_shared_rates_too(monkeypatch, gain_
     """A codec trained at 0.5 bit per element (one bit every other slot) uses r = 1's corrections there too, so
     r = 1's gate pools both schedules; a gain at 0.5 switches it on where r = 1 alone shows none, but not where
     r = 1 alone loses significantly (−0.5 = 3 SEM): one rate's gain does not buy another's loss."""
-    from scc_net import train
+    from scc_net.study import train
     E = 36
     gen = torch.Generator().manual_seed(0)
     skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)

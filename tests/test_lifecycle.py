@@ -21,11 +21,12 @@ from typing import Iterator
 
 import pytest
 
-from scc_net import emulator, wire
-from scc_net.cli import main
-from scc_net.recording import MAGIC
-from scc_net.scenario import dumps, load
-from scc_net.service import Context, RunSpec
+from scc_net.emulator import launcher as emulator
+from scc_net.emulator import wire
+from scc_net.cli.main import main
+from scc_net.record.recording import MAGIC
+from scc_net.core.scenario import dumps, load
+from scc_net.emulator.service import Context, RunSpec
 from services import link
 
 from .conftest import FakeNode

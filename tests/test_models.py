@@ -7,14 +7,14 @@ import json
 import pytest
 import torch
 
-from scc_net import models
-from scc_net.cli import main
-from scc_net.learned import LearnedCodec
-from scc_net.policies import Fixed
-from scc_net.rng import draw_tapes
-from scc_net.scenario import dumps, load
-from scc_net.sim import System, rollout, sha256_codewords
-from scc_net.train import TrainConfig, train_codec
+from scc_net.codecs import models
+from scc_net.cli.main import main
+from scc_net.codecs.learned import LearnedCodec
+from scc_net.core.policy import Fixed
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import dumps, load
+from scc_net.core.sim import System, rollout, sha256_codewords
+from scc_net.study.train import TrainConfig, train_codec
 
 torch.set_num_threads(1)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from scc_net.cli import main
+from scc_net.cli.main import main
 
 from .conftest import cli_json
 

@@ -10,7 +10,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from scc_net import plots, recording
+from scc_net.record import plots
+from scc_net.record import recording
 
 from .conftest import RECORDED_SLOTS
 

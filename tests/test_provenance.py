@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from scc_net.provenance import git_state
+from scc_net.core.provenance import git_state
 
 pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 

@@ -8,14 +8,15 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scc_net import ppo
-from scc_net.envs import RateEnv, RateVectorEnv, n_features
-from scc_net.policies import BudgetGuard, Fixed
-from scc_net.rng import draw_tapes
-from scc_net.scenario import load, parse
-from scc_net.assemble import build
-from scc_net.schemes import codecs_for
-from scc_net.sim import System, rollout
+from scc_net.rate import ppo
+from scc_net.rate.envs import RateEnv, RateVectorEnv, n_features
+from scc_net.core.policy import Fixed
+from scc_net.rate.policies import BudgetGuard
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import load, parse
+from scc_net.rate.assemble import build
+from scc_net.codecs.schemes import codecs_for
+from scc_net.core.sim import System, rollout
 
 
 @pytest.mark.parametrize("level", ["L1", "L2", "L3"])
@@ -171,7 +172,7 @@ def test_agent_checkpoint_is_checked(tmp_path):
     (["sim", "--policy", "greedy-l2"], "needs --budget"),
 ])
 def test_rate_cli_rejects_bad_input(capsys, argv, key):
-    from scc_net.cli import main
+    from scc_net.cli.main import main
 
     assert main(argv + ["--no-progress"]) == 2
     assert key in capsys.readouterr().err
@@ -228,7 +229,7 @@ def test_a_gated_agent_is_its_teacher_where_off_and_itself_where_on():
     ([3.0, 4.0, 5.0], [4.0, 5.0, 6.0], False),  # worse
 ])
 def test_the_gate_needs_a_gain_above_two_standard_errors(classical, learned, on):
-    from scc_net.gate import paired_gate
+    from scc_net.rate.gate import paired_gate
 
     g = paired_gate(torch.tensor(classical), torch.tensor(learned))
     assert g["on"] is on
@@ -238,7 +239,7 @@ def test_the_gate_needs_a_gain_above_two_standard_errors(classical, learned, on)
 def test_training_and_regate_write_the_gate_that_deployment_reads(tmp_path):
     """A cloned agent's card and agent.pt carry its gate; `load_policy` deploys it; `train regate` recomputes it
     (the same seed: the same gate) and keeps the old one; an agent without a teacher is refused by name."""
-    from scc_net.cli import main
+    from scc_net.cli.main import main
 
     scn = parse(TINY)
     _, card = _tiny(tmp_path, episodes=1, bc_episodes=2)

@@ -24,9 +24,12 @@ import numpy as np
 import pytest
 
 from bench.stall import TAIL, launch, slot_series
-from scc_net import emulator, recording, replay, wire
-from scc_net.service import History, Inbox
-from scc_net.shim import Once
+from scc_net.emulator import launcher as emulator
+from scc_net.record import recording
+from scc_net.record import replay
+from scc_net.emulator import wire
+from scc_net.emulator.service import History, Inbox
+from scc_net.emulator.shim import Once
 
 from .conftest import FakeNode
 

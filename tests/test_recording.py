@@ -16,12 +16,15 @@ from mcap.reader import make_reader
 
 import tomllib
 
-from scc_net import recording, replay, security, wire
-from scc_net.scenario import load, parse
-from scc_net.cli import main
-from scc_net.emulator import _ingest, collector
-from scc_net.service import Context, RunSpec, service_names
-from scc_net.transport import Node
+from scc_net.record import recording
+from scc_net.record import replay
+from scc_net.emulator import security
+from scc_net.emulator import wire
+from scc_net.core.scenario import load, parse
+from scc_net.cli.main import main
+from scc_net.emulator.launcher import _ingest, collector
+from scc_net.emulator.service import Context, RunSpec, service_names
+from scc_net.emulator.transport import Node
 
 from services import recorder
 
@@ -171,15 +174,15 @@ async def _replay_and_listen(rec, ep, keys) -> dict[int, bytes]:
 
 
 def _free_port() -> int:
-    from scc_net.emulator import free_port
+    from scc_net.emulator.launcher import free_port
     return free_port()
 
 
 def test_shipped_sample_verifies_against_current_code():
-    """recordings/samples/ must stay decodable by today's codecs, filter and controller (floats within the
+    """scc_net/samples/ must stay decodable by today's codecs, filter and controller (floats within the
     verify tolerance on any machine; tests/test_verify.py has the bit-for-bit check on the kernels that made it),
     and its codewords are the simulator's."""
-    sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
+    sample = Path(__file__).parents[1] / "scc_net/samples/paper-multi-dpcm-b6.mcap"
     rec = recording.read(sample)
     assert rec.truncated is None and rec.complete_slots == 100
     res = replay.verify(rec)

@@ -10,15 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from scc_net import recording, wire
-from scc_net.cli import main
-from scc_net.emulator import _ingest, collector, summarize
-from scc_net.scenario import dumps, load
-from scc_net.service import RunSpec
+from scc_net.record import recording
+from scc_net.emulator import wire
+from scc_net.cli.main import main
+from scc_net.emulator.launcher import _ingest, collector, summarize
+from scc_net.core.scenario import dumps, load
+from scc_net.emulator.service import RunSpec
 
 from .conftest import copy_recording
 
-SAMPLE = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
+SAMPLE = Path(__file__).parents[1] / "scc_net/samples/paper-multi-dpcm-b6.mcap"
 
 
 def _verify(capsys, path: Path) -> tuple[int, dict, list[str]]:

@@ -7,7 +7,7 @@ dpcm: the same codec math in float64, so the same codeword indices. An
 eigenvector's sign is arbitrary and LAPACK builds pick differently (torch's MKL
 and numpy's OpenBLAS flip some DPCM directions relative to each other; a flipped
 direction maps index q to 2^r − 1 − q and leaves ŷ unchanged), so both
-scc_net.codecs.DPCM and the reference fix it: each direction's largest-|·|
+scc_net.codecs.linear.DPCM and the reference fix it: each direction's largest-|·|
 entry is positive. `test_dpcm_bitstream_backend_independent` checks that rule:
 identical wire bytes with no help. `test_dpcm_matches_reference` also records
 torch's directions D (wrapping each codec's `_basis`; the library untouched) and
@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net.policies import Equal
-from scc_net.quantize import n_bytes, unpack
-from scc_net.rng import draw_tapes
-from scc_net.scenario import load
-from scc_net.assemble import build
-from scc_net.sim import rollout
+from scc_net.rate.policies import Equal
+from scc_net.core.quantize import n_bytes, unpack
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import load
+from scc_net.rate.assemble import build
+from scc_net.core.sim import rollout
 
 try:  # `python -m pytest` from the repo root, or tests/ as a package
     from tests.reference import equal_schedule, run_episode

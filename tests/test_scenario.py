@@ -7,8 +7,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from scc_net import scenario
-from scc_net.scenario import ScenarioError
+from scc_net.core import scenario
+from scc_net.core.scenario import ScenarioError
 
 
 @pytest.mark.parametrize("name", scenario.PRESETS)

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net.codecs import Slot
-from scc_net.classical import make_codec
-from scc_net.policies import Fixed
-from scc_net.rng import draw_tapes
-from scc_net.scenario import MAX_BITS, load
-from scc_net.assemble import build
-from scc_net.sim import System, reset, rollout, slot_noise, step
+from scc_net.codecs.linear import Slot
+from scc_net.codecs.classical import make_codec
+from scc_net.core.policy import Fixed
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import MAX_BITS, load
+from scc_net.rate.assemble import build
+from scc_net.core.sim import System, reset, rollout, slot_noise, step
 
 torch.set_num_threads(1)
 

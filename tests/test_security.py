@@ -1,4 +1,4 @@
-"""Who may join a run and what each service may publish (issue 15, item 12; `scc_net.security`).
+"""Who may join a run and what each service may publish (issue 15, item 12; `scc_net.emulator.security`).
 
 The router and its clients are opened in this process (Zenoh sessions, no services): seconds.
 One real run is attacked from outside while it runs.
@@ -18,11 +18,13 @@ import pytest
 import torch
 import zenoh
 
-from scc_net import security, transport, wire
-from scc_net.cli import main
-from scc_net.emulator import free_port
-from scc_net.service import RunSpec, serve, service_names
-from scc_net.transport import Node, TransportError, write_router_config
+from scc_net.emulator import security
+from scc_net.emulator import transport
+from scc_net.emulator import wire
+from scc_net.cli.main import main
+from scc_net.emulator.launcher import free_port
+from scc_net.emulator.service import RunSpec, serve, service_names
+from scc_net.emulator.transport import Node, TransportError, write_router_config
 
 from .conftest import cli_json
 
@@ -162,12 +164,13 @@ def test_credentials_of_another_run_or_service_are_refused(tmp_path):
 
 
 def test_replay_with_another_runs_credentials_is_one_line(capsys, tmp_path):
-    sample = Path(__file__).parents[1] / "recordings/samples/paper-multi-dpcm-b6.mcap"
+    sample = Path(__file__).parents[1] / "scc_net/samples/paper-multi-dpcm-b6.mcap"
     security.issue("another-run", SERVICES, tmp_path)
     assert main(["replay", str(sample), "--speed", "0", "--credentials", str(tmp_path),
                  "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
     err = capsys.readouterr().err.strip()
-    from scc_net import recording, replay
+    from scc_net.record import recording
+    from scc_net.record import replay
     run_id = replay.info(recording.read(sample))["run_id"]
     assert err == f"scc-net: error: {tmp_path / 'launcher.json'}: credentials for run another-run, not {run_id}"
 

@@ -6,9 +6,10 @@ import json
 
 import pytest
 
-from scc_net import reproduce_rate, shipped
-from scc_net.models import DEFAULT_MODELS
-from scc_net.ppo import agent_name
+from scc_net.study import reproduce_rate
+from scc_net.study import shipped
+from scc_net.codecs.models import DEFAULT_MODELS
+from scc_net.rate.ppo import agent_name
 
 
 def _recorded(card, cmd: list[str]) -> bool:

@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from scc_net import assemble, codecs, kalman, policies, quantize, rng, scenario, sim
+from scc_net.rate import assemble
+from scc_net.core import kalman
+from scc_net.core.codec import Codec
+from scc_net.core.policy import Fixed, PolicyObs
+from scc_net.rate import policies
+from scc_net.core import quantize
+from scc_net.core import rng
+from scc_net.core import scenario
+from scc_net.core import sim
 
 T64 = torch.float64
 # Tiny batched 8x8 algebra: one intra-op thread is much faster on a small, shared machine.
@@ -92,7 +100,7 @@ def test_batched_equals_one_at_a_time(preset, scheme):
 # ---------------------------------------------------------------- gradient
 
 
-class TinyLearned(codecs.Codec):
+class TinyLearned(Codec):
     """Linear encoder -> tanh -> STE quantizer; dequantize -> linear decoder."""
 
     def __init__(self, n_y, n_z):
@@ -112,7 +120,7 @@ def test_gradient_reaches_a_learnable_encoder(single):
     codec = TinyLearned(single.sensors[0].n_y, single.sensors[0].n_z)
     system = sim.System(single, [codec], budget=6.0)
     tapes = rng.draw_tapes(single, 0, 3, 15)
-    ro = sim.rollout(system, policies.Fixed(3, 1), tapes, 15, grad=True)
+    ro = sim.rollout(system, Fixed(3, 1), tapes, 15, grad=True)
     assert ro.cost.requires_grad
     ro.cost.mean().backward()
     for p in (codec.enc, codec.dec):
@@ -123,7 +131,7 @@ def test_gradient_reaches_a_learnable_encoder(single):
 
 def test_no_grad_by_default(single):
     codec = TinyLearned(single.sensors[0].n_y, single.sensors[0].n_z)
-    ro = sim.rollout(sim.System(single, [codec], budget=6.0), policies.Fixed(3, 1), rng.draw_tapes(single, 0, 2, 5), 5)
+    ro = sim.rollout(sim.System(single, [codec], budget=6.0), Fixed(3, 1), rng.draw_tapes(single, 0, 2, 5), 5)
     assert not ro.cost.requires_grad
 
 
@@ -133,7 +141,7 @@ def test_no_grad_by_default(single):
 def _policy_bits(pol, n_z, slots, batch=2):
     S = len(n_z)
     st = pol.init_state(batch)
-    obs = policies.PolicyObs(0, torch.zeros(batch, S, dtype=torch.bool), torch.zeros(batch, dtype=T64),
+    obs = PolicyObs(0, torch.zeros(batch, S, dtype=torch.bool), torch.zeros(batch, dtype=T64),
                              torch.zeros(batch, 8, dtype=T64), torch.zeros(batch, 8, 8, dtype=T64),
                              torch.zeros(batch, 8, dtype=T64))
     rs = []
@@ -186,7 +194,7 @@ def test_equal_policy_rejects_impossible_budgets(multi):
     with pytest.raises(ValueError, match="budget"):
         policies.Equal(-1, n_z)
     with pytest.raises(ValueError, match="rate"):
-        policies.Fixed(7, 4)
+        Fixed(7, 4)
 
 
 def test_rollout_bits_and_virtual_queue(multi):

@@ -13,14 +13,19 @@ from pathlib import Path
 
 import pytest
 
-from scc_net import cli, emulator, recording, scenario, service, spawn
-from scc_net.cli import main
-from scc_net.service import Context, RunSpec, ServiceError
+from scc_net.cli import main as cli
+from scc_net.emulator import launcher as emulator
+from scc_net.record import recording
+from scc_net.core import scenario
+from scc_net.emulator import service
+from scc_net.emulator import spawn
+from scc_net.cli.main import main
+from scc_net.emulator.service import Context, RunSpec, ServiceError
 
 from .conftest import FakeNode
 
 ROOT = Path(__file__).parents[1]
-SAMPLE = ROOT / "recordings/samples/paper-multi-dpcm-b6.mcap"
+SAMPLE = ROOT / "scc_net/samples/paper-multi-dpcm-b6.mcap"
 
 
 def _error(capsys, argv: list[str], *words: str) -> str:

@@ -8,12 +8,12 @@ import time
 
 import torch
 
-from scc_net.assemble import build
-from scc_net.rng import draw_tapes
-from scc_net.rows import per_distinct_row
-from scc_net.scenario import load
-from scc_net.sim import rollout
-from scc_net.spawn import Service
+from scc_net.rate.assemble import build
+from scc_net.core.rng import draw_tapes
+from scc_net.core.rows import per_distinct_row
+from scc_net.core.scenario import load
+from scc_net.core.sim import rollout
+from scc_net.emulator.spawn import Service
 
 from .conftest import cli_json
 
@@ -79,8 +79,8 @@ def test_a_killed_service_reports_the_signal_like_popen(tmp_path):
 
 def test_sdp_tables_are_solved_once_then_read_back_bit_for_bit_and_a_damaged_entry_is_solved_again(
         tmp_path, monkeypatch):
-    from scc_net import sdp_dpcm
-    from scc_net.classical import make_codec
+    from scc_net.codecs import sdp_dpcm
+    from scc_net.codecs.classical import make_codec
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     scn = load("paper-single")

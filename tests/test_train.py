@@ -4,12 +4,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from scc_net.learned import LearnedCodec
-from scc_net.scenario import load
-from scc_net.policies import Fixed
-from scc_net.rng import draw_tapes
-from scc_net.sim import System, rollout
-from scc_net.train import collect, l1_loss, l2_loss, loop_loss, random_rates, single_sensor, y_scale
+from scc_net.codecs.learned import LearnedCodec
+from scc_net.core.scenario import load
+from scc_net.core.policy import Fixed
+from scc_net.core.rng import draw_tapes
+from scc_net.core.sim import System, rollout
+from scc_net.study.train import collect, l1_loss, l2_loss, loop_loss, random_rates, single_sensor, y_scale
 
 torch.set_num_threads(1)
 
@@ -62,8 +62,8 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
     covariance work changes no bit); offline training refuses it by name."""
     import dataclasses
 
-    from scc_net import models
-    from scc_net.train import TrainConfig, episode_losses, group_rates, shared_channels, training_scenario
+    from scc_net.codecs import models
+    from scc_net.study.train import TrainConfig, episode_losses, group_rates, shared_channels, training_scenario
 
     full = load("paper-single")
     scn = training_scenario(full, 0)
@@ -80,7 +80,7 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
     rates = torch.tensor([2, 2, 2, 1, 1, 1])
     with torch.no_grad():
         together = episode_losses("L3", codec, scn, 5, 6, 20, rates, share=3)
-        import scc_net.train as train_mod
+        import scc_net.study.train as train_mod
         real = train_mod.draw_tapes
         try:
             for e in range(6):
@@ -98,7 +98,7 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
 def test_a_fraction_of_a_bit_is_time_shared_and_whole_bits_are_sent_every_slot():
     """Training at e = 0.5 bit per element sends one bit every other slot (the share `equal` gives each of
     paper-multi's sensors at R = 2); whole rates stay what they were, r every slot."""
-    from scc_net.train import PerEpisodeRate
+    from scc_net.study.train import PerEpisodeRate
     pol = PerEpisodeRate(torch.tensor([0.5, 0.25, 2.0, 1.0], dtype=torch.float64))
     acc, sent = pol.init_state(4), []
     for _ in range(8):
@@ -112,8 +112,8 @@ def test_a_fraction_of_a_bit_is_time_shared_and_whole_bits_are_sent_every_slot()
 def test_l1_scores_only_the_slots_that_were_decoded(setup):
     """A silent slot has no ŷ: the L1 training loss takes nothing from it (the reported rec_mse counts it as
     ŷ = 0, so a loss that did would reward a codec for shrinking y by control rather than for coding it)."""
-    from scc_net.classical import make_codec
-    from scc_net.train import episode_losses
+    from scc_net.codecs.classical import make_codec
+    from scc_net.study.train import episode_losses
     scn, _ = setup
     codec = make_codec("dpcm", scn, 0)
     e = torch.full((4,), 0.5, dtype=torch.float64)  # silent at slot 0, one bit at slot 1
@@ -123,13 +123,13 @@ def test_l1_scores_only_the_slots_that_were_decoded(setup):
 
 @pytest.mark.parametrize("rates, msg", [((1.5,), "--rates"), ((0,), "--rates"), ((7,), "--rates")])
 def test_bad_training_rates_are_refused_by_name(rates, msg):
-    from scc_net.train import TrainConfig
+    from scc_net.study.train import TrainConfig
     with pytest.raises(ValueError, match=msg):
         TrainConfig(scenario="paper-multi", sensor=0, arch="kgru", level="L1", rates=rates)
 
 
 def test_a_fraction_of_a_bit_needs_closed_loop_training():
-    from scc_net.train import TrainConfig
+    from scc_net.study.train import TrainConfig
     with pytest.raises(ValueError, match="closed-loop"):
         TrainConfig(scenario="paper-multi", sensor=0, arch="gru", level="L1", rates=(0.5, 1))
     assert TrainConfig(scenario="paper-multi", sensor=0, arch="kgru", level="L1", rates=(0.5, 1.0)).rates == (0.5, 1)

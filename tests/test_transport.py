@@ -4,8 +4,8 @@ from __future__ import annotations
 import asyncio
 from types import SimpleNamespace
 
-from scc_net import security
-from scc_net.transport import Node
+from scc_net.emulator import security
+from scc_net.emulator.transport import Node
 
 RUN = "20990101-000000-test-s0-0000"
 

@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from scc_net.scenario import load
-from scc_net.schemes import codecs_for
+from scc_net.core.scenario import load
+from scc_net.codecs.schemes import codecs_for
 from tests.conftest import cli_json, readme_module
 
 
@@ -32,7 +32,7 @@ def test_bad_user_schemes_are_refused_by_name(user_module):
     scn = load("paper-single")
     for scheme, msg in (("no_such_module_x:Foo", "cannot import module 'no_such_module_x'"),
                         ("my_codecs:Nope", "has no 'Nope'"),
-                        ("my_codecs:torch", "not a subclass of scc_net.codecs.Codec"),
+                        ("my_codecs:torch", "not a subclass of scc_net.Codec"),
                         (":Foo", "is not `package.module:ClassName`")):
         with pytest.raises(ValueError, match=re.escape(msg)):
             codecs_for(scheme, scn)

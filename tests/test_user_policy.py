@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from scc_net.assemble import resolve_policy
-from scc_net.scenario import load
+from scc_net.rate.assemble import resolve_policy
+from scc_net.core.scenario import load
 from tests.conftest import cli_json, readme_module
 
 
@@ -32,7 +32,7 @@ def test_bad_user_policies_are_refused_by_name(user_module):
     scn = load("paper-multi")
     for policy, msg in (("no_such_module_y:Foo", "cannot import module 'no_such_module_y'"),
                         ("my_policies:Nope", "has no 'Nope'"),
-                        ("my_policies:torch", "not a subclass of scc_net.policies.RatePolicy"),
+                        ("my_policies:torch", "not a subclass of scc_net.RatePolicy"),
                         ("my_policies:", "is not `package.module:ClassName`")):
         with pytest.raises(ValueError, match=re.escape(msg)):
             resolve_policy(scn, policy, None, 4.0)

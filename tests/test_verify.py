@@ -9,8 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scc_net import provenance, recording, replay, wire
-from scc_net.cli import main
+from scc_net.core import provenance
+from scc_net.record import recording
+from scc_net.record import replay
+from scc_net.emulator import wire
+from scc_net.cli.main import main
 
 from .conftest import copy_recording
 

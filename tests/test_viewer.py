@@ -17,9 +17,12 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from scc_net import cli, recording, rerun_server, viewer
-from scc_net import rerun_convert as conv
-from scc_net.rerun_live import LiveView
+from scc_net.cli import main as cli
+from scc_net.record import recording
+from scc_net.record import rerun_server
+from scc_net.record import viewer
+from scc_net.record import rerun_convert as conv
+from scc_net.record.rerun_live import LiveView
 
 from .conftest import RECORDED_SLOTS
 
@@ -311,7 +314,7 @@ def test_shipped_sample_outputs_go_to_the_cache(tmp_path, monkeypatch, capsys):
 def test_colours_are_the_plots_and_equal_grants_stay_visible():
     from matplotlib.colors import to_rgb
 
-    from scc_net import plots
+    from scc_net.record import plots
 
     rgb = lambda c: tuple(round(255 * v) for v in to_rgb(c))  # noqa: E731
     assert conv.CTL == rgb(plots.CTL) and conv.UNCTL == rgb(plots.UNCTL) and conv.BAD == rgb(plots.BAD)

@@ -28,9 +28,9 @@ import pytest
 
 import rerun.blueprint as rrb
 
-from scc_net import rerun_convert as conv
-from scc_net.recording import SAMPLES
-from scc_net.rerun_server import free_port, port_free, rerun_executable
+from scc_net.record import rerun_convert as conv
+from scc_net.record.recording import SAMPLES
+from scc_net.record.rerun_server import free_port, port_free, rerun_executable
 
 CHROMIUM = Path("/usr/bin/chromium")
 SAMPLE = SAMPLES / "paper-multi-dpcm-b6.mcap"

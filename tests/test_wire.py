@@ -11,12 +11,12 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from scc_net import wire
-from scc_net.emulator import _ingest, collector
-from scc_net.scenario import load
-from scc_net.recording import SCHEMAS, schema_of, to_json
-from scc_net.service import Inbox
-from scc_net.shim import admit
+from scc_net.emulator import wire
+from scc_net.emulator.launcher import _ingest, collector
+from scc_net.core.scenario import load
+from scc_net.record.recording import SCHEMAS, schema_of, to_json
+from scc_net.emulator.service import Inbox
+from scc_net.emulator.shim import admit
 
 from .conftest import FakeNode
 

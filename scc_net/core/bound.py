@@ -1,0 +1,483 @@
+"""Steady-state rate-cost lower bound (issue 7).
+
+What no codec can beat: the least long-run LQG cost at R bits per slot (over all
+sensors together), after Tanaka, Kim, Parrilo and Mitter, "Semidefinite programming
+approach to Gaussian sequential rate-distortion trade-offs", IEEE TAC 2017, and
+Tanaka, Esfahani and Mitter, "LQG control with minimum directed information:
+semidefinite programming approach", IEEE TAC 2018.
+
+**Construction.** Put every sensor's observation at one encoder (stack the C^s,
+W = blkdiag(σ_s² I)); distributed encoders can only do worse, so this is a valid
+lower bound for them. That encoder can run the full steady-state Kalman filter on
+the model of `scc_net.core.plant` (x' = F x + G u + H x_des + v, v ~ N(0, q I)), with
+
+    P⁻ = DARE(F, C, qI, W),  Sᵢ = C P⁻ Cᵀ + W,  L = P⁻ Cᵀ Sᵢ⁻¹,  P = P⁻ − L C P⁻.
+
+The cost splits as J = tr(S Q_ctl) + tr(Θ P_ctl) + tr(Θ E[(x̂ − x̌)(x̂ − x̌)ᵀ]_ctl) with
+x̂ the filter's estimate, x̌ the controller's, Θ = Kᵀ(R_goal + B4ᵀ S B4)K; the first
+two terms are the uncompressed cost J_uc. The controlled vehicle's block of x̂ is a
+fully observed Gauss–Markov process,
+
+    x̂_ctl,t+1 = A4 x̂_ctl,t + B4 u_t + w̃_t,   w̃ ~ N(0, W̃),  W̃ = (L Sᵢ Lᵀ)_ctl = (P⁻ − P)_ctl,
+
+and the least tr(Θ P) (P: the error covariance of the controller's estimate of
+x̂_ctl, a posteriori) at directed information R bits per slot is the SDP
+
+    min tr(Θ P)  s.t.  ½ (log det W̃ − log det Π) / ln 2 ≤ R,  Π ≻ 0,
+                       P ⪯ A4 P A4ᵀ + W̃,  [[P − Π, P A4ᵀ], [A4 P, A4 P A4ᵀ + W̃]] ⪰ 0,
+
+so J_lb(R) = J_uc + that minimum. Directed information lower-bounds the expected
+length of any causal code, fixed- or variable-length. The SDP is solved in
+coordinates where W̃ = I (x ↦ W̃^{-1/2} x; the raw problem is badly conditioned),
+with cvxpy and Clarabel (log det is exponential-cone representable). J_lb(R) is
+non-increasing in R and tends to J_uc as R → ∞; A4 has all its eigenvalues at 1,
+so every R > 0 is feasible and J_lb → ∞ as R → 0.
+
+**Noise regimes.** scc-net's sensor noise switches (a Markov chain or a schedule).
+The bound is computed for fixed regimes, and they bound the switching system
+differently:
+
+- ``good`` (σ² = noise.good at every sensor): a *valid lower bound* on the long-run
+  cost of the switching system at rate R. The switching system's sensors are the
+  all-good ones plus extra independent noise, which an encoder of the all-good
+  system could add itself, so nothing achievable there beats the all-good optimum.
+- ``bad`` (σ² = noise.bad everywhere): *not* a lower bound for the switching
+  system, only the bound of its worst regime (the switching system can do better).
+- ``seg1``… (schedule scenarios, one per segment's good/bad pattern): the bound if
+  that segment's noise held for ever; between ``good`` and ``bad``, and not a bound
+  on the schedule as a whole.
+
+All numbers are long-run (steady-state) averages; a finite run that starts from a
+nearly known state (sigma0 = 1e-4) has a short transient below the steady state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from scc_net.core.plant import N_X, N_X_CTL, Plant
+from scc_net.core.scenario import PRESETS, Scenario, ScenarioError, load
+
+DEFAULT_RATES = (0.5, 1, 2, 3, 4, 6, 9, 12, 18)
+LN2 = math.log(2.0)
+
+REGIME_MEANING = {
+    "good": "valid lower bound on the switching system's long-run cost",
+    "bad": "NOT a lower bound for the switching system: the bound of its worst regime",
+    "seg": "the bound if this segment's noise held for ever; between good and bad, not a bound on the schedule",
+}
+
+
+# ---------------------------------------------------------------- regimes and the steady-state filter
+
+
+def regimes(scn: Scenario) -> dict[str, tuple[float, ...]]:
+    """Regime name -> σ² per sensor: good, bad and, for a schedule, seg1, seg2, … (one per segment)."""
+    S, nz = scn.S, scn.noise
+    out = {"good": (nz.good,) * S, "bad": (nz.bad,) * S}
+    if nz.model == "schedule":
+        for j, (_, bad) in enumerate(nz.segments, 1):
+            out[f"seg{j}"] = tuple(nz.bad if b else nz.good for b in bad)
+    return out
+
+
+def _meaning(name: str) -> str:
+    return REGIME_MEANING.get(name, REGIME_MEANING["seg"] if name.startswith("seg") else "given noise")
+
+
+def _resolve(src: Any, regime: Any) -> tuple[Plant, np.ndarray, np.ndarray, str, list[float] | None]:
+    """(plant, stacked C, W, regime name, σ² per sensor or None) from a Scenario or (plant, C, W)."""
+    if isinstance(src, Scenario):
+        table = regimes(src)
+        if isinstance(regime, str):
+            if regime not in table:
+                raise ValueError(f"regime {regime!r}: expected one of {', '.join(table)}")
+            name, s2 = regime, table[regime]
+        else:
+            s2 = tuple(float(v) for v in regime)
+            if len(s2) != src.S:
+                raise ValueError(f"regime: expected {src.S} noise variances (one per sensor), got {len(s2)}")
+            name = "custom"
+        C = np.vstack([s.C for s in src.sensors])
+        W = sla.block_diag(*[v * np.eye(s.n_y) for v, s in zip(s2, src.sensors)])
+        return src.plant(), C, W, name, list(s2)
+    if not (isinstance(src, (tuple, list)) and len(src) == 3):
+        raise TypeError("steady_state: expected a Scenario or a tuple (plant, C, W)")
+    plant, C, W = src
+    Cs = [np.atleast_2d(np.asarray(c, dtype=float)) for c in (C if isinstance(C, (list, tuple)) else [C])]
+    if any(c.shape[1] != N_X for c in Cs):
+        raise ValueError(f"C: expected {N_X} columns (y = C x)")
+    Cst = np.vstack(Cs)
+    Wa = np.asarray(W, dtype=float)
+    s2 = None
+    if Wa.ndim == 0:
+        s2 = [float(Wa)] * len(Cs)
+        Wm = float(Wa) * np.eye(Cst.shape[0])
+    elif Wa.ndim == 1 and len(Wa) == len(Cs):  # σ² per sensor
+        s2 = [float(v) for v in Wa]
+        Wm = sla.block_diag(*[v * np.eye(c.shape[0]) for v, c in zip(Wa, Cs)])
+    elif Wa.shape == (Cst.shape[0], Cst.shape[0]):
+        Wm = Wa
+    else:
+        raise ValueError(f"W: expected σ², one σ² per sensor, or a {Cst.shape[0]}x{Cst.shape[0]} matrix")
+    return plant, Cst, Wm, "given", s2
+
+
+def steady_state(src: Any, regime: Any = "good") -> dict:
+    """Steady-state fusion Kalman filter with every observation at one place.
+
+    `src` is a Scenario (then `regime` is a name from `regimes(src)` or σ² per sensor)
+    or a tuple (plant, C, W): C one (n_y, 8) matrix or a list of them, W a σ², σ² per
+    sensor or the full noise covariance (`regime` is then ignored). Returns J_uc =
+    tr(S Q_ctl) + tr(Θ P_ctl) and W_tilde = (L Sᵢ Lᵀ)_ctl, plus the filter's matrices
+    (P_pred, P, L, S_innov) and what `lower_bound` needs (A_ctl, theta).
+    """
+    plant, C, W, name, s2 = _resolve(src, regime)
+    try:
+        P_pred = sla.solve_discrete_are(plant.F.T, C.T, plant.Q, W)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise ValueError(f"no steady-state Kalman filter for regime {name!r} (is (F, C) detectable?): {e}") from None
+    S_innov = C @ P_pred @ C.T + W
+    L = np.linalg.solve(S_innov, C @ P_pred).T  # P⁻ Cᵀ Sᵢ⁻¹ (Sᵢ, P⁻ symmetric)
+    P = P_pred - L @ C @ P_pred
+    P = 0.5 * (P + P.T)
+    c = slice(0, N_X_CTL)
+    W_tilde = (L @ S_innov @ L.T)[c, c]
+    J_process = float(np.trace(plant.S) * plant.q)  # tr(S Q_ctl), Q_ctl = q I4
+    J_est = float(np.trace(plant.theta @ P[c, c]))
+    return {
+        "regime": name, "sigma2": s2, "J_uc": J_process + J_est, "J_process": J_process, "J_estimation": J_est,
+        "W_tilde": 0.5 * (W_tilde + W_tilde.T), "P_pred": P_pred, "P": P, "L": L, "S_innov": S_innov,
+        "A_ctl": plant.A4, "theta": plant.theta, "F": plant.F, "C": C,
+    }
+
+
+# ---------------------------------------------------------------- the SDP
+
+
+def _whiten(A: np.ndarray, W: np.ndarray, Theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(W^{-1/2} A W^{1/2}, W^{1/2} Θ W^{1/2}, log det W): the problem in coordinates where W = I."""
+    A, W, Theta = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, W, Theta))
+    w, V = np.linalg.eigh(0.5 * (W + W.T))
+    if w.min() <= 1e-10 * max(w.max(), 1e-300):
+        raise ValueError(f"W_tilde is singular (eigenvalues {w}): the bound needs a full-rank update noise")
+    Wh, Wih = (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+    T = Wh @ Theta @ Wh
+    return Wih @ A @ Wh, 0.5 * (T + T.T), float(np.sum(np.log(w)))
+
+
+def _lmis(cp: Any, A1: np.ndarray, P: Any, Pi: Any) -> list:
+    n = A1.shape[0]
+    M = A1 @ P @ A1.T + np.eye(n)
+    Z = cp.bmat([[P - Pi, P @ A1.T], [A1 @ P, M]])
+    return [M - P >> 0, 0.5 * (Z + Z.T) >> 0]
+
+
+def _solve(prob: Any, what: str = "") -> float | None:
+    """Objective value; None where the solver finds the problem infeasible."""
+    import cvxpy as cp
+
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as e:
+        raise RuntimeError(f"rate-cost SDP{what}: the solver failed (a rate very near the minimum "
+                           f"gives a huge, ill-conditioned cost): {e}") from None
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        return None
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise RuntimeError(f"rate-cost SDP{what}: solver status {prob.status}")
+    return float(prob.value)
+
+
+def min_stabilizing_rate(A: np.ndarray) -> tuple[float, bool]:
+    """(Σ log₂|λ| over the eigenvalues of A with |λ| ≥ 1, whether there is any): below that rate, and at it
+    when there is such an eigenvalue, no code keeps the cost finite (data-rate theorem)."""
+    lam = np.abs(np.linalg.eigvals(np.atleast_2d(A)))
+    big = lam >= 1.0 - 1e-9
+    return float(np.sum(np.log2(np.maximum(lam[big], 1.0)))), bool(big.any())
+
+
+def rate_cost(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rates: Sequence[float]) -> list[float]:
+    """min tr(Θ P) at directed information ≤ R bits per slot, for each R (inf where infeasible).
+
+    For a fully observed x' = A x + B u + w, w ~ N(0, W) (W ≻ 0). The problem is
+    built once, with R as a parameter, and solved per rate.
+    """
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    r_min, marginal = min_stabilizing_rate(A)  # the raw A: whitening blurs A4's Jordan blocks
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    R = cp.Parameter(nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.trace(T1 @ P)), _lmis(cp, A1, P, Pi) + [-0.5 * cp.log_det(Pi) <= R * LN2])
+    out = []
+    for r in rates:
+        r = float(r)
+        if not r >= 0 or math.isinf(r):
+            raise ValueError(f"rate {r!r}: expected a finite number of bits per slot >= 0")
+        if r < r_min or (r == r_min and marginal):  # below the data-rate theorem's minimum: no finite cost
+            out.append(math.inf)
+            continue
+        R.value = r
+        v = _solve(prob, f" at R = {r:g} bits per slot")
+        out.append(math.inf if v is None else max(v, 0.0))
+    return out
+
+
+def optimal_sensor(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """The SDP's optimum at `rate` bits per slot, in the original coordinates: (P, P_prior), the steady-state
+    posterior and prior (A P Aᵀ + W) error covariances of the optimal virtual sensor (Tanaka et al. 2017).
+    Its measurement directions are the eigenvectors of P_prior^{-1/2} P P_prior^{-1/2} below 1."""
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    prob = cp.Problem(cp.Minimize(cp.trace(T1 @ P)), _lmis(cp, A1, P, Pi) + [-0.5 * cp.log_det(Pi) <= rate * LN2])
+    if _solve(prob, f" at R = {rate:g} bits per slot") is None:
+        raise ValueError(f"rate {rate:g}: infeasible (below the data-rate minimum)")
+    w, V = np.linalg.eigh(0.5 * (W + W.T))
+    Wh = (V * np.sqrt(w)) @ V.T
+    P0 = Wh @ (0.5 * (P.value + P.value.T)) @ Wh
+    return P0, A @ P0 @ A.T + W
+
+
+def min_rate(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, D: float) -> float:
+    """The dual form: least directed information (bits per slot) with tr(Θ P) ≤ D (inf if infeasible)."""
+    import cvxpy as cp
+
+    A1, T1, _ = _whiten(A, W, Theta)
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    prob = cp.Problem(cp.Minimize(-0.5 * cp.log_det(Pi) / LN2), _lmis(cp, A1, P, Pi) + [cp.trace(T1 @ P) <= D])
+    v = _solve(prob, f" at D = {D:g}")
+    return math.inf if v is None else max(v, 0.0)
+
+
+def scalar_rate_sdp(a: float, sigma2: float, theta: float, D: float) -> float:
+    """The scalar SDP built directly (no whitening): min ½ log₂(σ²/π) s.t. θp ≤ D, p ≤ a²p + σ²,
+    [[p − π, ap], [ap, a²p + σ²]] ⪰ 0. Its closed form is `scalar_rate_closed_form`."""
+    import cvxpy as cp
+
+    p, pi = cp.Variable(), cp.Variable()
+    M = cp.reshape(cp.hstack([p - pi, a * p, a * p, a * a * p + sigma2]), (2, 2), order="C")
+    cons = [p <= a * a * p + sigma2, M >> 0, theta * p <= D]
+    prob = cp.Problem(cp.Minimize(0.5 * (math.log(sigma2) - cp.log(pi)) / LN2), cons)
+    v = _solve(prob)
+    return math.inf if v is None else max(v, 0.0)
+
+
+def scalar_rate_closed_form(a: float, sigma2: float, theta: float, D: float) -> float:
+    """R(D) = max(0, ½ log₂(a² + σ²θ/D)) for x' = a x + u + w, w ~ N(0, σ²), cost θ·E(x − x̌)²."""
+    return max(0.0, 0.5 * math.log2(a * a + sigma2 * theta / D))
+
+
+def _steady(src: Any, regime: Any) -> dict:
+    """`src` itself if it is a `steady_state` result, else its steady state in `regime`."""
+    return src if isinstance(src, dict) and "W_tilde" in src else steady_state(src, regime)
+
+
+def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[float]:
+    """J_lb(R) = J_uc + min tr(Θ P) for each rate R (bits per slot over all sensors); inf if infeasible.
+
+    `src`: a Scenario, a tuple (plant, C, W) (see `steady_state`) or a `steady_state` result.
+    """
+    ss = _steady(src, regime)
+    return [ss["J_uc"] + v for v in rate_cost(ss["A_ctl"], ss["W_tilde"], ss["theta"], rates)]
+
+
+# ---------------------------------------------------------------- the other levels: L2 (est_mse), L1 (rec_mse)
+
+
+def estimation_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> tuple[float, list[float]]:
+    """L2's limit: (tr P / 8, the least est_mse E‖x − x̂‖²/8 at R bits per slot, for each R).
+
+    The construction above with the whole 8-d state in place of the controlled vehicle's block: the
+    fusion's error is the full filter's (tr P) plus its distance to the filter's estimate, whose process
+    x̂_t+1 = F x̂_t + … + w̃ has w̃ ~ N(0, P⁻ − P); the SDP with Θ = I/8 gives the least of the latter.
+    In the good regime a valid lower bound for the switching system, by the same argument as J_lb."""
+    ss = _steady(src, regime)
+    W = ss["P_pred"] - ss["P"]
+    base = float(np.trace(ss["P"])) / N_X
+    return base, [base + v for v in rate_cost(ss["F"], 0.5 * (W + W.T), np.eye(N_X) / N_X, rates)]
+
+
+def water_filling(lam: np.ndarray, R: float) -> float:
+    """Σ_i min(θ, λ_i) with Σ_i max(0, ½ log₂(λ_i / θ)) = R: the least E‖e − ê‖² of e ~ N(0, diag λ) that
+    any description of R bits allows (reverse water-filling, Cover & Thomas 10.3.3)."""
+    lam = np.sort(np.asarray(lam, dtype=float))[::-1]
+    if R <= 0:
+        return float(lam.sum())
+    for k in range(1, len(lam) + 1):  # the k largest get bits: θ = (Π λ_1..k)^(1/k) 2^(−2R/k)
+        theta = float(np.exp(np.mean(np.log(lam[:k])) - 2 * R * LN2 / k))
+        if theta <= lam[k - 1] and (k == len(lam) or theta > lam[k]):
+            return float(k * theta + lam[k:].sum())
+    raise AssertionError("water_filling: no water level")  # unreachable: k = n always qualifies
+
+
+def regime_mix(scn: Scenario) -> list[tuple[float, tuple[float, ...]]]:
+    """(long-run fraction of slots, σ² per sensor) of each noise configuration: every sensor's Markov chain
+    is at its stationary law (1/2, 1/2) from slot 0 on (`rng.noise_states`) and the chains are independent;
+    a schedule spends its segments' shares of slots."""
+    nz = scn.noise
+    if nz.model == "schedule":
+        total = sum(n for n, _ in nz.segments)
+        return [(n / total, tuple(nz.bad if b else nz.good for b in bad)) for n, bad in nz.segments]
+    S = scn.S
+    return [(0.5**S, tuple(nz.bad if (k >> s) & 1 else nz.good for s in range(S))) for k in range(2**S)]
+
+
+def reconstruction_bound(scn: Scenario, rates: Sequence[float]) -> list[float]:
+    """L1's limit: the least long-run rec_mse (E‖y − ŷ‖² over every sensor's elements) at R bits per slot.
+
+    Give the decoder every past observation of every sensor for free: y_t is then N(C x̂⁻_t, C P⁻_t Cᵀ + W_t)
+    and R bits describe it no better than reverse water-filling on that covariance's eigenvalues. P⁻_t is
+    at least the all-good steady state P⁻ (more noise never shrinks it), so a slot with noise W costs at
+    least `water_filling`(eig(C P⁻ Cᵀ + W), R); averaged over the noise configurations (`regime_mix`).
+    Valid for any code, distributed or not; a slot that sends nothing costs at least what R = 0 gives."""
+    ss = steady_state(scn, "good")
+    C, n = ss["C"], ss["C"].shape[0]
+    CPC = C @ ss["P_pred"] @ C.T
+    eigs = [(frac, np.linalg.eigvalsh(CPC + _resolve(scn, s2)[2])) for frac, s2 in regime_mix(scn)]
+    return [sum(frac * water_filling(lam, float(R)) for frac, lam in eigs) / n for R in rates]
+
+
+def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: np.ndarray,
+                  R: float) -> tuple[float | None, bool]:
+    """How many more bits than the bound a scheme needs for its cost: R − R_lb, where the bound's excess
+    over its own J_uc, J_lb(R_lb) − J_uc, equals the scheme's paired excess over uc; and whether that is
+    only a lower limit (the bound reaches the excess below the grid's least rate). None: indistinguishable
+    from uncompressed (excess at or below the bound's at the grid's top rate)."""
+    ex = J - J_uc_sim
+    if ex <= bound_excess[-1]:
+        return None, False
+    if ex >= bound_excess[0]:
+        return float(R - bound_R[0]), True
+    R_lb = float(np.interp(-ex, -bound_excess, bound_R))  # excess falls with R
+    return float(R - R_lb), False
+
+
+LEVELS = {  # level -> (what it bounds, the name of its R = ∞ column)
+    "L3": ("J_lb(R), the LQR cost", "J_uc"),
+    "L2": ("the estimation error est_mse = E‖x − x̂‖²/8", "tr(P)/8"),
+    "L1": ("the reconstruction error rec_mse = E‖y − ŷ‖²/N_y", "R=0"),
+}
+
+
+def format_bits_to_bound(row: dict, key: str = "bits_to_bound", nd: int = 1) -> str:
+    """A row's `bits_to_bound` result as a table cell: '-' (not rated), '≈ 0' (as good as uncompressed), '> x'
+    (only a lower limit: beyond the grid)."""
+    if key not in row:
+        return "-"
+    v = row[key]
+    return "≈ 0" if v is None else (f"> {v:.{nd}f}" if row[f"{key}_at_least"] else f"{v:.{nd}f}")
+
+
+def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: str = "L3") -> dict:
+    """The level's bound at each rate: per noise regime (see `regimes`) with what each one bounds for L3 and
+    L2; L1's one long-run row over the regime mix (`reconstruction_bound`), a valid lower bound."""
+    if level not in LEVELS:
+        raise ValueError(f"level {level!r}: expected one of {', '.join(LEVELS)}")
+    t0 = time.perf_counter()
+    rows = []
+    if level == "L1":
+        lb = reconstruction_bound(scn, [0.0, *rates])
+        rows.append({"regime": "long-run", "sigma2": [scn.noise.good, scn.noise.bad], "J_uc": lb[0], "J_lb": lb[1:],
+                     "meaning": "valid lower bound on the switching system's long-run rec_mse (every regime mix)"})
+    for name in regimes(scn) if level != "L1" else ():
+        ss = steady_state(scn, name)
+        uc, lb = (ss["J_uc"], lower_bound(ss, rates)) if level == "L3" else estimation_bound(ss, rates)
+        meaning = _meaning(name) if level == "L3" else _meaning(name).replace("cost", "est_mse")
+        rows.append({"regime": name, "sigma2": ss["sigma2"], "J_uc": uc, "J_lb": lb, "meaning": meaning})
+    return {"scenario": scn.name, "sensors": scn.S, "level": level, "rates": [float(r) for r in rates], "regimes": rows,
+            "solve_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def add_bound_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `bound` on the subparsers of `scc-net`; returns its parser."""
+    p = subparsers.add_parser("bound", help="steady-state lower bound of each level's error (L3: J_lb(R), the "
+                              "LQR cost) per noise regime", description=(
+        "Print J_uc (the uncompressed steady-state LQG cost, from the steady-state Kalman filter) and the "
+        "rate-cost lower bound J_lb(R) (Tanaka et al., TAC 2017/2018) at R bits per slot over all sensors, "
+        "with every observation at one encoder, for each noise regime: good (a valid lower bound for the "
+        "switching system), bad (its worst regime, not a lower bound) and, for a schedule, each segment. "
+        "--level L2 bounds the estimation error est_mse the same way (the SDP over the whole state); --level L1 "
+        "the reconstruction error rec_mse, one long-run row over the noise regimes' mix (reverse water-filling "
+        "on y's innovation covariance)."))
+    p.add_argument("--scenario", default="paper-multi", metavar="NAME|FILE",
+                   help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
+    p.add_argument("--rates", default=",".join(f"{r:g}" for r in DEFAULT_RATES), metavar="R1,R2,...",
+                   help="bits per slot over all sensors, comma-separated (default: %(default)s)")
+    p.add_argument("--level", default="L3", choices=tuple(LEVELS), help=(
+        "the semantic level whose error is bounded: L3 the LQR cost (default), L2 the estimation error "
+        "est_mse (the same SDP over the whole state), L1 the reconstruction error rec_mse (reverse "
+        "water-filling on the innovation, over the regime mix)"))
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    return p
+
+
+def _parse_rates(text: str) -> list[float]:
+    try:
+        rates = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        rates = []
+    if not rates or any(not (r > 0 and math.isfinite(r)) for r in rates):
+        raise ValueError(f"--rates {text!r}: expected comma-separated positive numbers of bits per slot")
+    return rates
+
+
+def _fmt(v: float) -> str:
+    return "inf" if math.isinf(v) else f"{v:.2f}"
+
+
+def format_table(res: dict) -> str:
+    rates, rows = res["rates"], res["regimes"]
+    what, base = LEVELS[res["level"]]
+    head = ["regime", "sigma2", base] + [f"R={r:g}" for r in rates]
+    body = [[r["regime"], ",".join(f"{v:g}" for v in r["sigma2"]), _fmt(r["J_uc"])] + [_fmt(v) for v in r["J_lb"]]
+            for r in rows]
+    w = [max(len(x[i]) for x in [head] + body) for i in range(len(head))]
+    line = lambda cells: "  ".join(c.ljust(w[0]) if i == 0 else c.rjust(w[i]) for i, c in enumerate(cells))
+    title = (f"{res['level']} lower bound, {res['scenario']}: {what} at R bits per slot over all {res['sensors']} "
+             f"sensor(s), every observation at one encoder (valid for distributed encoders); "
+             f"{base} from the steady-state Kalman filter")
+    out = [title, line(head)]
+    out += [line(b) for b in body]
+    out += [f"{r['regime']}: {r['meaning']}" for r in rows if not r["regime"].startswith("seg")]
+    if res["level"] == "L1":
+        out.append("L1's bound is the long-run one only: its target y carries the noise, so a regime alone "
+                   "bounds only its own slots")
+    if any(r["regime"].startswith("seg") for r in rows):
+        out.append(f"seg1..: {REGIME_MEANING['seg']}")
+    kind = "water-fillings" if res["level"] == "L1" else "SDPs"
+    out.append(f"({sum(len(r['J_lb']) for r in rows)} {kind} in {res['solve_s']:.2f} s)")
+    return "\n".join(out)
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    """`scc-net bound`: the table (or JSON, inf as null); 2 and one line on stderr on a bad argument."""
+    try:
+        rates = _parse_rates(args.rates)
+        res = bound_table(load(args.scenario), rates, args.level)
+    except (ScenarioError, ValueError, RuntimeError) as e:
+        print(f"scc-net: error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        for r in res["regimes"]:
+            r["J_lb"] = [None if math.isinf(v) else v for v in r["J_lb"]]
+        print(json.dumps(res), flush=True)
+    else:
+        print(format_table(res), flush=True)
+    return 0
