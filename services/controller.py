@@ -13,6 +13,7 @@ those it controlled on a prediction (`predicted`).
 from __future__ import annotations
 
 from scc_net.emulator import wire
+from scc_net.emulator.messages import Control, Estimate
 from scc_net.core.kalman import kf_predict_mean
 from scc_net.core.plant import mv
 from scc_net.emulator.service import Context, as_batch, serve
@@ -35,14 +36,14 @@ def setup(ctx: Context):
             got = await estimates.get(t, deadline=ctx.tick(t + 1 - PREDICT_MARGIN) if ctx.realtime else None)
             missed += got is None
             if got is not None:
-                x_hat = as_batch(wire.decode_floats(got[0], wire.T.ESTIMATE)[1][: x_des.shape[-1]])
+                x_hat = as_batch(Estimate.decode(got[0], ctx.sizes).x_hat)
             elif x_hat is not None:
                 x_hat = kf_predict_mean(x_hat, u, x_des_prev, sys_.m)
                 predicted += 1
                 ctx.node.put("controller/inputs", wire.encode_json(t, {"predicted": True}))
             if x_hat is not None:
                 u = control_law(sys_, x_hat, x_des)
-                ctx.node.put("controller/u", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))
+                ctx.node.put("controller/u", Control(t, u[0].numpy()).encode())
             x_des_prev, x_des = x_des, mv(sys_.m["A"], x_des)
         return {"missed": missed, "predicted": predicted}
 

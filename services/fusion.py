@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from scc_net.emulator import wire
+from scc_net.emulator.messages import Control, Decoded, Estimate, Grant, Noise
 from scc_net.emulator.fusion import FusionCentre
 from scc_net.core.sim import downlink_bits
 from scc_net.emulator.service import Context, needed_together, serve, warm_up
@@ -45,13 +46,13 @@ def setup(ctx: Context):
         down = 0.0  # downlink bits sent (scenario downlink)
         late, behind = 0, 0.0  # slots estimated after their end; the most seconds behind
         for t in range(spec.slots):
-            bad = wire.decode_flags((await noise_in.need(t, wait))[0], wire.T.NOISE)[1]
+            bad = Noise.decode((await noise_in.need(t, wait))[0], ctx.sizes).bad
             got = await grants.get(t, ctx.grant_deadline(t), late_ok=True)
             if got is None:
                 r = np.zeros(scn.S, dtype=np.int64)
                 node.put("fusion/inputs", wire.encode_json(t, {"grant": False}))
             else:
-                r = wire.decode_grant(got[0], scn.S)[1]
+                r = Grant.decode(got[0], ctx.sizes).r
             fc.begin(t, bad, r)
             took = []
             for s in range(scn.S):
@@ -60,12 +61,12 @@ def setup(ctx: Context):
                 got = fc.receive(s, cw, status)
                 if got is not None:
                     k, ok, y_hat = got
-                    node.put("fusion/decoded", wire.encode_floats(wire.T.DECODED, k, np.array([s, float(ok)]), y_hat))
+                    node.put("fusion/decoded", Decoded(k, s, bool(ok), y_hat).encode())
             x_hat, P, flags = fc.estimate()
-            node.put("fusion/estimate", wire.encode_floats(wire.T.ESTIMATE, t, x_hat, P, flags))
+            node.put("fusion/estimate", Estimate(t, x_hat, P, flags).encode())
             if ctx.realtime and (over := time.time() - ctx.tick(t + 1)) > 0:
                 late, behind = late + 1, max(behind, over)
-            u = wire.decode_floats((await applied.need(t, wait))[0], wire.T.CONTROL, fc.n_u)[1]
+            u = Control.decode((await applied.need(t, wait))[0], ctx.sizes).u
             fc.end(u)
             if scn.downlink:
                 node.put("fusion/downlink", wire.encode_downlink(t, bad, r, u, took))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 
 from scc_net.emulator import wire
+from scc_net.emulator.messages import Grant
 from scc_net.emulator.fusion import received
 from scc_net.core.rng import link_losses
 from scc_net.codecs.schemes import codecs_for
@@ -44,7 +45,7 @@ def setup(ctx: Context):
         for t in range(spec.slots):
             deadline = ctx.tick(t) + spec.deadline * spec.period if ctx.realtime else None
             got = await grants.get(t, deadline=ctx.grant_deadline(t))
-            r = wire.decode_grant(got[0], scn.S)[1] if got else [0] * scn.S
+            r = Grant.decode(got[0], ctx.sizes).r if got else [0] * scn.S
             if got is None:  # realtime: none in time, so nothing is admitted; said for `replay --verify`
                 node.put("link/inputs", wire.encode_json(t, {"grant": False}))
             for s, codec in enumerate(codecs):

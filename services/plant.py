@@ -12,10 +12,10 @@ from __future__ import annotations
 import asyncio
 import time
 
-import numpy as np
 import torch
 
 from scc_net.emulator import wire
+from scc_net.emulator.messages import Control, Noise, Observation, Truth
 from scc_net.core.plant import plant_step, stage_cost
 from scc_net.core.rng import draw_tapes
 from scc_net.emulator.service import Context, as_batch, serve
@@ -42,19 +42,19 @@ def setup(ctx: Context):
             noise = slot_noise(tapes, t)
             ys, _ = observe(sys_, x, noise)
             bad = noise.bad[0].numpy()
-            kept.put("plant/noise", wire.encode_flags(wire.T.NOISE, t, bad))
+            kept.put("plant/noise", Noise(t, bad).encode())
             for s, y in enumerate(ys):
-                node.put(f"plant/obs/{s}", wire.encode_obs(t, s, bool(bad[s]), y[0].numpy()))
+                node.put(f"plant/obs/{s}", Observation(t, s, bool(bad[s]), y[0].numpy()).encode())
             got = await controls.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
             if got is None:  # realtime: the control missed the slot; the vehicle coasts
-                u = torch.zeros(1, 2, dtype=torch.float64)
+                u = torch.zeros(1, ctx.sizes.n_u, dtype=torch.float64)
                 misses += 1
             else:
-                u = as_batch(wire.decode_floats(got[0], wire.T.CONTROL, 2)[1])
-            kept.put("plant/applied", wire.encode_floats(wire.T.CONTROL, t, u[0].numpy()))  # the actuator's word
+                u = as_batch(Control.decode(got[0], ctx.sizes).u)
+            kept.put("plant/applied", Control(t, u[0].numpy()).encode())  # the actuator's word
             cost = stage_cost(x, x_des, u, scn.q_goal, scn.r_goal)
-            node.put("plant/truth", wire.encode_floats(wire.T.TRUTH, t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(),
-                                                       np.array([float(cost[0]), float(got is None)])))
+            node.put("plant/truth", Truth(t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(), float(cost[0]),
+                                          got is None).encode())
             x, x_des = plant_step(x, x_des, u, noise.v, sys_.m)
         loop_s = time.time() - t_start
         node.put("plant/stats", wire.encode_json(spec.slots, {"control_misses": misses, "loop_s": loop_s,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from scc_net.emulator import wire
+from scc_net.emulator.messages import Estimate, Grant, Noise, Queue
 from scc_net.core.plant import mv
 from scc_net.core.policy import PolicyObs
 from scc_net.rate.assemble import build
@@ -25,22 +25,23 @@ def setup(ctx: Context):
     async def run() -> None:
         pst = policy.init_state(1)
         x0 = ctx.x0()
-        x_post, P_post, x_des = x0, scn.sigma0 * torch.eye(8, dtype=torch.float64).unsqueeze(0), x0.clone()
+        n_x = ctx.sizes.n_x
+        x_post, P_post, x_des = x0, scn.sigma0 * torch.eye(n_x, dtype=torch.float64).unsqueeze(0), x0.clone()
         V = torch.zeros(1, dtype=torch.float64)
         for t in range(spec.slots):
             if t > 0:
                 got = await estimates.get(t - 1, deadline=ctx.tick(t) if ctx.realtime else None)
                 if got is not None:
-                    est = wire.decode_floats(got[0], wire.T.ESTIMATE)[1]
-                    x_post, P_post = as_batch(est[:8]), torch.as_tensor(est[8:72]).reshape(1, 8, 8)
+                    est = Estimate.decode(got[0], ctx.sizes)
+                    x_post, P_post = as_batch(est.x_hat), torch.as_tensor(est.Sigma).unsqueeze(0)
             got = await noise_in.get(t, deadline=ctx.tick(t + 1) if ctx.realtime else None)
             bits = torch.zeros(1, scn.S)  # no grant: the sensors send nothing
             if got is not None:
-                bad = torch.as_tensor(wire.decode_flags(got[0], wire.T.NOISE)[1]).unsqueeze(0)
+                bad = torch.as_tensor(Noise.decode(got[0], ctx.sizes).bad).unsqueeze(0)
                 r, pst = policy.act(PolicyObs(t, bad, V, x_post, P_post, x_des), pst)
-                ctx.node.put("rate/grant", wire.encode_grant(t, r[0].numpy()))
+                ctx.node.put("rate/grant", Grant(t, r[0].numpy()).encode())
                 bits = torch.stack([c.bits(r[:, s]) for s, c in enumerate(sys_.codecs)], -1)
-            ctx.node.put("rate/queue", wire.encode_floats(wire.T.QUEUE, t, V.numpy()))
+            ctx.node.put("rate/queue", Queue(t, float(V[0])).encode())
             V = queue_step(V, bits, sys_.budget)
             x_des = mv(sys_.m["A"], x_des)
 

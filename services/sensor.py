@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from scc_net.emulator import wire
+from scc_net.emulator.messages import Grant, Observation
 from scc_net.emulator.fusion import FusionCentre
 from scc_net.core.rng import stream
 from scc_net.codecs.schemes import codec_for
@@ -104,7 +105,8 @@ def setup(ctx: Context):
                 state, sent, since = settle(sent, wire.decode_ack(ack[0])[2], since), None, []
             got, grant = await obs.get(t, deadline), await grants.get(t, deadline)
             if got is not None:
-                _, _, bad, y_t = wire.decode_obs(got[0])
+                obs_t = Observation.decode(got[0], ctx.sizes)
+                bad, y_t = obs_t.bad, obs_t.y
                 y, w = as_batch(y_t), torch.full((1, codec.n_y), var[bad], dtype=torch.float64)
             if fusion is not None:
                 if not caught_up or got is None or grant is None:
@@ -117,7 +119,7 @@ def setup(ctx: Context):
                 else:
                     since.append((y, w))
                 continue
-            r = int(wire.decode_grant(grant[0], scn.S)[1][s])
+            r = int(Grant.decode(grant[0], ctx.sizes).r[s])
             rt = torch.tensor([r])
             q, after = codec.encode(y, w, rt, state)
             if fusion is None:

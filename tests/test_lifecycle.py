@@ -26,6 +26,7 @@ from scc_net.emulator import wire
 from scc_net.cli.main import main
 from scc_net.record.recording import MAGIC
 from scc_net.core.scenario import dumps, load
+from scc_net.emulator.messages import Sizes
 from scc_net.emulator.service import Context, RunSpec
 from services import link
 
@@ -196,7 +197,7 @@ def test_a_lockstep_stall_names_the_service_waited_on(capsys, monkeypatch, tmp_p
 
 def _collected_slot(skip: str) -> emulator.Collected:
     """Two sensors, every message of slot 0 (as the services make them) except `skip`'s."""
-    c = emulator.Collected(2, [1, 1], [0, 0])
+    c = emulator.Collected(2, Sizes(8, 2, 2), [1, 1], [0, 0])
     cw = [wire.Codeword(0, s, 1, b"\x80") for s in range(2)]
     msgs = {"plant/obs/0": wire.encode_obs(0, 0, False, [1.0]), "plant/obs/1": wire.encode_obs(0, 1, False, [1.0]),
             "rate/grant": wire.encode_grant(0, [1, 1]),

@@ -29,6 +29,7 @@ from scc_net.record import recording
 from scc_net.record import replay
 from scc_net.emulator import wire
 from scc_net.emulator.service import History, Inbox
+from scc_net.emulator.messages import Sizes
 from scc_net.emulator.shim import Once
 
 from .conftest import FakeNode
@@ -50,7 +51,7 @@ def runs(tmp_path_factory) -> dict:
 
 @pytest.mark.parametrize("name", ["fusion", "link", "sensor-0"])
 def test_after_a_4_s_stall_the_loop_comes_back_to_its_fault_free_level(runs, name):
-    (_, base, _), (m, path, at) = runs[None], runs[name]
+    (_, base, _), (_, path, at) = runs[None], runs[name]
     assert 38 <= at <= 44, at
     base_cost, base_err = slot_series(base)
     cost, err = slot_series(path)
@@ -146,7 +147,7 @@ def _truth(t: int, cost: float) -> bytes:
 
 def test_a_truth_sent_again_after_later_slots_still_counts_in_realtime():
     """A plant back from a stop publishes again what its lapsed session lost, after later slots."""
-    c = emulator.Collected(8, [1], [0], realtime=True)
+    c = emulator.Collected(8, Sizes(8, 2, 1), [1], [0], realtime=True)
     for t in (0, 1, 3, 4, 5, 6, 7):
         emulator._ingest(c, "scc/run/plant/truth", _truth(t, 1.0))
     emulator._ingest(c, "scc/run/plant/truth", _truth(2, 1.0))
@@ -154,7 +155,7 @@ def test_a_truth_sent_again_after_later_slots_still_counts_in_realtime():
 
 
 def test_a_link_message_sent_again_is_counted_once_in_the_run_and_in_verify():
-    c = emulator.Collected(4, [1], [0], realtime=True)
+    c = emulator.Collected(4, Sizes(8, 2, 1), [1], [0], realtime=True)
     rx = [wire.encode_rx(wire.Codeword(t, 0, 3, b"\xe0"), wire.RxStatus.ADMITTED, t) for t in range(4)]
     for t in (0, 2, 3, 1, 2, 3):  # 1 lost live, then sent again with 2 and 3
         emulator._ingest(c, "scc/run/link/rx/0", rx[t])

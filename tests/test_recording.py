@@ -23,6 +23,7 @@ from scc_net.emulator import wire
 from scc_net.core.scenario import load, parse
 from scc_net.cli.main import main
 from scc_net.emulator.launcher import _ingest, collector
+from scc_net.emulator.messages import Sizes
 from scc_net.emulator.service import Context, RunSpec, service_names
 from scc_net.emulator.transport import Node
 
@@ -31,6 +32,7 @@ from services import recorder
 from .conftest import RECORDED_SLOTS, FakeNode, copy_recording, kill_run
 
 SLOTS = RECORDED_SLOTS
+SIZES = Sizes.of(load("paper-multi"))
 
 
 @pytest.fixture
@@ -65,7 +67,7 @@ def test_round_trip_codewords_and_metrics(run):
                 for r in rec.topic("link/rx/") if r.body["status"] == "ADMITTED"}
     assert len(admitted) == 4 * SLOTS and admitted == sent  # every admitted codeword, bit-exact
     for r in rec.records:  # the JSON fields and the stored wire bytes agree
-        assert recording.to_json(r.topic, r.raw, 4) == r.body
+        assert recording.to_json(r.topic, r.raw, rec.sizes) == r.body
     m = replay.info(rec)["metrics"]
     for k in ("lqr_cost", "est_mse", "rec_mse", "codewords_sha256", "bits_per_sensor"):
         assert m[k] == run[k]
@@ -91,7 +93,7 @@ def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
             if ch.topic == topic and body["slot"] == slot:
                 raw = bytearray(base64.b64decode(body["wire"]))
                 raw[-1] ^= 0x80  # the 1-bit codeword's only payload bit
-                body = recording.to_json(topic, bytes(raw), 4)
+                body = recording.to_json(topic, bytes(raw), SIZES)
                 data = json.dumps(body).encode()
             write(ch.id, msg, data)
 

@@ -18,7 +18,7 @@ from scc_net.cli.main import main
 from .conftest import copy_recording
 
 SAMPLE = recording.SAMPLES / "paper-multi-dpcm-b6.mcap"
-S = recording.read(SAMPLE).n_sensors
+SIZES = recording.read(SAMPLE).sizes
 FLOATS = {"fusion/estimate": wire.T.ESTIMATE, "fusion/decoded": wire.T.DECODED, "controller/u": wire.T.CONTROL}
 
 
@@ -27,7 +27,7 @@ def _nudged(topic: str, data: bytes, rel: float) -> bytes:
     and sent flag of a decoded ŷ, nor the estimate's which-sensors-counted flags)."""
     slot, v = wire.decode_floats(data, FLOATS[topic])
     v = v.copy()
-    part = {"fusion/decoded": slice(2, None), "fusion/estimate": slice(0, v.size - S)}.get(topic, slice(None))
+    part = {"fusion/decoded": slice(2, None), "fusion/estimate": slice(0, v.size - SIZES.S)}.get(topic, slice(None))
     v[part] *= 1 + rel
     return wire.encode_floats(FLOATS[topic], slot, v)
 
@@ -42,7 +42,7 @@ def _copy(tmp_path: Path, change, name: str = "copy.mcap", metadata: dict | None
             if raw is None:
                 write(ch.id, msg)
             else:
-                write(ch.id, msg, json.dumps(recording.to_json(ch.topic, raw, S)).encode())
+                write(ch.id, msg, json.dumps(recording.to_json(ch.topic, raw, SIZES)).encode())
     return dst
 
 

@@ -15,6 +15,7 @@ from scc_net.emulator import wire
 from scc_net.emulator.launcher import _ingest, collector
 from scc_net.core.scenario import load
 from scc_net.record.recording import SCHEMAS, schema_of, to_json
+from scc_net.emulator.messages import Sizes
 from scc_net.emulator.service import Inbox
 from scc_net.emulator.shim import admit
 
@@ -68,7 +69,7 @@ def test_shim_counts_anything_and_never_raises(data, t, granted, truncate):
 @example(data=wire.encode_floats(wire.T.DECODED, 0, [float("inf"), 1.0]), topic="fusion/decoded").via("by hand")
 @example(data=wire.encode_floats(wire.T.TRUTH, 0, [1.0]), topic="plant/truth").via("by hand")
 def test_recorder_and_launcher_take_anything(data, topic):
-    body = to_json(topic, data, S)  # the recorder's conversion
+    body = to_json(topic, data, Sizes.of(MULTI))  # the recorder's conversion
     assert schema_of(topic) in SCHEMAS and isinstance(body["slot"], int) and "wire" in body
     _ingest(collector(MULTI, 10), f"scc/run/{topic}", data)  # the launcher's
 

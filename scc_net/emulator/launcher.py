@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from scc_net.emulator import security
+from scc_net.emulator import dataflow, messages, security
 from scc_net.emulator import wire
 from scc_net.core.scenario import Scenario
 from scc_net.emulator.service import RunSpec, service_names
@@ -59,31 +59,30 @@ def new_run_id(scheme: str, seed: int) -> str:
 
 def commands(spec_path: Path, n_sensors: int, record: bool, keys: Path) -> dict[str, list[str]]:
     """Each service's command line; `keys`: the folder of the run's credentials (`security.issue`)."""
-    py = [sys.executable, "-m"]
-    cmds = {"plant": py + ["services.plant"], "link": py + ["services.link"], "fusion": py + ["services.fusion"],
-            "controller": py + ["services.controller"], "rate_agent": py + ["services.rate_agent"]}
-    for s in range(n_sensors):
-        cmds[f"sensor-{s}"] = py + ["services.sensor", "--sensor", str(s)]
-    if record:
-        cmds["recorder"] = py + ["services.recorder"]
-    return {k: v + ["--spec", str(spec_path), "--credentials", str(keys / f"{k}.json")] for k, v in cmds.items()}
+    cmds = {}
+    for name in dataflow.node_names(n_sensors, record):
+        svc = dataflow.service(name)
+        own = ["--sensor", name.rsplit("-", 1)[1]] if svc.per_sensor else []
+        cmds[name] = [sys.executable, "-m", svc.module, *own, "--spec", str(spec_path),
+                      "--credentials", str(keys / f"{name}.json")]
+    return cmds
 
 
 REPORTERS = {"link", "plant", "fusion"}  # services that send their counters after their last slot
 # The recorder's counters come once its file holds the whole run: the launcher stops nothing before.
-RECORDER = "recorder"
+RECORDER = dataflow.RECORDER
 
 
 @dataclass
 class _Slot:
     """One slot's pieces, held only until the slot is folded into the sums."""
 
-    truth: np.ndarray | None = None  # x (8) and the stage cost
+    truth: messages.Truth | None = None
     x_hat: np.ndarray | None = None
     obs: dict[int, np.ndarray] = field(default_factory=dict)
     tx: dict[int, bytes] = field(default_factory=dict)  # payloads of the codewords as sent (b"" if malformed)
     rx: dict[int, tuple[int, wire.RxStatus]] = field(default_factory=dict)  # bits, status
-    decoded: dict[int, np.ndarray] = field(default_factory=dict)  # [sent, ŷ...]
+    decoded: dict[int, messages.Decoded] = field(default_factory=dict)
     grant: bool = False  # seen, only to name the service a stalled run waits on
     u: bool = False
 
@@ -101,6 +100,7 @@ class Collected:
     """
 
     slots: int
+    sizes: messages.Sizes
     n_y: list[int]  # per sensor
     delays: list[int]  # per sensor, in slots: slot t of sensor s is decoded iff t + delay < slots
     realtime: bool = False
@@ -172,14 +172,14 @@ class Collected:
         t = self.folded
         p = self.pending.pop(t, None) or _Slot()
         if p.truth is not None:  # the cost is the plant's, whether or not the fusion's estimate came
-            self.cost += float(p.truth[8])
+            self.cost += p.truth.cost
         if p.truth is not None and p.x_hat is not None:
-            x, x_hat = torch.as_tensor(p.truth[:8]).unsqueeze(0), torch.as_tensor(p.x_hat).unsqueeze(0)
+            x, x_hat = torch.as_tensor(p.truth.x).unsqueeze(0), torch.as_tensor(p.x_hat).unsqueeze(0)
             y_hats, ys = [], []
             for s in range(self.S):
                 d = p.decoded.get(s)  # never decoded (still in flight at the end): ŷ = 0
-                sent = d is not None and d[0] > 0
-                y_hats.append(torch.as_tensor(d[1:] if sent else np.zeros(self.n_y[s])).unsqueeze(0))
+                sent = d is not None and d.sent
+                y_hats.append(torch.as_tensor(d.y_hat if sent else np.zeros(self.n_y[s])).unsqueeze(0))
                 ys.append(torch.as_tensor(p.obs.get(s, np.zeros(self.n_y[s]))).unsqueeze(0))
             e, r = slot_errors(x, x_hat, ys, y_hats)
             self.est, self.rec, self.n_est = self.est + e, self.rec + r, self.n_est + 1
@@ -208,62 +208,87 @@ def _ingest(c: Collected, key: str, data: bytes) -> None:
     """Take one message into `c` and fold what it completes; anything malformed, or for a slot outside the
     run, is ignored."""
     topic = key.split("/", 2)[2]
-    S = c.S
+    kind = dataflow.message_type(topic)
     try:
-        if topic == "plant/truth":
-            slot, v = wire.decode_floats(data, wire.T.TRUTH, 20)
-            if p := c.slot(slot):
-                p.truth = np.append(v[:8], v[18])
-                p.u = p.u or v[19] > 0  # the control missed the slot and the vehicle coasted: none will count
-                c.last_truth = max(c.last_truth, slot)
-        elif topic == "rate/grant":
-            if p := c.slot(wire.decode_grant(data, S)[0]):
-                p.grant = True
-        elif topic == "controller/u":
-            if p := c.slot(wire.decode_floats(data, wire.T.CONTROL, 2)[0]):
-                p.u = True
-        elif topic == "fusion/estimate":
-            slot, v = wire.decode_floats(data, wire.T.ESTIMATE, 72 + S)
-            if p := c.slot(slot):
-                p.x_hat = v[:8]
-        elif topic.startswith("plant/obs/"):
-            slot, s, _, y = wire.decode_obs(data)
-            if s < S and len(y) == c.n_y[s] and (p := c.slot(slot)):
-                p.obs[s] = y
-        elif topic.startswith("sensor/") and topic.endswith("/tx"):
-            s = int(topic.split("/")[1])
-            if s >= S:
-                return
-            try:
-                cw = wire.decode_codeword(data)
-            except wire.WireError:
-                cw = None  # garbage sends no codeword
-            # A sensor sends one message per slot, in order: place it by arrival (garbage names no slot),
-            # but in realtime by its slot, as a sensor skips the slots it heard nothing for in time.
-            slot = c.tx_seen[s]
-            if c.realtime and cw is not None and slot <= cw.slot < c.slots:
-                slot = cw.slot
-            c.tx_seen[s] = slot + 1
-            if p := c.slot(slot):
-                p.tx[s] = cw.payload if cw is not None and cw.slot == slot else b""
-        elif topic.startswith("link/rx/"):
-            cw, status, _ = wire.decode_rx(data)
-            if cw.sensor < S and 0 <= cw.slot < c.slots:  # NO_SLOT is outside the run
-                c.count_bits(cw, status)
-            if cw.sensor < S and (p := c.slot(cw.slot)):
-                p.rx[cw.sensor] = (cw.bits, status)
-        elif topic == "fusion/decoded":
-            slot, v = wire.decode_floats(data, wire.T.DECODED)
-            s = int(v[0]) if len(v) >= 2 and 0 <= v[0] < S else None
-            if s is not None and len(v) == 2 + c.n_y[s] and (p := c.slot(slot)):
-                p.decoded[s] = v[1:]
-        elif topic.endswith("/stats"):
-            c.stats[topic.split("/")[0]] = wire.decode_json(data)[1]
-        elif topic.endswith("/health"):
-            c.health[service_of(topic.removesuffix("/health"))] = wire.decode_json(data)[1]
+        msg = kind.decode(data, c.sizes)
     except (wire.WireError, ValueError):
-        pass  # the launcher only observes; the link counts malformed traffic
+        if kind is messages.Sent:
+            _take_codeword(c, topic, None)  # garbage sends no codeword, but takes its sensor's slot
+            c.fold_ready()
+        return  # the launcher only observes; the link counts malformed traffic
+    take = _TAKE.get(kind)
+    if take is not None:
+        take(c, topic, msg)
     c.fold_ready()
+
+
+def _take_truth(c: Collected, topic: str, msg: messages.Truth) -> None:
+    if p := c.slot(msg.slot):
+        p.truth = msg
+        p.u = p.u or msg.control_missed  # the vehicle coasted: no control will count
+        c.last_truth = max(c.last_truth, msg.slot)
+
+
+def _take_grant(c: Collected, topic: str, msg: messages.Grant) -> None:
+    if p := c.slot(msg.slot):
+        p.grant = True
+
+
+def _take_control(c: Collected, topic: str, msg: messages.Control) -> None:
+    if topic == "controller/u" and (p := c.slot(msg.slot)):
+        p.u = True
+
+
+def _take_estimate(c: Collected, topic: str, msg: messages.Estimate) -> None:
+    if p := c.slot(msg.slot):
+        p.x_hat = msg.x_hat
+
+
+def _take_observation(c: Collected, topic: str, msg: messages.Observation) -> None:
+    s = msg.sensor
+    if s < c.S and len(msg.y) == c.n_y[s] and (p := c.slot(msg.slot)):
+        p.obs[s] = msg.y
+
+
+def _take_codeword(c: Collected, topic: str, msg: messages.Sent | None) -> None:
+    s = dataflow.sensor_of(topic)
+    if s is None or s >= c.S:
+        return
+    cw = msg.codeword if msg is not None else None
+    # A sensor sends one message per slot, in order: place it by arrival (garbage names no slot),
+    # but in realtime by its slot, as a sensor skips the slots it heard nothing for in time.
+    slot = c.tx_seen[s]
+    if c.realtime and cw is not None and slot <= cw.slot < c.slots:
+        slot = cw.slot
+    c.tx_seen[s] = slot + 1
+    if p := c.slot(slot):
+        p.tx[s] = cw.payload if cw is not None and cw.slot == slot else b""
+
+
+def _take_rx(c: Collected, topic: str, msg: messages.Rx) -> None:
+    cw, status = msg.codeword, msg.status
+    if cw.sensor < c.S and 0 <= cw.slot < c.slots:  # NO_SLOT is outside the run
+        c.count_bits(cw, status)
+    if cw.sensor < c.S and (p := c.slot(cw.slot)):
+        p.rx[cw.sensor] = (cw.bits, status)
+
+
+def _take_decoded(c: Collected, topic: str, msg: messages.Decoded) -> None:
+    if len(msg.y_hat) == c.n_y[msg.sensor] and (p := c.slot(msg.slot)):
+        p.decoded[msg.sensor] = msg
+
+
+def _take_json(c: Collected, topic: str, msg: messages.Json) -> None:
+    tree, _, leaf = topic.rpartition("/")
+    if leaf == "stats":
+        c.stats[tree.split("/")[0]] = msg.body
+    elif leaf == "health":
+        c.health[dataflow.node_of(tree)] = msg.body
+
+
+_TAKE = {messages.Truth: _take_truth, messages.Grant: _take_grant, messages.Control: _take_control,
+         messages.Estimate: _take_estimate, messages.Observation: _take_observation, messages.Sent: _take_codeword,
+         messages.Rx: _take_rx, messages.Decoded: _take_decoded, messages.Json: _take_json}
 
 
 # Bits that count against the budget: what the shim let onto the link (a codeword the link then
@@ -273,13 +298,9 @@ SPENT = (wire.RxStatus.ADMITTED, wire.RxStatus.TRUNCATED, wire.RxStatus.LOST, wi
 
 def collector(scn: Scenario, slots: int, realtime: bool = False, recorded: bool = False) -> Collected:
     """The launcher's reduction of a run; a `recorded` run is complete only once the recorder has it all too."""
-    return Collected(slots, [sen.n_y for sen in scn.sensors], [sen.link.delay for sen in scn.sensors], realtime,
+    return Collected(slots, messages.Sizes.of(scn), [sen.n_y for sen in scn.sensors],
+                     [sen.link.delay for sen in scn.sensors], realtime,
                      frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS), frozenset(service_names(scn.S)))
-
-
-def service_of(prefix: str) -> str:
-    """The service that publishes under a topic prefix (`sensor/3` -> sensor-3, `rate` -> rate_agent)."""
-    return {"rate": "rate_agent"}.get(prefix, prefix.replace("/", "-"))
 
 
 def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:

@@ -23,7 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-LAUNCHER = "launcher"
+from scc_net.emulator import dataflow
+from scc_net.emulator.dataflow import LAUNCHER
+
 DICTIONARY = "users"  # the router's user:password file, next to the services' files
 
 
@@ -32,12 +34,10 @@ class CredentialsError(ValueError):
 
 
 def topics(name: str) -> list[str]:
-    """The key expressions (under the run's prefix) service `name` publishes on: its own topic tree."""
-    if name.startswith("sensor-"):
-        return [f"sensor/{name[7:]}/**"]
-    own = {"plant": "plant/**", "link": "link/**", "fusion": "fusion/**", "controller": "controller/**",
-           "rate_agent": "rate/**", "recorder": "recorder/**", LAUNCHER: "ctl"}
-    return [own[name]]
+    """The key expressions (under the run's prefix) service `name` publishes on: its own topic tree
+    (`dataflow`)."""
+    tree = dataflow.own_tree(name)
+    return [tree if name == LAUNCHER else f"{tree}/**"]
 
 
 @dataclass(frozen=True)

@@ -25,10 +25,11 @@ from typing import Any, Awaitable, Callable
 
 import torch
 
-from scc_net.emulator import wire
+from scc_net.emulator import dataflow, wire
+from scc_net.emulator.messages import Sizes
 from scc_net.core.rng import initial_state
 from scc_net.core.scenario import Scenario, parse
-from scc_net.emulator.security import Credentials, CredentialsError, load, topics
+from scc_net.emulator.security import Credentials, CredentialsError, load
 from scc_net.emulator.transport import Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
@@ -86,8 +87,8 @@ class RunSpec:
 
 
 def service_names(n_sensors: int, record: bool = False) -> list[str]:
-    names = ["plant", *[f"sensor-{s}" for s in range(n_sensors)], "link", "fusion", "controller", "rate_agent"]
-    return names + ["recorder"] if record else names
+    """Every node of a run (`dataflow.node_names`)."""
+    return dataflow.node_names(n_sensors, record)
 
 
 def needed_together(*inboxes: "Inbox") -> None:
@@ -208,6 +209,7 @@ class Context:
     t0: float = 0.0  # realtime: wall-clock start of slot 0
 
     history: "History | None" = None
+    _sizes: Sizes | None = None
 
     def inbox(self, suffix: str) -> Inbox:
         """Slot-ordered messages of `suffix`; the reader may ask their publisher to send them again."""
@@ -218,6 +220,13 @@ class Context:
         (a decoder's codewords, its acknowledgements): it sends them again when a reader asks."""
         self.history = History(self.node, prefixes)
         return self.history
+
+    @property
+    def sizes(self) -> Sizes:
+        """The message sizes of this run's scenario."""
+        if self._sizes is None:
+            self._sizes = Sizes.of(self.scn)
+        return self._sizes
 
     @property
     def need_timeout(self) -> float | None:
@@ -247,8 +256,8 @@ Setup = Callable[["Context"], Callable[[], Awaitable[None]]]
 
 
 def own_prefix(name: str) -> str:
-    """The topic tree service `name` publishes under (`security.topics`), without its `/**`."""
-    return topics(name)[0].removesuffix("/**")
+    """The topic tree service `name` publishes under (`dataflow.own_tree`)."""
+    return dataflow.own_tree(name)
 
 
 class History:

@@ -29,10 +29,11 @@ import sys
 import threading
 from pathlib import Path
 
+from scc_net.emulator.dataflow import SERVICES
+
 # What the services import; the zygote loads these once before it forks.
 PRELOAD = ("torch", "numpy", "scipy.linalg", "control", "zenoh", "scc_net.emulator.service", "scc_net.codecs.schemes",
-           "services.plant", "services.sensor", "services.link", "services.fusion", "services.controller",
-           "services.rate_agent", "services.recorder")
+           *(svc.module for svc in SERVICES))
 
 
 class Zygote:

@@ -17,6 +17,7 @@ import json
 import os
 import platform
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -27,7 +28,9 @@ from mcap.writer import MCAP0_MAGIC as MAGIC
 from mcap.writer import CompressionType, Writer
 
 from scc_net import __version__
-from scc_net.emulator import wire
+from scc_net.core.scenario import parse
+from scc_net.emulator import dataflow, wire
+from scc_net.emulator.messages import Sent, Sizes
 from scc_net.core.provenance import machine
 
 PROFILE = "scc-net"
@@ -80,75 +83,24 @@ SCHEMAS: dict[str, dict] = {
 
 
 def schema_of(topic: str) -> str:
-    """The schema name of a topic (relative to scc/<run-id>/)."""
-    fixed = {"plant/truth": "scc.Truth", "plant/noise": "scc.Noise", "rate/grant": "scc.Grant",
-             "rate/queue": "scc.Queue", "fusion/estimate": "scc.Estimate", "fusion/decoded": "scc.Decoded",
-             "controller/u": "scc.Control", "plant/applied": "scc.Control", "fusion/downlink": "scc.Downlink"}
-    if topic in fixed:
-        return fixed[topic]
-    if topic.startswith("plant/obs/"):
-        return "scc.Observation"
-    if topic.startswith("sensor/") and topic.endswith("/tx"):
-        return "scc.Codeword"
-    if topic.startswith("link/rx/"):
-        return "scc.Rx"
-    if topic.startswith("link/ack/"):
-        return "scc.Ack"
-    return "scc.Json"
+    """The schema name of a topic (relative to scc/<run-id>/): its message type's (`dataflow`)."""
+    return dataflow.message_type(topic).schema
 
 
-def to_json(topic: str, data: bytes, n_sensors: int) -> dict:
+def to_json(topic: str, data: bytes, sizes: Sizes) -> dict:
     """The JSON body of one message; a message that does not parse keeps its bytes and says so."""
-    kind = schema_of(topic)
+    kind = dataflow.message_type(topic)
     out: dict[str, Any] = {"wire": base64.b64encode(data).decode()}
+    if kind is Sent:
+        out["sensor"] = dataflow.sensor_of(topic)
     try:
-        if kind == "scc.Truth":
-            out["slot"], v = wire.decode_floats(data, wire.T.TRUTH)
-            out.update(x=v[:8].tolist(), x_des=v[8:16].tolist(), u=v[16:18].tolist(), cost=float(v[18]),
-                       control_missed=bool(v[19]))
-        elif kind == "scc.Noise":
-            out["slot"], bad = wire.decode_flags(data, wire.T.NOISE)
-            out["bad"] = bad.tolist()
-        elif kind == "scc.Observation":
-            out["slot"], s, bad, y = wire.decode_obs(data)
-            out.update(sensor=s, bad=bad, y=y.tolist())
-        elif kind == "scc.Grant":
-            out["slot"], r = wire.decode_grant(data, n_sensors)
-            out["r"] = r.tolist()
-        elif kind == "scc.Queue":
-            out["slot"], v = wire.decode_floats(data, wire.T.QUEUE, 1)
-            out["V"] = float(v[0])
-        elif kind == "scc.Codeword":
-            out["sensor"] = int(topic.split("/")[1])
-            try:
-                cw = wire.decode_codeword(data)
-                out.update(slot=cw.slot, bits=cw.bits, payload=base64.b64encode(cw.payload).decode(), malformed=False)
-            except wire.WireError:
-                out.update(slot=-1, bits=0, payload="", malformed=True)
-        elif kind == "scc.Rx":
-            cw, status, delivered = wire.decode_rx(data)
-            out.update(slot=delivered, sensor=cw.sensor, origin_slot=-1 if cw.slot == wire.NO_SLOT else cw.slot,
-                       bits=cw.bits, status=status.name, payload=base64.b64encode(cw.payload).decode())
-        elif kind == "scc.Ack":
-            out["slot"], s, rate = wire.decode_ack(data)
-            out.update(sensor=s, rate=rate)
-        elif kind == "scc.Downlink":
-            out["slot"], bad, r, u, rx = wire.decode_downlink(data, n_sensors)
-            out.update(bad=bad.tolist(), r=r.tolist(), u=u.tolist(), status=[st.name for _, st in rx])
-        elif kind == "scc.Estimate":
-            out["slot"], v = wire.decode_floats(data, wire.T.ESTIMATE)
-            out.update(x_hat=v[:8].tolist(), Sigma=v[8:72].reshape(8, 8).tolist(), sent=(v[72:] > 0).tolist())
-        elif kind == "scc.Decoded":
-            out["slot"], v = wire.decode_floats(data, wire.T.DECODED)
-            out.update(sensor=int(v[0]), sent=bool(v[1]), y_hat=v[2:].tolist())
-        elif kind == "scc.Control":
-            out["slot"], v = wire.decode_floats(data, wire.T.CONTROL, 2)
-            out["u"] = v.tolist()
-        else:
-            out["slot"], out["body"] = wire.decode_json(data)
+        out.update(kind.decode(data, sizes).to_json())
     except (wire.WireError, ValueError, IndexError, OverflowError):  # OverflowError: int(inf)
-        out.setdefault("slot", -1)
-        out["malformed"] = True
+        if kind is Sent:  # a sensor's garbage: no slot, no bits
+            out.update(slot=-1, bits=0, payload="", malformed=True)
+        else:
+            out.setdefault("slot", -1)
+            out["malformed"] = True
     return out
 
 
@@ -160,7 +112,7 @@ class Recorder:
         self.f = open(path, "wb")  # Writer.flush() at every slot end pushes the chunk to the OS
         self.w = Writer(self.f, compression=CompressionType.ZSTD)
         self.w.start(profile=PROFILE, library=f"scc-net {__version__}")
-        self.n_sensors = len(spec["scenario"]["sensors"])
+        self.sizes = Sizes.of(parse(spec["scenario"]))
         self.schemas = {name: self.w.register_schema(name, "jsonschema", json.dumps(s).encode())
                         for name, s in SCHEMAS.items()}
         self.channels: dict[str, int] = {}
@@ -180,7 +132,7 @@ class Recorder:
         if ch is None:
             ch = self.channels[topic] = self.w.register_channel(
                 topic=topic, message_encoding="json", schema_id=self.schemas[schema_of(topic)])
-        body = to_json(topic, data, self.n_sensors)
+        body = to_json(topic, data, self.sizes)
         self.w.add_message(ch, log_time=int(log_time * 1e9), data=json.dumps(body).encode(),
                            publish_time=int(publish_time * 1e9), sequence=self.count)
         self.count += 1
@@ -230,6 +182,10 @@ class Recording:
     @property
     def n_sensors(self) -> int:
         return len(self.spec["scenario"]["sensors"])
+
+    @cached_property
+    def sizes(self) -> Sizes:
+        return Sizes.of(parse(self.spec["scenario"]))
 
     def series(self) -> dict[str, np.ndarray]:
         """Per-slot arrays over the complete slots: x, x_des, u, cost, x_hat, Sigma, bad, r, V,

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from scc_net.emulator import security
-from scc_net.emulator import wire
+from scc_net.emulator import dataflow, wire
+from scc_net.emulator.messages import Decoded, Sizes
 from scc_net.emulator.launcher import _ingest, collector, summarize
 from scc_net.emulator.fusion import FusionCentre, received
 from scc_net.core.plant import mv
@@ -181,7 +182,7 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
     checks = _Checks(exact, rtol)
     shim = _Shim(spec, scn, fc.sys.codecs, checks)
     held: dict[int, dict[str, bytes]] = {}  # slot -> topic (link/rx/<s> by delivery slot) -> wire bytes
-    decoded: dict[tuple[int, int], np.ndarray] = {}  # (origin slot, sensor) -> [s, sent, ŷ...]
+    decoded: dict[tuple[int, int], Decoded] = {}  # (origin slot, sensor) -> what the fusion published
     link_stats = None
     checked = 0
     x_des = x0.clone()
@@ -192,11 +193,17 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
     base = {"plant/noise", "fusion/estimate", *(f"link/rx/{s}" for s in range(S)),
             *(("plant/applied", "plant/truth") if applied else ("rate/grant", "controller/u"))}
 
+    sizes = Sizes.of(scn)
+
+    def dec(by: dict[str, bytes], topic: str):
+        """The typed message of `topic` in a slot's record."""
+        return dataflow.message_type(topic).decode(by[topic], sizes)
+
     def coasted(by: dict[str, bytes]) -> bool:
-        return applied and wire.decode_floats(by["plant/truth"], wire.T.TRUTH)[1][19] > 0
+        return applied and dec(by, "plant/truth").control_missed
 
     def no_grant(by: dict[str, bytes]) -> bool:
-        return "fusion/inputs" in by and not wire.decode_json(by["fusion/inputs"])[1].get("grant", True)
+        return "fusion/inputs" in by and not dec(by, "fusion/inputs").body.get("grant", True)
 
     def ready(by: dict[str, bytes]) -> bool:
         """All of a slot's messages are in: a grant unless the fusion went without, a control unless it missed
@@ -211,43 +218,43 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             checks.fail(f"slot {t}: no {', '.join(missing)} in the record")
             return
         if "rate/grant" in by:
-            r = wire.decode_grant(by["rate/grant"], S)[1]
+            r = dec(by, "rate/grant").r
         elif no_grant(by):  # the fusion waited for it to the end of the next slot, then took r = 0
             r = np.zeros(S, dtype=np.int64)
         else:
             checks.fail(f"slot {t}: no rate/grant in the record")
             return
-        fc.begin(t, wire.decode_flags(by["plant/noise"], wire.T.NOISE)[1], r)
+        fc.begin(t, dec(by, "plant/noise").bad, r)
         for s in range(S):
-            cw, status, _ = wire.decode_rx(by[f"link/rx/{s}"])
+            rx = dec(by, f"link/rx/{s}")
+            cw, status = rx.codeword, rx.status
             if cw.slot != wire.NO_SLOT:
                 shim.check(s, cw, status)
             got = fc.receive(s, cw, status)
             if got is not None:
                 k, ok, y_hat = got
                 want = decoded.pop((k, s), None)
-                checks.same(f"slot {k}: sensor {s} decoded", (s, ok), None if want is None else (int(want[0]), bool(want[1])))
-                checks.close(f"slot {k}: ŷ of sensor {s}", y_hat, None if want is None else want[2:])
+                checks.same(f"slot {k}: sensor {s} decoded", (s, ok), None if want is None else (want.sensor, want.sent))
+                checks.close(f"slot {k}: ŷ of sensor {s}", y_hat, None if want is None else want.y_hat)
         x_hat, P, flags = fc.estimate()
-        n = x_hat.size
-        est = wire.decode_floats(by["fusion/estimate"], wire.T.ESTIMATE)[1]
-        checks.close(f"slot {t}: x̂", x_hat, est[:n])
-        checks.close(f"slot {t}: Σ", P.reshape(-1), est[n : n + n * n])
-        checks.same(f"slot {t}: sensors counted", flags.tolist(), est[n + n * n :].tolist())
+        est = dec(by, "fusion/estimate")
+        checks.close(f"slot {t}: x̂", x_hat, est.x_hat)
+        checks.close(f"slot {t}: Σ", P.reshape(-1), est.Sigma.reshape(-1))
+        checks.same(f"slot {t}: sensors counted", flags.tolist(), est.counted.tolist())
         u_ctl = None
         if "controller/inputs" in by:  # no estimate in time: the controller predicted from what it had
             ctl_x = kf_predict_mean(ctl_x, ctl_u, x_des_prev, ctl.m)
         else:
             ctl_x = torch.as_tensor(x_hat).unsqueeze(0)
         if "controller/u" in by:
-            u_ctl = wire.decode_floats(by["controller/u"], wire.T.CONTROL, fc.n_u)[1]
+            u_ctl = dec(by, "controller/u").u
             checks.close(f"slot {t}: u", control_law(ctl, ctl_x, x_des)[0].numpy(), u_ctl)
             ctl_u = torch.as_tensor(u_ctl).unsqueeze(0)
         elif not coasted(by):
             checks.fail(f"slot {t}: no controller/u in the record, and the plant did not coast")
         u_act = u_ctl
         if applied:  # the control as sent, or nothing where it missed the slot: copied, so exact
-            u_act = wire.decode_floats(by["plant/applied"], wire.T.CONTROL, fc.n_u)[1]
+            u_act = dec(by, "plant/applied").u
             want = np.zeros(fc.n_u) if coasted(by) else u_ctl
             checks.same(f"slot {t}: control the plant applied", u_act.tolist(), want.tolist())
         fc.end(u_act)
@@ -265,7 +272,7 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
         if not checked <= slot < spec.slots:
             continue
         if r.topic == "fusion/decoded":
-            decoded[(slot, r.body["sensor"])] = wire.decode_floats(r.raw, wire.T.DECODED)[1]
+            decoded[(slot, r.body["sensor"])] = Decoded.decode(r.raw, sizes)
         elif r.topic in ("rate/grant", "link/inputs") or r.topic.startswith(("sensor/", "link/ack/")):
             shim.take(r.topic, slot, r.raw)
         if r.topic in topics:

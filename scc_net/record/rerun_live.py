@@ -3,12 +3,15 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from scc_net.record.rerun_convert import (APP_ID, RunInfo, blueprint, log, log_properties, log_static, plane_bounds, positions)
 from scc_net.record.rerun_server import NATIVE_GRPC_PORT, WebServer, grpc_url, spawn_native
+
+if TYPE_CHECKING:
+    from scc_net.emulator.messages import Truth
 
 
 class LiveView:
@@ -31,6 +34,11 @@ class LiveView:
         import rerun as rr
 
         self.run = RunInfo.from_spec(spec, scenario)
+        from scc_net.core.scenario import parse
+        from scc_net.emulator.messages import Sizes
+
+        d = spec if isinstance(spec, dict) else vars(spec)
+        self.sizes = Sizes.of(scenario if scenario is not None else parse(d["scenario"]))
         self.mode = mode
         self.server: WebServer | None = None
         self.url: str | None = None
@@ -67,22 +75,17 @@ class LiveView:
         log_properties(self.rec, spec if isinstance(spec, dict) else vars(spec))
         log_static(self.rec, self.run)
 
-    def log_slot(self, t: int, truth: np.ndarray | None, estimate: np.ndarray | None = None, grant: np.ndarray | None = None,
+    def log_slot(self, t: int, truth: "Truth | None", x_hat: np.ndarray | None = None, grant: np.ndarray | None = None,
                  rx_bits: np.ndarray | None = None, V: float | None = None, bad: np.ndarray | None = None) -> None:
-        """Log slot t. truth: the plant's TRUTH vector (x[0:8], x_des[8:16], u, cost[18], ...) or just
-        x (8,) with x_des/cost missing; estimate: fusion's ESTIMATE vector (x_hat first 8); grant: r per
+        """Log slot t. truth: the plant's `messages.Truth`; x_hat: the fusion's estimate (n_x,); grant: r per
         sensor (S,); rx_bits: bits the link admitted per sensor for origin slot t (S,); V: the
         virtual queue; bad: noise state per sensor (S,). Anything None is left out."""
-        truth = None if truth is None else np.asarray(truth, dtype=np.float64).ravel()
         pieces: dict[str, Any] = {}
         if truth is not None:
-            pieces["x"] = truth[:8][None]
-            if truth.size >= 16:
-                pieces["x_des"] = truth[8:16][None]
-            if truth.size >= 19:
-                pieces["cost"] = truth[18:19]
-        if estimate is not None:
-            pieces["x_hat"] = np.asarray(estimate, dtype=np.float64).ravel()[:8][None]
+            pieces["x"], pieces["x_des"] = truth.x[None], truth.x_des[None]
+            pieces["cost"] = np.array([truth.cost])
+        if x_hat is not None:
+            pieces["x_hat"] = np.asarray(x_hat, dtype=np.float64)[None]
         if grant is not None:
             pieces["bits_granted"] = self.run.granted_bits(np.asarray(grant).reshape(1, -1))
         if rx_bits is not None:
@@ -123,33 +126,31 @@ class LiveView:
     def on_message(self, topic: str, data: bytes) -> None:
         """Feed every message the launcher hears (topic relative to scc/<run-id>/, or the full key):
         slots are logged once their truth and estimate are in; late pieces at their own slot."""
-        from scc_net.emulator import wire
+        from scc_net.emulator import dataflow, messages, wire
 
         if topic.startswith("scc/"):
             topic = topic.split("/", 2)[2]
-        S = self.run.S
+        kind = dataflow.message_type(topic)
+        if kind not in (messages.Truth, messages.Estimate, messages.Grant, messages.Queue, messages.Noise, messages.Rx):
+            return
         try:
-            if topic == "plant/truth":
-                t, v = wire.decode_floats(data, wire.T.TRUTH)
-                self._piece(t, "truth", v)
-            elif topic == "fusion/estimate":
-                t, v = wire.decode_floats(data, wire.T.ESTIMATE)
-                self._piece(t, "estimate", v)
-            elif topic == "rate/grant":
-                t, r = wire.decode_grant(data, S)
-                self._piece(t, "grant", r)
-            elif topic == "rate/queue":
-                t, v = wire.decode_floats(data, wire.T.QUEUE, 1)
-                self._piece(t, "V", float(v[0]))
-            elif topic == "plant/noise":
-                t, bad = wire.decode_flags(data, wire.T.NOISE)
-                self._piece(t, "bad", bad)
-            elif topic.startswith("link/rx/"):
-                cw, status, _ = wire.decode_rx(data)
-                if cw.slot != wire.NO_SLOT and status.name in ("ADMITTED", "TRUNCATED", "LOST", "IN_FLIGHT"):
-                    self._rx(cw.slot, cw.sensor, cw.bits)
+            msg = kind.decode(data, self.sizes)
         except (wire.WireError, ValueError, IndexError):
-            pass  # malformed traffic is the link's business
+            return  # malformed traffic is the link's business
+        if isinstance(msg, messages.Truth):
+            self._piece(msg.slot, "truth", msg)
+        elif isinstance(msg, messages.Estimate):
+            self._piece(msg.slot, "estimate", msg.x_hat)
+        elif isinstance(msg, messages.Grant):
+            self._piece(msg.slot, "grant", msg.r)
+        elif isinstance(msg, messages.Queue):
+            self._piece(msg.slot, "V", msg.V)
+        elif isinstance(msg, messages.Noise):
+            self._piece(msg.slot, "bad", msg.bad)
+        else:
+            cw = msg.codeword
+            if cw.slot != wire.NO_SLOT and msg.status.name in ("ADMITTED", "TRUNCATED", "LOST", "IN_FLIGHT"):
+                self._rx(cw.slot, cw.sensor, cw.bits)
 
     def _piece(self, t: int, name: str, value) -> None:
         if t in self._done:
