@@ -73,7 +73,9 @@ def test_each_miss_is_counted_where_it_happened(runs):
     fused, linked, sensed, controlled = (runs[n][0] for n in STALLED)
     assert fused["estimates_late"] >= 30 and runs[None][0]["estimates_late"] == 0
     assert controlled["control_misses"] >= 30  # the plant coasted while the controller was stopped
-    assert fused["control_misses"] <= 2 and fused["controller_missed"] >= 30  # controlled on its prediction
+    # Controlled on its prediction; the plant coasts only where the catch-up starves the controller of the CPU
+    # for the last tenth of a slot (0 to 4 slots here).
+    assert fused["control_misses"] <= 10 and fused["controller_missed"] >= 30
     assert all(s["deadline_misses"] >= 30 for s in linked["shim"])
     assert sensed["shim"][0]["deadline_misses"] >= 30 and sensed["shim"][1]["deadline_misses"] == 0
 

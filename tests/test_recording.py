@@ -62,7 +62,8 @@ def test_file_is_standard_mcap_with_json_schemas(run):
 def test_round_trip_codewords_and_metrics(run):
     rec = recording.read(run["recording"])
     assert rec.truncated is None and rec.complete_slots == SLOTS
-    sent = {(r.body["slot"], r.body["sensor"]): base64.b64decode(r.body["payload"]) for r in rec.topic("sensor/")}
+    sent = {(r.body["slot"], r.body["sensor"]): base64.b64decode(r.body["payload"]) for r in rec.topic("sensor/")
+            if r.topic.endswith("/tx")}
     admitted = {(r.body["origin_slot"], r.body["sensor"]): base64.b64decode(r.body["payload"])
                 for r in rec.topic("link/rx/") if r.body["status"] == "ADMITTED"}
     assert len(admitted) == 4 * SLOTS and admitted == sent  # every admitted codeword, bit-exact
@@ -158,7 +159,7 @@ def test_replay_feeds_a_new_fusion(run, tmp_path):
 
 async def _replay_and_listen(rec, ep, keys) -> dict[int, bytes]:
     task = asyncio.get_running_loop().run_in_executor(None, lambda: replay.replay(
-        rec, speed=0, topics=["plant/noise", "rate/grant", "link/rx", "controller/u"], listen=[ep],
+        rec, speed=0, topics=["plant/noise", "rate/grant", "link/rx", "plant/applied"], listen=[ep],
         wait_for=["fusion", "recorder"], credentials=keys))
     run_id = rec.spec["run_id"]  # the test listens as the recorder would, with its credentials
     listener = Node(run_id, "recorder", security.load(keys / "recorder.json", run_id), connect=[ep])

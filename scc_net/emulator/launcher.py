@@ -387,7 +387,8 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
                         raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no message for "
                                            f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}") from None
                     continue
-                last = time.time()
+                if not key.endswith("/resend"):  # a reader asking again is no progress of the run
+                    last = time.time()
                 n = col.folded
                 _ingest(col, key, data)
                 if live is not None:
