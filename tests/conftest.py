@@ -34,13 +34,14 @@ def recorded_run(tmp_path_factory) -> dict:
     return json.loads(buf.getvalue())
 
 
-README = Path(__file__).parents[1] / "README.md"
+EXTENDING = Path(__file__).parents[1] / "docs" / "extending.md"
 
 
-def readme_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
-    """The README's `<!-- tag -->` python block as an importable `module` in tmp_path (also for subprocesses)."""
-    code = re.search(rf"<!-- {tag} -->\n```python\n(.*?)```\n<!-- /{tag} -->", README.read_text(), re.S)
-    assert code, f"README lost its {tag} example"
+def doc_module(tmp_path: Path, monkeypatch, tag: str, module: str) -> None:
+    """docs/extending.md's `<!-- tag -->` python block as an importable `module` in tmp_path (also for
+    subprocesses)."""
+    code = re.search(rf"<!-- {tag} -->\n```python\n(.*?)```\n<!-- /{tag} -->", EXTENDING.read_text(), re.S)
+    assert code, f"docs/extending.md lost its {tag} example"
     (tmp_path / f"{module}.py").write_text(code.group(1))
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
@@ -51,7 +52,8 @@ class FakeNode:
     """Just enough of `transport.Node` for a service's body or an `Inbox`: a queue per subscribed suffix,
     puts recorded."""
 
-    def __init__(self) -> None:
+    def __init__(self, name: str = "link") -> None:
+        self.name = name  # the service it stands in for: its reader asks again under that service's tree
         self.queues: dict[str, asyncio.Queue] = {}
         self.sent: list[tuple[str, bytes]] = []
 

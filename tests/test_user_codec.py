@@ -1,4 +1,4 @@
-"""A user's own codec class (`--scheme package.module:ClassName`): the README's example runs in sim and in the
+"""A user's own codec class (`--scheme package.module:ClassName`): docs/extending.md's example runs in sim and in the
 emulator with the same codewords, and bad names are refused by name."""
 from __future__ import annotations
 
@@ -9,17 +9,17 @@ import pytest
 
 from scc_net.core.scenario import load
 from scc_net.codecs.schemes import codecs_for
-from tests.conftest import cli_json, readme_module
+from tests.conftest import cli_json, doc_module
 
 
 @pytest.fixture
 def user_module(tmp_path, monkeypatch):
-    readme_module(tmp_path, monkeypatch, "user-codec", "my_codecs")
+    doc_module(tmp_path, monkeypatch, "user-codec", "my_codecs")
     yield "my_codecs:Deviation"
     sys.modules.pop("my_codecs", None)
 
 
-def test_readme_codec_in_sim_and_emulator(capsys, tmp_path, user_module):
+def test_doc_codec_in_sim_and_emulator(capsys, tmp_path, user_module):
     args = ["--scenario", "paper-multi", "--scheme", user_module, "--budget", "8", "--slots", "20", "--seed", "3"]
     ref = cli_json(capsys, "sim", *args, "--episodes", "1")
     emu = cli_json(capsys, "run", *args, "--mode", "lockstep", "--out", str(tmp_path / "runs"))

@@ -1,4 +1,4 @@
-"""A user's own rate policy (`--policy package.module:ClassName`): the README's example runs in sim and in the
+"""A user's own rate policy (`--policy package.module:ClassName`): docs/extending.md's example runs in sim and in the
 emulator's rate_agent service with the same codewords, meets its budget, and bad names are refused by name."""
 from __future__ import annotations
 
@@ -9,17 +9,17 @@ import pytest
 
 from scc_net.rate.assemble import resolve_policy
 from scc_net.core.scenario import load
-from tests.conftest import cli_json, readme_module
+from tests.conftest import cli_json, doc_module
 
 
 @pytest.fixture
 def user_module(tmp_path, monkeypatch):
-    readme_module(tmp_path, monkeypatch, "user-policy", "my_policies")
+    doc_module(tmp_path, monkeypatch, "user-policy", "my_policies")
     yield "my_policies:GoodFirst"
     sys.modules.pop("my_policies", None)
 
 
-def test_readme_policy_in_sim_and_emulator(capsys, tmp_path, user_module):
+def test_doc_policy_in_sim_and_emulator(capsys, tmp_path, user_module):
     args = ["--scenario", "paper-multi", "--policy", user_module, "--budget", "4", "--slots", "30", "--seed", "2"]
     ref = cli_json(capsys, "sim", *args, "--episodes", "1")
     emu = cli_json(capsys, "run", *args, "--mode", "lockstep", "--out", str(tmp_path / "runs"))
