@@ -255,6 +255,8 @@ def _take_codeword(c: Collected, topic: str, msg: messages.Sent | None) -> None:
     if s is None or s >= c.S:
         return
     cw = msg.codeword if msg is not None else None
+    if cw is not None and cw.slot < c.tx_seen[s]:
+        return  # a copy a sensor back from a stop published again
     # A sensor sends one message per slot, in order: place it by arrival (garbage names no slot),
     # but in realtime by its slot, as a sensor skips the slots it heard nothing for in time.
     slot = c.tx_seen[s]
@@ -407,7 +409,8 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     out = summarize(col, spec.seed)
     if silent := sorted((REPORTERS - set(col.stats)) | (col.services - set(col.health))):
         out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
-    if stalls := stalled(col.health, spec.period if spec.mode == "realtime" else 0.0):
+    # Realtime only: there a stop costs deadlines; a lockstep run waits for whoever is slow, and loses nothing.
+    if spec.mode == "realtime" and (stalls := stalled(col.health, spec.period)):
         out["stalls"] = stalls
     out["estimates_late"] = col.stats.get("fusion", {}).get("late_slots")
     out["controller_missed"] = col.health.get("controller", {}).get("missed")
