@@ -11,7 +11,8 @@ import argparse
 import json
 import time
 
-from scc_net.cli.main import _parser, run_sim
+from scc_net.cli.main import _parser
+from scc_net.cli.simulate import run_sim
 
 
 def main() -> None:

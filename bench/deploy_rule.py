@@ -1,7 +1,7 @@
 """How a deployed agent realises its policy: `python bench/deploy_rule.py [--episodes 64] [--seed 0]`.
 
 `PPOPolicy` grants each sensor its policy's mean rate E_π[r], error-diffused. This runs shipped
-agents' weights, ungated (the gate, `ppo.gate_budgets`, decides where a deployed agent runs at
+agents' weights, ungated (the gate, `gate_agent.gate_budgets`, decides where a deployed agent runs at
 all; this measures what its weights do), at the budgets where they departed most from their
 classical teacher, once so and once realising the policy's mode wherever it holds at least half
 the probability (`sharp_mode`), and prints each one's paired difference to its teacher on its
@@ -18,7 +18,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from scc_net.rate.assemble import build  # noqa: E402
-from scc_net.rate.ppo import level_loss  # noqa: E402
+from scc_net.core.levels import episode_loss  # noqa: E402
 from scc_net.core.scenario import load  # noqa: E402
 from scc_net.core.sim import evaluate  # noqa: E402
 
@@ -41,12 +41,12 @@ def main() -> None:
     print("| agent | R | metric | agent − teacher (mean rate: the deployment rule, ungated) | agent − teacher (mode where sharp) |\n"
           "|---|---|---|---|---|")
     for agent, scheme, teacher, R, level in CASES:
-        ref = level_loss(evaluate(*build(scn, scheme, teacher, budget=R), a.episodes, a.seed), level)
+        ref = episode_loss(level, evaluate(*build(scn, scheme, teacher, budget=R), a.episodes, a.seed))
         cells = []
         for sharp in (False, True):
             sys_, pol = build(scn, scheme, agent, budget=R)
             pol.on, pol.sharp_mode = None, sharp  # the weights everywhere: no gate
-            d = level_loss(evaluate(sys_, pol, a.episodes, a.seed), level) - ref
+            d = episode_loss(level, evaluate(sys_, pol, a.episodes, a.seed)) - ref
             cells.append(f"{float(d.mean()):+.4g} ± {float(d.std()) / math.sqrt(len(d)):.2g}")
         print(f"| {agent} (teacher {teacher}) | {R:g} | {METRIC[level]} | {cells[0]} | {cells[1]} |", flush=True)
 

@@ -21,6 +21,7 @@ from gymnasium.vector import SyncVectorEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from scc_net.rate import ppo  # noqa: E402
+from scc_net.rate.registry import agent_name  # noqa: E402
 from scc_net.rate.envs import RateEnv, RateVectorEnv  # noqa: E402
 from scc_net.codecs.models import DEFAULT_MODELS  # noqa: E402
 
@@ -58,7 +59,7 @@ def main() -> None:
             # PPO alone (no cloning first), over dpcm
             cfg = ppo.PPOConfig(level=level, episodes=a.ppo_episodes, eval_every=10**9, init="none", codecs="dpcm")
             out = Path(f"/tmp/scc-net-bench-rl-{level}")
-            (out / "paper-multi" / ppo.agent_name(level, "dpcm", "none") / "agent.ckpt").unlink(missing_ok=True)
+            (out / "paper-multi" / agent_name(level, "dpcm", "none") / "agent.ckpt").unlink(missing_ok=True)
             t0 = time.perf_counter()
             ppo.train_rate(cfg, out, progress=False)
             per = (time.perf_counter() - t0) / a.ppo_episodes  # includes one held-out evaluation

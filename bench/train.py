@@ -23,7 +23,7 @@ from scc_net.codecs import models  # noqa: E402
 from scc_net.codecs.learned import LearnedCodec  # noqa: E402
 from scc_net.core.scenario import load  # noqa: E402
 from scc_net.study.shipped import KA_BATCH, L3_BATCH  # noqa: E402
-from scc_net.study.train import collect, group_rates, level_loss, training_scenario, y_scale  # noqa: E402
+from scc_net.study.losses import collect, group_rates, level_loss, training_scenario, y_scale  # noqa: E402
 
 WINDOW = 100
 

@@ -1,4 +1,4 @@
-"""Steady-state rate-cost lower bound (scc_net.core.bound, issue 7)."""
+"""Steady-state rate-cost lower bound (scc_net.core.bound)."""
 from __future__ import annotations
 
 import argparse
@@ -14,6 +14,32 @@ from scc_net.core import scenario
 from scc_net.core.plant import Plant
 
 C8 = np.random.default_rng(0).uniform(-0.2, 0.2, (8, 8))
+
+
+# Two other routes to the scalar rate-distortion function, to check `bound`'s against.
+def min_rate(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, D: float) -> float:
+    """The dual form: least directed information (bits per slot) with tr(Θ P) ≤ D (inf if infeasible)."""
+    import cvxpy as cp
+
+    A1, T1, _ = bound._whiten(A, W, Theta)
+    n = A1.shape[0]
+    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    prob = cp.Problem(cp.Minimize(-0.5 * cp.log_det(Pi) / bound.LN2), bound._lmis(cp, A1, P, Pi) + [cp.trace(T1 @ P) <= D])
+    v = bound._solve(prob, f" at D = {D:g}")
+    return math.inf if v is None else max(v, 0.0)
+
+
+def scalar_rate_sdp(a: float, sigma2: float, theta: float, D: float) -> float:
+    """The scalar SDP built directly (no whitening): min ½ log₂(σ²/π) s.t. θp ≤ D, p ≤ a²p + σ²,
+    [[p − π, ap], [ap, a²p + σ²]] ⪰ 0. Its closed form is `scalar_rate_closed_form`."""
+    import cvxpy as cp
+
+    p, pi = cp.Variable(), cp.Variable()
+    M = cp.reshape(cp.hstack([p - pi, a * p, a * p, a * a * p + sigma2]), (2, 2), order="C")
+    cons = [p <= a * a * p + sigma2, M >> 0, theta * p <= D]
+    prob = cp.Problem(cp.Minimize(0.5 * (math.log(sigma2) - cp.log(pi)) / bound.LN2), cons)
+    v = bound._solve(prob)
+    return math.inf if v is None else max(v, 0.0)
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +72,8 @@ def test_scalar_closed_form(D):
     """R(D) = ½ log₂(a² + σ²θ/D) for a = 1.2, σ² = 1, θ = 2: the scalar SDP built directly and the general one."""
     a, s2, th = 1.2, 1.0, 2.0
     R = bound.scalar_rate_closed_form(a, s2, th, D)
-    assert bound.scalar_rate_sdp(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
-    assert bound.min_rate(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
+    assert scalar_rate_sdp(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
+    assert min_rate(a, s2, th, D) == pytest.approx(R, rel=1e-6, abs=1e-7)
     # the inverse, through the whitened rate_cost: D(R) = σ²θ / (4^R − a²)
     assert bound.rate_cost(a, s2, th, [R])[0] == pytest.approx(D, rel=1e-5)
 
@@ -55,7 +81,7 @@ def test_scalar_closed_form(D):
 def test_scalar_edges():
     # stable a: zero rate costs the open-loop error variance σ²θ/(1 − a²); R(D) clips at 0
     assert bound.rate_cost(0.5, 1.0, 2.0, [0.0])[0] == pytest.approx(2.0 / 0.75, rel=1e-6)
-    assert bound.scalar_rate_sdp(0.5, 1.0, 2.0, 10.0) == pytest.approx(0.0, abs=1e-6)
+    assert scalar_rate_sdp(0.5, 1.0, 2.0, 10.0) == pytest.approx(0.0, abs=1e-6)
     # unstable a: below log₂|a| no finite cost (data-rate theorem)
     assert bound.rate_cost(1.2, 1.0, 2.0, [0.99 * math.log2(1.2)]) == [math.inf]
     with pytest.raises(ValueError):
@@ -132,7 +158,7 @@ def test_bound_lies_below_every_codec(r):
     cost of every compressed scheme, classical and shipped learned, at R = 3 r bits per slot."""
     import torch
 
-    from scc_net.codecs.models import LEARNED_SCHEMES
+    from scc_net.codecs.registry import LEARNED
     from scc_net.core.rng import draw_tapes
     from scc_net.rate.assemble import build
     from scc_net.core.sim import rollout
@@ -145,7 +171,7 @@ def test_bound_lies_below_every_codec(r):
     rec_lb = bound.reconstruction_bound(scn, [R])[0]
     T = 200  # of the preset's 500: the loop settles within tens of slots, and the margin is 30 % at the least
     tapes = draw_tapes(scn, 11, 2, T)
-    for scheme in ("pca", "dpcm", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2") + LEARNED_SCHEMES:
+    for scheme in ("pca", "dpcm", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2") + LEARNED:
         sys_, pol = build(scn, scheme, rate=r)
         ro = rollout(sys_, pol, tapes, T, hash_codewords=False)
         assert float(ro.bits.sum(-1).mean()) == R

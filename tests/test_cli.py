@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from scc_net.codecs import classical
+from scc_net.codecs import registry
 from scc_net.core import scenario
 from scc_net.cli.main import main
 
@@ -29,7 +29,7 @@ def _sim(capsys, *extra, preset="paper-single", scheme="dpcm", slots="20", episo
 
 
 @pytest.mark.parametrize("preset", scenario.PRESETS)
-@pytest.mark.parametrize("scheme", classical.SCHEMES)
+@pytest.mark.parametrize("scheme", registry.CLASSICAL)
 def test_sim_every_scheme_json(capsys, preset, scheme):
     m = _sim(capsys, *RATE[preset], preset=preset, scheme=scheme)
     for k in KEYS:

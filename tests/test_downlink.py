@@ -1,4 +1,4 @@
-"""The scenario's downlink (issue 13, item 3): dpcm codes against the fusion's own prior, so the multi-sensor
+"""The scenario's downlink: dpcm codes against the fusion's own prior, so the multi-sensor
 fusion is exactly a centralized Kalman filter fed the sensors' quantized projections."""
 from __future__ import annotations
 

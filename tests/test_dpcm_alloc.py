@@ -1,4 +1,4 @@
-"""`dpcm-alloc` (issue 13, item 3): dpcm whose slot of N_z r bits is split over its best directions by their
+"""`dpcm-alloc`: dpcm whose slot of N_z r bits is split over its best directions by their
 weights, not r bits to each of the top N_z. Its allocation, its wire and its rate model."""
 from __future__ import annotations
 

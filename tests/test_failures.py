@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from scc_net.cli import main as cli
+from scc_net.cli.output import emit
 from scc_net.core import scenario
 from scc_net.cli.main import main
 
@@ -73,7 +73,7 @@ def test_bad_fault_is_refused(capsys, tmp_path, fault):
 
 
 def test_json_output_is_always_json(capsys):
-    cli._emit({"lqr_cost": math.nan, "nested": {"v": [1.0, -math.inf]}, "ok": True}, True)
+    emit({"lqr_cost": math.nan, "nested": {"v": [1.0, -math.inf]}, "ok": True}, True)
     out = capsys.readouterr().out
 
     def no_constants(name: str):

@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from scc_net.codecs import models
+from scc_net.codecs import models, registry
 from scc_net.codecs.classical import make_codec
 from scc_net.codecs.kalman_aided import KalmanAided
 from scc_net.codecs.learned import LearnedCodec
@@ -17,8 +17,10 @@ from scc_net.rate.policies import Equal
 from scc_net.core.rng import draw_tapes
 from scc_net.core.scenario import load
 from scc_net.core.sim import System, observe, reset, rollout, sha256_codewords, slot_noise, step
-from scc_net.rate.gate import GATE_SEED
-from scc_net.study.train import GATE_SEMS, loop_loss, random_rates, regate, training_scenario
+from scc_net.core.seeds import GATE_SEED
+from scc_net.rate.gate import GATE_SEMS
+from scc_net.study.gate_codec import regate
+from scc_net.study.losses import loop_loss, random_rates, training_scenario
 
 torch.set_num_threads(1)
 
@@ -75,10 +77,10 @@ def test_a_gate_that_is_off_is_the_skip_path_at_that_rate():
 
 def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
     """A held-out gain that is noise (the corrected mean is lower, but by less than 2 standard errors of the
-    paired difference) leaves the rate's corrections off, where the old rule `corrected < skip path` took it;
+    paired difference) leaves the rate's corrections off, which the rule `corrected < skip path` would take;
     a clear gain switches them on. Per-episode losses are constructed: skip path ~ 100 ± 10, and per rate a
     paired difference of a chosen mean plus noise of standard deviation exactly 1 (SEM 1/6 on 36 episodes)."""
-    from scc_net.study import train
+    from scc_net.study import gate_codec
     E = 36
     gen = torch.Generator().manual_seed(0)
     skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)
@@ -92,14 +94,14 @@ def test_the_gate_takes_only_a_significant_paired_gain(monkeypatch):
         assert episodes == E and bool((r == rate).all()) and seed == GATE_SEED  # the gate's own episodes
         return skip - (mean_gain[rate] + noise) if codec.active[rate] else skip.clone()
 
-    monkeypatch.setattr(train, "episode_losses", losses)
+    monkeypatch.setattr(gate_codec, "episode_losses", losses)
     scn = load("paper-single")
     codec = KalmanAided(make_codec("sdp-dpcm", scn, 0))
-    gate = train.gate_rates(codec, "L3", scn, E)
+    gate = gate_codec.gate_rates(codec, "L3", scn, E)
     for r, g in gate.items():
         assert g["gain"] == pytest.approx(mean_gain[int(r)])
         assert g["gain_sem"] == pytest.approx(1 / 6)
-        assert g["corrected"] < g["skip_path"] or mean_gain[int(r)] <= 0  # the old rule would take 2, 5 and 6
+        assert g["corrected"] < g["skip_path"] or mean_gain[int(r)] <= 0  # `corrected < skip path` would take 2, 5 and 6
         assert g["on"] == want_on[int(r)] == bool(codec.active[int(r)]), r
 
 
@@ -154,7 +156,7 @@ def test_closed_loop_training_step_lowers_its_own_loss(level, arch):
     scn = training_scenario(load("paper-single"), 0)
     # Spoiled by heads of std 0.2: at 0.5 the many 1-2-bit coefficients of the dpcm-alloc skip paths (L1, L2)
     # flip so often that 8 steps of a rough, straight-through landscape prove little either way.
-    codec = _perturbed(KalmanAided(make_codec(models.skip_scheme(scn, level), scn, 0), recurrent=models.ARCHS[arch]),
+    codec = _perturbed(KalmanAided(make_codec(models.skip_scheme(scn, level), scn, 0), recurrent=registry.ARCHS[arch]),
                        std=0.2)
     r = random_rates(16, torch.Generator().manual_seed(0))
     loss = lambda: loop_loss(level, codec, scn, 5, 16, 30, r, burn_in=10)  # noqa: E731
@@ -176,7 +178,7 @@ def test_training_ships_its_best_heldout_weights(tmp_path):
     from pathlib import Path
 
     from scc_net.study.train import TrainConfig, train_codec
-    text = (Path(__file__).parents[1] / "scc_net/presets/paper-single.toml").read_text()
+    text = (Path(__file__).parents[1] / "scc_net/core/presets/paper-single.toml").read_text()
     short = tmp_path / "short.toml"
     short.write_text(text.replace("slots = 500", "slots = 60").replace('name = "paper-single"', 'name = "short"'))
     cfg = TrainConfig(scenario=str(short), sensor=0, arch="kgru", level="L3", steps=4, batch=16, slots=30,
@@ -225,7 +227,7 @@ def test_a_kgru_started_from_a_kae_is_that_kae_bit_for_bit(tmp_path):
                                                   dtype=torch.float64))
     assert _run(scn, [kgru], Fixed(1, 1), tapes, 60)[0] != ref[0]
 
-    text = (Path(__file__).parents[1] / "scc_net/presets/paper-single.toml").read_text()
+    text = (Path(__file__).parents[1] / "scc_net/core/presets/paper-single.toml").read_text()
     short = tmp_path / "short.toml"
     short.write_text(text.replace("slots = 500", "slots = 40").replace('name = "paper-single"', 'name = "short"'))
     common = dict(scenario=str(short), sensor=0, level="L2", batch=8, slots=20, eval_every=1, heldout=6,
@@ -287,7 +289,7 @@ def test_the_gate_at_one_bit_weighs_the_time_shared_rates_too(monkeypatch, gain_
     """A codec trained at 0.5 bit per element (one bit every other slot) uses r = 1's corrections there too, so
     r = 1's gate pools both schedules; a gain at 0.5 switches it on where r = 1 alone shows none, but not where
     r = 1 alone loses significantly (−0.5 = 3 SEM): one rate's gain does not buy another's loss."""
-    from scc_net.study import train
+    from scc_net.study import gate_codec
     E = 36
     gen = torch.Generator().manual_seed(0)
     skip = 100 + 10 * torch.randn(E, generator=gen, dtype=torch.float64)
@@ -301,10 +303,10 @@ def test_the_gate_at_one_bit_weighs_the_time_shared_rates_too(monkeypatch, gain_
         seen.append(e)
         return skip - (mean_gain[e] + noise) if codec.active[max(1, int(e))] else skip.clone()
 
-    monkeypatch.setattr(train, "episode_losses", losses)
+    monkeypatch.setattr(gate_codec, "episode_losses", losses)
     scn = load("paper-single")
     codec = KalmanAided(make_codec("sdp-dpcm", scn, 0))
-    gate = train.gate_rates(codec, "L3", scn, E, fractions=(0.5,))
+    gate = gate_codec.gate_rates(codec, "L3", scn, E, fractions=(0.5,))
     assert seen.count(0.5) == 2 and seen.count(1.0) == 2  # both schedules, corrections off and on
     assert gate["1"]["on"] == want_on == bool(codec.active[1])
     assert gate["1"]["gain"] == pytest.approx((2.0 + gain_at_1) / 2)

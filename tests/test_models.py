@@ -7,9 +7,10 @@ import json
 import pytest
 import torch
 
-from scc_net.codecs import models
+from scc_net.codecs import models, registry
 from scc_net.cli.main import main
 from scc_net.codecs.learned import LearnedCodec
+from scc_net.codecs.schemes import codecs_for
 from scc_net.core.policy import Fixed
 from scc_net.core.rng import draw_tapes
 from scc_net.core.scenario import dumps, load
@@ -28,7 +29,7 @@ def _sha(scn, codec, r=2, slots=12):
 def test_checkpoint_round_trip_same_codewords(tmp_path, arch):
     scn = load("paper-single")
     torch.manual_seed(0)
-    codec = LearnedCodec(20, 3, recurrent=models.ARCHS[arch], y_scale=4.0)
+    codec = LearnedCodec(20, 3, recurrent=registry.ARCHS[arch], y_scale=4.0)
     meta = models.meta_for(scn, 0, arch, "small", "L2", 4.0)
     models.save(tmp_path / "c.pt", codec, meta)
     back, meta2 = models.load(tmp_path / "c.pt", scn, 0)
@@ -109,10 +110,10 @@ def test_l3_on_a_sensor_blind_to_the_controlled_vehicle_keeps_its_weights(tmp_pa
     assert card["steps"] == 0 and "autonomous" in card["note"]
 
 
-@pytest.mark.parametrize("scheme", models.LEARNED_SCHEMES)
+@pytest.mark.parametrize("scheme", registry.LEARNED)
 def test_shipped_paper_single_models_load_and_run(scheme):
     scn = load("paper-single")
-    codec = models.load_scheme(scheme, scn)[0]
+    codec = codecs_for(scheme, scn)[0]
     sha, cost = _sha(scn, codec)
     assert cost > 0 and len(sha) == 64
 
@@ -121,5 +122,5 @@ def test_shipped_paper_single_models_load_and_run(scheme):
 @pytest.mark.parametrize("level", ["l1", "l2", "l3"])
 def test_shipped_paper_multi_models_load(arch, level):
     scn = load("paper-multi")
-    codecs = models.load_scheme(f"{arch}-{level}", scn)
+    codecs = codecs_for(f"{arch}-{level}", scn)
     assert [c.n_z for c in codecs] == [1, 1, 1, 1]

@@ -8,10 +8,11 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scc_net.rate import ppo
+from scc_net.rate import agent, gate_agent, ppo
 from scc_net.rate.envs import RateEnv, RateVectorEnv, n_features
 from scc_net.core.policy import Fixed
-from scc_net.rate.policies import BudgetGuard
+from scc_net.rate.policies import BudgetGuard, make_teacher
+from scc_net.rate.registry import agent_name
 from scc_net.core.rng import draw_tapes
 from scc_net.core.scenario import load, parse
 from scc_net.rate.assemble import build
@@ -104,9 +105,9 @@ def test_ppo_improves_on_a_tiny_problem(tmp_path):
     cfg, card = _tiny(tmp_path, init="none")
     scn = parse(TINY)
     torch.manual_seed(cfg.seed)  # the weights training started from
-    before = ppo.evaluate(ppo.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn)[1.0]
-    trained, _ = ppo.load_agent(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", scn)
-    after = ppo.evaluate(trained, cfg, scn)[1.0]
+    before = ppo.heldout(agent.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn)[1.0]
+    trained, _ = agent.load_agent(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", scn)
+    after = ppo.heldout(trained, cfg, scn)[1.0]
     assert after == card["selected_heldout"]["1"]
     assert after["loss"] < 0.8 * before["loss"]
     assert after["bits_per_slot"] <= 1.0 * 1.01
@@ -137,7 +138,7 @@ def test_ppo_resumes_bit_identically(tmp_path, monkeypatch, init):
     kw = {"episodes": 2, "eval_every": 1, "horizon": 20, "init": init, "bc_episodes": 1}
     _tiny(tmp_path / "a", **kw)
     calls = {"n": 0}
-    real = ppo.evaluate
+    real = ppo.heldout
 
     def dies_on_second(*a, **k):
         calls["n"] += 1
@@ -145,12 +146,12 @@ def test_ppo_resumes_bit_identically(tmp_path, monkeypatch, init):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(ppo, "evaluate", dies_on_second)
+    monkeypatch.setattr(ppo, "heldout", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
         _tiny(tmp_path / "b", **kw)
-    monkeypatch.setattr(ppo, "evaluate", real)
+    monkeypatch.setattr(ppo, "heldout", real)
     _tiny(tmp_path / "b", **kw)
-    name = ppo.agent_name("L3", "dpcm", init)
+    name = agent_name("L3", "dpcm", init)
     for file in ("agent.pt",) + (("clone.pt",) if init == "greedy" else ()):
         a = torch.load(tmp_path / "a" / "tiny" / name / file, weights_only=True)["state_dict"]
         b = torch.load(tmp_path / "b" / "tiny" / name / file, weights_only=True)["state_dict"]
@@ -159,10 +160,10 @@ def test_ppo_resumes_bit_identically(tmp_path, monkeypatch, init):
 
 def test_agent_checkpoint_is_checked(tmp_path):
     with pytest.raises(ValueError, match="no such rate agent"):
-        ppo.load_agent(tmp_path / "nope.pt")
+        agent.load_agent(tmp_path / "nope.pt")
     torch.save({"meta": {"format": "other"}}, tmp_path / "x.pt")
     with pytest.raises(ValueError, match="not an scc-net rate agent"):
-        ppo.load_agent(tmp_path / "x.pt")
+        agent.load_agent(tmp_path / "x.pt")
 
 
 @pytest.mark.parametrize("argv,key", [
@@ -183,13 +184,13 @@ def test_an_untrained_aided_agent_is_its_teacher_only_where_it_realises_the_mode
     default) the other 4 % shifts its grants now and then; `sharp_mode` grants the teacher's rate exactly."""
     scn = load("paper-multi")
     torch.manual_seed(0)
-    agent = ppo.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    net = agent.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
     sys_, teacher = build(scn, "dpcm", "equal", budget=16.0)
     tapes = draw_tapes(scn, 3, 2, 60)
     ref = rollout(sys_, teacher, tapes, 60).bits
     got = {}
     for sharp in (False, True):
-        pol = ppo.PPOPolicy(agent, "L1", 16.0, 60, scn, "equal", sys_.codecs)
+        pol = agent.PPOPolicy(net, "L1", 16.0, 60, scn, "equal", sys_.codecs)
         pol.sharp_mode = sharp
         got[sharp] = rollout(sys_, pol, tapes, 60).bits
     assert torch.equal(got[True], ref)
@@ -202,7 +203,7 @@ def test_a_gated_agent_is_its_teacher_where_off_and_itself_where_on():
     both budgets in one batch each row follows its own budget."""
     scn = load("paper-multi")
     torch.manual_seed(0)
-    agent = ppo.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    net = agent.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
     tapes = draw_tapes(scn, 3, 2, 60)
     codecs = codecs_for("dpcm", scn)
     R = torch.tensor([16.0, 8.0], dtype=torch.float64)
@@ -211,15 +212,15 @@ def test_a_gated_agent_is_its_teacher_where_off_and_itself_where_on():
     def bits(pol):
         return rollout(sys_, pol, tapes, 60).bits
 
-    teacher = bits(ppo.make_teacher("equal", "L1", scn, R, 60, codecs))
-    free = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs))
-    off = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs, gate=[]))
-    on16 = bits(ppo.PPOPolicy(agent, "L1", R, 60, scn, "equal", codecs, gate=[16.0]))
+    teacher = bits(make_teacher("equal", "L1", scn, R, 60, codecs))
+    free = bits(agent.PPOPolicy(net, "L1", R, 60, scn, "equal", codecs))
+    off = bits(agent.PPOPolicy(net, "L1", R, 60, scn, "equal", codecs, gate=[]))
+    on16 = bits(agent.PPOPolicy(net, "L1", R, 60, scn, "equal", codecs, gate=[16.0]))
     assert torch.equal(off, teacher)
     assert not torch.equal(free[0], teacher[0])
     assert torch.equal(on16[0], free[0]) and torch.equal(on16[1], teacher[1])
     with pytest.raises(ValueError, match="gate: only an agent with a teacher"):
-        ppo.PPOPolicy(agent, "L1", R, 60, scn, None, codecs, gate=[16.0])
+        agent.PPOPolicy(net, "L1", R, 60, scn, None, codecs, gate=[16.0])
 
 
 @pytest.mark.parametrize("classical,learned,on", [
@@ -246,14 +247,14 @@ def test_training_and_regate_write_the_gate_that_deployment_reads(tmp_path):
     path = tmp_path / "tiny" / "ppo-l3-dpcm" / "agent.pt"
     gate = card["gate"]["budgets"]
     assert set(gate) == {"1"} and card["gate"]["episodes_per_budget"] == 8
-    _, meta = ppo.load_agent(path, scn)
+    _, meta = agent.load_agent(path, scn)
     assert meta["gate"] == gate
-    pol = ppo.load_policy("ppo-l3-dpcm", scn, 1.0, models=tmp_path)
+    pol = agent.load_policy("ppo-l3-dpcm", scn, 1.0, models=tmp_path)
     assert bool(pol.on.all()) == gate["1"]["on"]
-    again = ppo.regate(path, episodes=8, scn=scn)
+    again = gate_agent.regate(path, episodes=8, scn=scn)
     assert again["gate"]["budgets"] == gate and again["regated"]["gate_before"] == card["gate"]
-    assert "gate" not in ppo.load_agent(path.with_name("clone.pt"), scn)[1]  # the clone stays the raw clone
+    assert "gate" not in agent.load_agent(path.with_name("clone.pt"), scn)[1]  # the clone stays the raw clone
     _tiny(tmp_path, episodes=1, init="none")
     with pytest.raises(ValueError, match="no teacher"):
-        ppo.regate(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", episodes=8, scn=scn)
+        gate_agent.regate(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", episodes=8, scn=scn)
     assert main(["train", "regate", str(tmp_path / "nope" / "agent.pt")]) == 2

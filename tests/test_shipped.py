@@ -1,4 +1,4 @@
-"""The shipped checkpoints are what `scc_net/shipped.py` says trained them: every command there has a card in
+"""The shipped checkpoints are what `scc_net/study/shipped.py` says trained them: every command there has a card in
 models/ that records exactly that command, and every agent `reproduce rate` evaluates is on disk."""
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ import json
 
 import pytest
 
+from scc_net.core.levels import LEVELS
 from scc_net.study import reproduce_rate
 from scc_net.study import shipped
 from scc_net.codecs.models import DEFAULT_MODELS
-from scc_net.rate.ppo import agent_name
+from scc_net.rate.registry import agent_name
 
 
 def _recorded(card, cmd: list[str]) -> bool:
@@ -29,14 +30,14 @@ def test_every_rate_command_has_its_agent(cmd):
     card = DEFAULT_MODELS / "paper-multi" / name / "agent.json"
     assert card.is_file(), card
     if "init" not in json.loads(card.read_text())["config"]:
-        # The paper's-recipe agents predate --init, when a random init was the only one: the same command.
+        # The paper's-recipe agents' cards record no --init: theirs is --init none, the same command.
         i = cmd.index("--init")
         assert cmd[i + 1] == "none"
         cmd = cmd[:i] + cmd[i + 2:]
     assert _recorded(card, cmd), card
 
 
-@pytest.mark.parametrize("level", reproduce_rate.LEVELS)
+@pytest.mark.parametrize("level", LEVELS)
 def test_every_agent_reproduce_rate_evaluates_is_shipped(level):
     for policy, _ in reproduce_rate.agents(level):
         kind, _, rest = policy.partition("-")

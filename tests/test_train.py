@@ -9,7 +9,7 @@ from scc_net.core.scenario import load
 from scc_net.core.policy import Fixed
 from scc_net.core.rng import draw_tapes
 from scc_net.core.sim import System, rollout
-from scc_net.study.train import collect, l1_loss, l2_loss, loop_loss, random_rates, single_sensor, y_scale
+from scc_net.study.losses import collect, l1_loss, l2_loss, loop_loss, random_rates, single_sensor, y_scale
 
 torch.set_num_threads(1)
 
@@ -63,7 +63,8 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
     import dataclasses
 
     from scc_net.codecs import models
-    from scc_net.study.train import TrainConfig, episode_losses, group_rates, shared_channels, training_scenario
+    from scc_net.study.losses import episode_losses, group_rates, shared_channels, training_scenario
+    from scc_net.study.train import TrainConfig
 
     full = load("paper-single")
     scn = training_scenario(full, 0)
@@ -80,17 +81,17 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
     rates = torch.tensor([2, 2, 2, 1, 1, 1])
     with torch.no_grad():
         together = episode_losses("L3", codec, scn, 5, 6, 20, rates, share=3)
-        import scc_net.study.train as train_mod
-        real = train_mod.draw_tapes
+        import scc_net.study.losses as losses_mod
+        real = losses_mod.draw_tapes
         try:
             for e in range(6):
                 one = dataclasses.replace(sh, x0=sh.x0[e:e + 1], v=sh.v[e:e + 1], n=[x[e:e + 1] for x in sh.n],
                                           bad=sh.bad[e:e + 1, :20], lost=sh.lost[e:e + 1, :20])
-                train_mod.draw_tapes = lambda *a, **k: one
+                losses_mod.draw_tapes = lambda *a, **k: one
                 alone = episode_losses("L3", codec, scn, 5, 1, 20, rates[e:e + 1])
                 assert torch.equal(alone, together[e:e + 1])
         finally:
-            train_mod.draw_tapes = real
+            losses_mod.draw_tapes = real
     with pytest.raises(ValueError, match="--share"):
         TrainConfig(scenario="paper-single", sensor=0, arch="gru", level="L1", share=2)
 
@@ -98,7 +99,7 @@ def test_groups_share_their_channel_and_rate_and_nothing_else():
 def test_a_fraction_of_a_bit_is_time_shared_and_whole_bits_are_sent_every_slot():
     """Training at e = 0.5 bit per element sends one bit every other slot (the share `equal` gives each of
     paper-multi's sensors at R = 2); whole rates stay what they were, r every slot."""
-    from scc_net.study.train import PerEpisodeRate
+    from scc_net.study.losses import PerEpisodeRate
     pol = PerEpisodeRate(torch.tensor([0.5, 0.25, 2.0, 1.0], dtype=torch.float64))
     acc, sent = pol.init_state(4), []
     for _ in range(8):
@@ -113,7 +114,7 @@ def test_l1_scores_only_the_slots_that_were_decoded(setup):
     """A silent slot has no ŷ: the L1 training loss takes nothing from it (the reported rec_mse counts it as
     ŷ = 0, so a loss that did would reward a codec for shrinking y by control rather than for coding it)."""
     from scc_net.codecs.classical import make_codec
-    from scc_net.study.train import episode_losses
+    from scc_net.study.losses import episode_losses
     scn, _ = setup
     codec = make_codec("dpcm", scn, 0)
     e = torch.full((4,), 0.5, dtype=torch.float64)  # silent at slot 0, one bit at slot 1

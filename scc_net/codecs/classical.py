@@ -1,20 +1,13 @@
-"""The classical codecs by name: what `--scheme uc|none|no-control|pca|dpcm|dpcm-alloc[-l1|-l2]|sdp-dpcm[-l2]`
-builds for one sensor."""
+"""The classical codecs: what a name of `registry.CLASSICAL` builds for one sensor."""
 from __future__ import annotations
 
 from typing import Any
 
-from scc_net.core.codec import Codec
-
 from scc_net.codecs.linear import DPCM, PCA, DPCMAlloc, Silent, Uncompressed
-from scc_net.core.scenario import Scenario
+from scc_net.codecs.registry import ALLOC_LEVEL, CLASSICAL, SDP_LEVEL
 from scc_net.codecs.sdp_dpcm import SDPDPCM
-
-SCHEMES = ("uc", "none", "no-control", "pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm",
-           "sdp-dpcm-l2")
-ALLOC_LEVEL = {"dpcm-alloc": "L3", "dpcm-alloc-l1": "L1", "dpcm-alloc-l2": "L2"}  # the error each one's bits serve
-ALLOC_SCHEME = {lv: scheme for scheme, lv in ALLOC_LEVEL.items()}  # level -> its own dpcm-alloc
-SDP_LEVEL = {"sdp-dpcm": "L3", "sdp-dpcm-l2": "L2"}  # the error each one's SDP weighs
+from scc_net.core.codec import Codec
+from scc_net.core.scenario import Scenario
 
 
 def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
@@ -32,4 +25,4 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return PCA(kw["fit_data"][s], sen.n_z)
     if scheme in SDP_LEVEL:
         return SDPDPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0, scn.noise.good, scn.noise.bad, SDP_LEVEL[scheme])
-    raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)})")
+    raise ValueError(f"scheme: {scheme!r} is not a classical one (expected one of {', '.join(CLASSICAL)})")

@@ -40,7 +40,7 @@ SIZES = {"small": 64, "paper": 512}  # hidden width
 C_CLIP = 8.0  # the networks see coefficients clipped to ±8 (unit variance when the loop holds)
 
 
-MEMORY = ("beside", "path")  # where kgru's GRU sits: beside the body (kae's layout plus memory), or after it (v1)
+MEMORY = ("beside", "path")  # where kgru's GRU sits: beside the body (kae's layout plus memory), or after it
 
 
 class Corrector(nn.Module):

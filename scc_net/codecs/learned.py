@@ -20,7 +20,7 @@ from scc_net.core.kalman import Decoded
 from scc_net.core.quantize import dequantize, ste_quantize
 from scc_net.core.scenario import MAX_BITS
 
-SIZES = {"paper": ((512, 2048, 512), 512, (2048, 512)), "small": ((64, 128, 64), 64, (128, 64))}
+SIZES = {"small": ((64, 128, 64), 64, (128, 64)), "paper": ((512, 2048, 512), 512, (2048, 512))}
 
 
 def mlp(n_in: int, widths: tuple[int, ...]) -> nn.Sequential:

@@ -8,31 +8,21 @@ instead of silently decoding garbage.
 from __future__ import annotations
 
 import hashlib
-import json
-import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from torch import nn
 
 from scc_net.codecs.classical import make_codec
 from scc_net.codecs.kalman_aided import KalmanAided
 from scc_net.codecs.learned import LearnedCodec
+from scc_net.codecs.registry import ARCHS, KALMAN_AIDED, SKIP_SCHEMES
 from scc_net.core.scenario import Scenario
+from scc_net.core.torchfile import save_atomic, torch_file
 
 FORMAT = "scc-net-codec/1"
-# arch -> recurrent. gru/ae: the paper's GRU-AE and AE; kgru/kae: Kalman-aided, a correction on a classical code.
-ARCHS = {"gru": True, "ae": False, "kgru": True, "kae": False}
-KALMAN_AIDED = ("kgru", "kae")
-LEVELS = ("L1", "L2", "L3")
-LEARNED_SCHEMES = tuple(f"{a}-{lv.lower()}" for a in ARCHS for lv in LEVELS)
 DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "models"  # package data: found from any install
-
-
-def scheme_name(arch: str, level: str) -> str:
-    return f"{arch}-{level.lower()}"
 
 
 def model_path(models: Path | str | None, scn_name: str, scheme: str, s: int) -> Path:
@@ -41,9 +31,6 @@ def model_path(models: Path | str | None, scn_name: str, scheme: str, s: int) ->
 
 def c_digest(C: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(C, dtype=np.float64).tobytes()).hexdigest()
-
-
-SKIP_SCHEMES = ("dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2")
 
 
 def skip_scheme(scn: Scenario, level: str) -> str:
@@ -70,7 +57,7 @@ def meta_for(scn: Scenario, s: int, arch: str, size: str, level: str, y_scale: f
         if meta["base"] not in SKIP_SCHEMES:
             raise ValueError(f"--base: expected one of {', '.join(SKIP_SCHEMES)}, got {meta['base']!r}")
     if ARCHS[arch] and arch in KALMAN_AIDED:
-        meta["memory"] = memory  # `kalman_aided.Corrector`; a kgru checkpoint without the key has "path"
+        meta["memory"] = memory  # `kalman_aided.Corrector`
     return meta
 
 
@@ -87,7 +74,8 @@ def build_codec(meta: dict[str, Any], scn: Scenario | None = None, s: int | None
 
 def memory_of(meta: dict[str, Any]) -> str:
     """A Kalman-aided checkpoint's `kalman_aided.Corrector` layout: a kae's network is the "beside" layout
-    without its memory term; a kgru card from before the key has "path"."""
+    without its memory term; a kgru's meta names its own, and "path" where it names none (the shipped
+    paper-single kgru-l3 and paper-multi kgru-l2, kgru-l3)."""
     return "beside" if meta["arch"] == "kae" else meta.get("memory", "path")
 
 
@@ -104,27 +92,7 @@ def kgru_from_kae(kae: KalmanAided, meta: dict[str, Any], scn: Scenario, s: int)
 
 
 def save(path: Path, codec: nn.Module, meta: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save({"meta": meta, "state_dict": codec.state_dict()}, tmp)
-    tmp.replace(path)  # never a half-written checkpoint
-
-
-def torch_file(path: Path, what: str = "checkpoint") -> dict[str, Any]:
-    """The dict in a torch file, loaded with weights_only=True: a full pickle could run any code on load.
-
-    A file that is not one (garbage, empty, truncated, or holding objects other than tensors and plain
-    data) is refused in one line naming it; torch's own message would suggest turning weights_only off.
-    """
-    try:
-        with warnings.catch_warnings():  # torch warns about a foreign file's pickle protocol before failing on it
-            warnings.simplefilter("ignore")
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - zip, pickle, EOF and unsafe-type errors alike
-        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}); delete or replace it") from None
-    if not isinstance(blob, dict):
-        raise ValueError(f"{path}: not a readable {what} (holds a {type(blob).__name__}, expected a dict)")
-    return blob
+    save_atomic(path, {"meta": meta, "state_dict": codec.state_dict()})
 
 
 def read(path: Path, fmt: str, what: str, trainer: str) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -150,18 +118,6 @@ def load(path: Path, scn: Scenario | None = None, s: int | None = None) -> tuple
                 raise ValueError(f"{path}: trained for sensor {meta['sensor']} of {meta['scenario']!r} with "
                                  f"{key} = {meta[key]}, but sensor {s} of scenario {scn.name!r} has {key} = {want}")
     codec = build_codec(meta, scn, s)
-    state = blob["state_dict"]
-    if meta["arch"] in KALMAN_AIDED and "active" not in state:  # trained before per-rate gates: on everywhere
-        state = {**state, "active": torch.ones_like(codec.active)}
-    codec.load_state_dict(state)
+    codec.load_state_dict(blob["state_dict"])
     codec.eval().requires_grad_(False)  # frozen: training re-enables gradients on what it loads
     return codec, meta
-
-
-def load_scheme(scheme: str, scn: Scenario, models: Path | str | None = None) -> list[nn.Module]:
-    """One trained codec per sensor for a learned scheme such as `gru-l3`."""
-    return [load(model_path(models, scn.name, scheme, s), scn, s)[0] for s in range(scn.S)]
-
-
-def write_card(path: Path, card: dict[str, Any]) -> None:
-    path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")

@@ -1,10 +1,7 @@
-"""Codec schemes by name -> one codec per sensor.
+"""Codec schemes by name (`registry`) -> one codec per sensor.
 
 Both `scc-net sim` and the emulator's services build their codecs here, so a scheme
-means the same thing in-process and over Zenoh. A scheme is a classical name
-(`classical.SCHEMES`), a learned one (`models.LEARNED_SCHEMES`, loaded from checkpoints),
-or a user's own class, `package.module:ClassName`, constructed as `ClassName(scenario, s)`
-for each sensor s and implementing the `codecs.Codec` interface.
+means the same thing in-process and over Zenoh.
 """
 from __future__ import annotations
 
@@ -13,26 +10,22 @@ from pathlib import Path
 
 import numpy as np
 
-from scc_net.codecs.classical import SCHEMES as CLASSICAL
+from scc_net.codecs import registry
 from scc_net.codecs.classical import make_codec
-from scc_net.core.codec import Codec
 from scc_net.codecs.linear import Uncompressed
+from scc_net.codecs.models import load, model_path
+from scc_net.core.codec import Codec
 from scc_net.core.diskcache import cached_arrays
-from scc_net.codecs.models import LEARNED_SCHEMES, load, model_path
-from scc_net.core.plugins import is_user_class, user_class
+from scc_net.core.plugins import user_class
 from scc_net.core.policy import Fixed
 from scc_net.core.rng import draw_tapes
 from scc_net.core.scenario import Scenario, dumps
+from scc_net.core.seeds import PCA_FIT_SEED
 from scc_net.core.sim import System, rollout
 
-# PCA is fitted once per scenario on uncompressed trajectories from this seed,
+# PCA is fitted once per scenario on uncompressed trajectories of a reserved seed,
 # so the codec is a fixed object, like a trained model, whatever the run seed.
-PCA_FIT_SEED = 2**31 - 1
 PCA_FIT_EPISODES = 16
-
-
-SCHEMES = CLASSICAL + LEARNED_SCHEMES
-
 _PCA_CACHE: dict[str, list[np.ndarray]] = {}
 
 
@@ -65,12 +58,10 @@ def codecs_for(scheme: str, scn: Scenario, models: Path | str | None = None) -> 
 
 def codec_for(scheme: str, scn: Scenario, s: int, models: Path | str | None = None) -> Codec:
     """The codec of sensor s alone (what a sensor service runs: it builds nobody else's)."""
-    if is_user_class(scheme):
+    kind = registry.kind(scheme)
+    if kind == "user":
         return user_class(scheme, Codec, "scheme")(scn, s)
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme: unknown {scheme!r} (expected one of {', '.join(SCHEMES)}, "
-                         "or package.module:ClassName)")
-    if scheme in LEARNED_SCHEMES:
+    if kind == "learned":
         return load(model_path(models, scn.name, scheme, s), scn, s)[0]
     kw = {"fit_data": pca_fit_data(scn)} if scheme == "pca" else {}
     return make_codec(scheme, scn, s, **kw)

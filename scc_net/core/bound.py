@@ -1,4 +1,4 @@
-"""Steady-state rate-cost lower bound (issue 7).
+"""Steady-state rate-cost lower bound.
 
 What no codec can beat: the least long-run LQG cost at R bits per slot (over all
 sensors together), after Tanaka, Kim, Parrilo and Mitter, "Semidefinite programming
@@ -251,31 +251,6 @@ def optimal_sensor(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rate: float)
     return P0, A @ P0 @ A.T + W
 
 
-def min_rate(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, D: float) -> float:
-    """The dual form: least directed information (bits per slot) with tr(Θ P) ≤ D (inf if infeasible)."""
-    import cvxpy as cp
-
-    A1, T1, _ = _whiten(A, W, Theta)
-    n = A1.shape[0]
-    P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
-    prob = cp.Problem(cp.Minimize(-0.5 * cp.log_det(Pi) / LN2), _lmis(cp, A1, P, Pi) + [cp.trace(T1 @ P) <= D])
-    v = _solve(prob, f" at D = {D:g}")
-    return math.inf if v is None else max(v, 0.0)
-
-
-def scalar_rate_sdp(a: float, sigma2: float, theta: float, D: float) -> float:
-    """The scalar SDP built directly (no whitening): min ½ log₂(σ²/π) s.t. θp ≤ D, p ≤ a²p + σ²,
-    [[p − π, ap], [ap, a²p + σ²]] ⪰ 0. Its closed form is `scalar_rate_closed_form`."""
-    import cvxpy as cp
-
-    p, pi = cp.Variable(), cp.Variable()
-    M = cp.reshape(cp.hstack([p - pi, a * p, a * p, a * a * p + sigma2]), (2, 2), order="C")
-    cons = [p <= a * a * p + sigma2, M >> 0, theta * p <= D]
-    prob = cp.Problem(cp.Minimize(0.5 * (math.log(sigma2) - cp.log(pi)) / LN2), cons)
-    v = _solve(prob)
-    return math.inf if v is None else max(v, 0.0)
-
-
 def scalar_rate_closed_form(a: float, sigma2: float, theta: float, D: float) -> float:
     """R(D) = max(0, ½ log₂(a² + σ²θ/D)) for x' = a x + u + w, w ~ N(0, σ²), cost θ·E(x − x̌)²."""
     return max(0.0, 0.5 * math.log2(a * a + sigma2 * theta / D))
@@ -366,7 +341,7 @@ def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: 
     return float(R - R_lb), False
 
 
-LEVELS = {  # level -> (what it bounds, the name of its R = ∞ column)
+BOUNDED = {  # level -> (what it bounds, the name of its R = ∞ column)
     "L3": ("J_lb(R), the LQR cost", "J_uc"),
     "L2": ("the estimation error est_mse = E‖x − x̂‖²/8", "tr(P)/8"),
     "L1": ("the reconstruction error rec_mse = E‖y − ŷ‖²/N_y", "R=0"),
@@ -385,8 +360,8 @@ def format_bits_to_bound(row: dict, key: str = "bits_to_bound", nd: int = 1) -> 
 def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: str = "L3") -> dict:
     """The level's bound at each rate: per noise regime (see `regimes`) with what each one bounds for L3 and
     L2; L1's one long-run row over the regime mix (`reconstruction_bound`), a valid lower bound."""
-    if level not in LEVELS:
-        raise ValueError(f"level {level!r}: expected one of {', '.join(LEVELS)}")
+    if level not in BOUNDED:
+        raise ValueError(f"level {level!r}: expected one of {', '.join(BOUNDED)}")
     t0 = time.perf_counter()
     rows = []
     if level == "L1":
@@ -420,7 +395,7 @@ def add_bound_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--rates", default=",".join(f"{r:g}" for r in DEFAULT_RATES), metavar="R1,R2,...",
                    help="bits per slot over all sensors, comma-separated (default: %(default)s)")
-    p.add_argument("--level", default="L3", choices=tuple(LEVELS), help=(
+    p.add_argument("--level", default="L3", choices=tuple(BOUNDED), help=(
         "the semantic level whose error is bounded: L3 the LQR cost (default), L2 the estimation error "
         "est_mse (the same SDP over the whole state), L1 the reconstruction error rec_mse (reverse "
         "water-filling on the innovation, over the regime mix)"))
@@ -444,7 +419,7 @@ def _fmt(v: float) -> str:
 
 def format_table(res: dict) -> str:
     rates, rows = res["rates"], res["regimes"]
-    what, base = LEVELS[res["level"]]
+    what, base = BOUNDED[res["level"]]
     head = ["regime", "sigma2", base] + [f"R={r:g}" for r in rates]
     body = [[r["regime"], ",".join(f"{v:g}" for v in r["sigma2"]), _fmt(r["J_uc"])] + [_fmt(v) for v in r["J_lb"]]
             for r in rows]

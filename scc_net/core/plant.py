@@ -28,7 +28,6 @@ import torch
 
 N_X = 8  # joint state dimension
 N_X_CTL = 4
-N_U = 2
 
 
 def double_integrator(dt: float) -> tuple[np.ndarray, np.ndarray]:

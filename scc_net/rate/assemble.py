@@ -1,18 +1,19 @@
 """A scheme and a policy by name -> a ready `System` and `RatePolicy` (what `sim`, `run` and `reproduce` start from).
 
-Above both `schemes` (codecs) and `ppo` (trained agents), so neither has to import the other.
+Above both `schemes` (codecs) and `agent` (trained agents), so neither has to import the other.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from scc_net.core.plugins import is_user_class, user_class
-from scc_net.core.policy import RatePolicy
-from scc_net.rate.policies import make_policy
-from scc_net.rate.ppo import is_agent, load_policy
-from scc_net.core.scenario import Scenario
 from scc_net.codecs.schemes import codecs_for
+from scc_net.core.plugins import user_class
+from scc_net.core.policy import RatePolicy
+from scc_net.core.scenario import Scenario
 from scc_net.core.sim import System
+from scc_net.rate import registry
+from scc_net.rate.agent import load_policy
+from scc_net.rate.policies import make_policy
 
 
 def resolve_policy(
@@ -29,13 +30,13 @@ def resolve_policy(
         policy = "equal" if budget is not None and rate is None else "fixed"
     if policy == "fixed" and rate is None:
         rate = 2
-    if is_agent(policy) or is_user_class(policy):
-        if budget is None:
-            raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
-        if is_user_class(policy):
-            pol = user_class(policy, RatePolicy, "policy")(scn, float(budget), horizon or scn.slots)
-        else:
-            pol = load_policy(policy, scn, budget, models, horizon, codecs)
+    kind = registry.kind(policy)
+    if kind != "built-in" and budget is None:
+        raise ValueError(f"policy {policy}: needs --budget R (bits per slot, all sensors)")
+    if kind == "user":
+        pol = user_class(policy, RatePolicy, "policy")(scn, float(budget), horizon or scn.slots)
+    elif kind == "agent":
+        pol = load_policy(policy, scn, budget, models, horizon, codecs)
     else:
         pol = make_policy(policy, scn, rate, budget, horizon, codecs)
     if budget is None:

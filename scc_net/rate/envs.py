@@ -28,30 +28,21 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from scc_net.core import sim
-from scc_net.codecs.models import LEVELS
-from scc_net.core.policy import PolicyObs
-from scc_net.rate.policies import BETA, BudgetGuard, make_teacher
-from scc_net.core.rng import draw_tapes
-from scc_net.core.scenario import MAX_BITS, Scenario, load as load_scenario
 from scc_net.codecs.schemes import codecs_for
+from scc_net.core import sim
+from scc_net.core.levels import check_level, slot_loss
+from scc_net.core.policy import PolicyObs
+from scc_net.core.rng import draw_tapes
+from scc_net.core.scenario import MAX_BITS, Scenario
+from scc_net.core.scenario import load as load_scenario
+from scc_net.rate.policies import BETA, BudgetGuard, make_teacher
+from scc_net.rate.registry import level_scheme
 
 POS_SCALE = 50.0  # m: the vehicles travel about 50 m in a 500-slot paper episode
 
 
-def level_scheme(level: str, codecs: str = "level") -> str:
-    """The codec scheme an agent of `level` runs with: its level's Kalman-aided GRU-AE by default."""
-    return f"kgru-{level.lower()}" if codecs == "level" else codecs
-
-
 def n_features(level: str, S: int, aided: bool = False) -> int:
     return S + 3 + {"L1": 0, "L2": 16, "L3": 24}[check_level(level)] + (S * (MAX_BITS + 1) if aided else 0)
-
-
-def check_level(level: str) -> str:
-    if level not in LEVELS:
-        raise ValueError(f"level: expected one of {', '.join(LEVELS)}, got {level!r}")
-    return level
 
 
 def _scale_state(x: torch.Tensor) -> torch.Tensor:
@@ -74,13 +65,6 @@ def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int,
     if proposal is not None:
         parts.append(torch.nn.functional.one_hot(proposal, MAX_BITS + 1).flatten(-2).to(torch.float64))
     return torch.cat(parts, -1).to(torch.float32)
-
-
-def level_loss(level: str, out: sim.SlotOut) -> torch.Tensor:
-    """L_l,t per episode: L1 ‖y − ŷ‖²/n_y averaged over sensors, L2 ‖x − x̂‖²/8, L3 the LQR stage cost."""
-    if level == "L1":
-        return out.rec_err.mean(-1)
-    return out.est_err if level == "L2" else out.cost
 
 
 class RateVectorEnv(VectorEnv):
@@ -161,7 +145,7 @@ class RateVectorEnv(VectorEnv):
         noise = sim.slot_noise(self.tapes, st.t, in_flight=st.t + self.delays >= self.T)
         with torch.no_grad():
             self.state, out = sim.step(self.sys, st, r, noise)
-        loss = level_loss(self.level, out)
+        loss = slot_loss(self.level, out)
         spent = out.bits.sum(-1).to(sim.DTYPE)
         reward = -(loss + self.beta * st.V * spent)
         self._done = self.state.t >= self.T

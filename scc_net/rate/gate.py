@@ -1,10 +1,11 @@
 """The one rule that switches a learned component on over the classical answer it started from.
 
-A Kalman-aided codec's corrections (per rate r, `train.gate_rates`) and a cloned rate agent's grants
-(per budget R, `ppo.gate_budgets`) are deployed only where held-out episodes, run twice on the same
-noise (classical start, learned), show a paired gain above GATE_SEMS standard errors; elsewhere the
-classical answer runs bit for bit. A mean that is merely lower lets noise through, so the floor that
-training started from is what a user gets wherever a gain was not shown.
+A Kalman-aided codec's corrections (per rate r, `study.gate_codec.gate_rates`) and a cloned rate agent's
+grants (per budget R, `gate_agent.gate_budgets`) are deployed only where held-out episodes of the gate's
+own seed (`core.seeds.GATE_SEED`), run twice on the same noise (classical start, learned), show a paired
+gain above GATE_SEMS standard errors; elsewhere the classical answer runs bit for bit. A mean that is
+merely lower lets noise through, so the floor that training started from is what a user gets wherever a
+gain was not shown.
 """
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ import math
 import torch
 
 GATE_SEMS = 2.0
-GATE_SEED = 2**31 - 4  # the gate's own episodes: disjoint from the selections' held-out seeds and every run seed's
 
 
 def paired_gate(classical: torch.Tensor, learned: torch.Tensor) -> dict[str, float | bool]:

@@ -1,15 +1,14 @@
 """The built-in rate policies (equal, greedy) and the budget guard; the interface is `scc_net.core.policy`."""
 from __future__ import annotations
 
-
-
 import numpy as np
 import torch
 
 from scc_net.core.kalman import kf_predict
-from scc_net.core.policy import Fixed, PolicyObs, RatePolicy
 from scc_net.core.plant import lqr_control, mv
+from scc_net.core.policy import Fixed, PolicyObs, RatePolicy
 from scc_net.core.scenario import MAX_BITS, Scenario
+from scc_net.rate import registry
 
 # β per level, the weight of the drift term V_t Σ_s R_t^s against the level's loss (paper).
 BETA = {"L1": 0.05, "L2": 0.01, "L3": 0.03}
@@ -197,9 +196,6 @@ class Greedy(RatePolicy):
         return r, state
 
 
-TEACHERS = ("greedy", "equal")  # the classical allocators a learned agent may start from (`ppo`, --init)
-
-
 def make_teacher(name: str, level: str, scn: Scenario, budget: float | torch.Tensor, horizon: int,
                  codecs: list | None = None) -> RatePolicy:
     """The level's greedy allocator, or equal allocation: what a cloned agent copies and sees as its proposal."""
@@ -207,27 +203,25 @@ def make_teacher(name: str, level: str, scn: Scenario, budget: float | torch.Ten
         return Greedy(level, scn, budget, BETA[level], horizon, codecs=codecs)
     if name == "equal":
         return Equal(budget, [s.n_z for s in scn.sensors])
-    raise ValueError(f"teacher: expected one of {', '.join(TEACHERS)}, got {name!r}")
-
-
-POLICIES = ("fixed", "equal", "greedy-l1", "greedy-l2", "greedy-l3")  # trained agents and users' classes: `assemble`
+    raise ValueError(f"teacher: expected one of {', '.join(registry.TEACHERS)}, got {name!r}")
 
 
 def make_policy(name: str, scn: Scenario, rate: int | None, budget: float | None,
                 horizon: int | None = None, codecs: list | None = None) -> RatePolicy:
-    """fixed, equal and greedy-l*; trained agents and users' classes are loaded by `assemble.resolve_policy`.
-    greedy scores bits with the codecs' own model where they have one (`Codec.rate_information`)."""
+    """A built-in policy (`registry.POLICIES`); trained agents and users' classes load through
+    `assemble.resolve_policy`. greedy scores bits with the codecs' own model where they have one
+    (`Codec.rate_information`)."""
+    if registry.kind(name) != "built-in":
+        raise ValueError(f"policy {name}: not a built-in one ({', '.join(registry.POLICIES)}); trained agents and "
+                         "users' classes load through scc_net.rate.assemble.resolve_policy")
     n_z = [s.n_z for s in scn.sensors]
     if name == "fixed":
         if rate is None:
             raise ValueError("policy fixed: needs --rate r (bits per element)")
         return Fixed(rate, len(n_z))
-    if name != "fixed" and budget is None:
+    if budget is None:
         raise ValueError(f"policy {name}: needs --budget R (bits per slot, all sensors)")
     if name == "equal":
         return Equal(budget, n_z)
-    if name.startswith("greedy-l"):
-        level = "L" + name[-1]
-        return Greedy(level, scn, budget, BETA[level], horizon or scn.slots, codecs=codecs)
-    raise ValueError(f"policy: unknown {name!r} (expected one of {', '.join(POLICIES)}, a trained agent "
-                     "ppo-…/bc-… in --models, or package.module:ClassName)")
+    level = registry.GREEDY[name]
+    return Greedy(level, scn, budget, BETA[level], horizon or scn.slots, codecs=codecs)

@@ -8,7 +8,7 @@ import numpy as np
 from scc_net.record.plots import CTL, DPI, UNCTL, plt
 from scc_net.core.scenario import Scenario
 from scc_net.rate.assemble import build
-from scc_net.core.sim import evaluate as run_heldout
+from scc_net.core.sim import evaluate
 
 STYLE = {  # scheme -> (colour, marker, linestyle)
     "pca": ("0.55", "x", ":"), "dpcm": ("black", "s", "-"), "dpcm-alloc": ("tab:pink", "d", "-"),
@@ -100,7 +100,7 @@ def trajectory_panels(scn: Scenario, models: Path | None, seed: int, bits: int, 
     panels = [(s, None if s in ("uc", "no-control") else r) for row in rows for s in row]
     fig, axes = plt.subplots(3, 5, figsize=(20, 12))
     for ax, (scheme, rr) in zip(axes.flat, panels):
-        tr = run_heldout(*build(scn, scheme, rate=rr or 0, models=models), 1, seed, record=True).traj
+        tr = evaluate(*build(scn, scheme, rate=rr or 0, models=models), 1, seed, record=True).traj
         x, xh, xd = tr["x"][0], tr["x_hat"][0], tr["x_des"][0]
         ax.plot(xd[:, 0], xd[:, 1], color="0.6", lw=3, alpha=0.5, label="desired (ctl)")
         for o, c, name in ((0, CTL, "target 1 (controlled)"), (4, UNCTL, "target 2 (autonomous)")):

@@ -23,38 +23,26 @@ import torch
 from tqdm import tqdm
 
 from scc_net.core.bound import (bits_to_bound, estimation_bound, format_bits_to_bound, lower_bound, reconstruction_bound, steady_state)
-from scc_net.codecs.models import LEARNED_SCHEMES, skip_scheme
+from scc_net.codecs.models import skip_scheme
+from scc_net.codecs.registry import CODES, LEARNED
 from scc_net.core.scenario import MAX_BITS, Scenario, load
 from scc_net.rate.assemble import build
-from scc_net.core.sim import evaluate as run_heldout
+from scc_net.core.sim import evaluate
 
 SCENARIO = "paper-single"
-CLASSICAL = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2")
-RATED = CLASSICAL + LEARNED_SCHEMES  # schemes evaluated at r = 1..6
-COMPRESSED = RATED
+RATED = CODES + LEARNED  # schemes evaluated at r = 1..6
 LEVEL_METRIC = {"l1": "rec_mse", "l2": "est_mse", "l3": "lqr_cost"}
 TRAJ_BITS = 6
 # paper-multi: every sensor's codec of one scheme in the four-sensor loop, `equal` allocation.
 MULTI = "paper-multi"
-MULTI_SCHEMES = tuple(s for s in CLASSICAL if s != "pca") + ("gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
+MULTI_SCHEMES = tuple(s for s in CODES if s != "pca") + ("gru-l1", "gru-l2", "gru-l3", "kgru-l1", "kgru-l2", "kgru-l3")
 MULTI_BUDGETS = (2, 4, 8, 16)
 FAMILIES = {"paper": ("gru", "ae", "GRU-AE", "AE"), "kalman-aided": ("kgru", "kae", "kGRU-AE", "kAE")}
 
 
-def _sem(a: np.ndarray) -> float:
+def sem(a: np.ndarray) -> float:
+    """The standard error of a mean over episodes."""
     return float(a.std(ddof=1) / math.sqrt(len(a)))
-
-
-def evaluate(scn: Scenario, scheme: str, r: int | None, episodes: int, seed: int, models: Path | None,
-             budget: float | None = None) -> dict:
-    """One point (r bits per element, or `equal` at a budget): means, SEMs and the per-episode cost (`_cost`,
-    for pairing with uc)."""
-    policy = "equal" if budget is not None else None
-    ro = run_heldout(*build(scn, scheme, policy, rate=r, budget=budget, models=models), episodes, seed)
-    cost = ro.cost.numpy()
-    return {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": float(ro.bits.sum(-1).mean()),
-            "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
-            "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
@@ -68,7 +56,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         (SCENARIO, s, r, None) for s in RATED for r in range(1, MAX_BITS + 1)]
     points += [(MULTI, "uc", 0, None)] + [(MULTI, s, None, float(R)) for s in MULTI_SCHEMES for R in MULTI_BUDGETS]
     order = {p: i for i, p in enumerate(points)}
-    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in CLASSICAL))  # slow ones first
+    todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in CODES))  # slow ones first
     with ProcessPoolExecutor(jobs) as ex:
         run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
         futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
@@ -82,7 +70,7 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
         uc_cost = part[0]["_cost"]
         for row in part:
             ex_cost = row["_cost"] - uc_cost
-            row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
+            row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": sem(ex_cost)}
     grid = np.geomspace(0.25, 64, 49)
     ss = {regime: steady_state(scn, regime) for regime in ("good", "bad")}
     bound = [{"regime": regime, "J_uc": s["J_uc"], "rates": grid.tolist(), "J_lb": lower_bound(s, grid)}
@@ -120,9 +108,16 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
 
 
 def _point(p: tuple, scns: dict[str, Scenario], episodes: int, seed: int, models: Path | None) -> tuple:
+    """One point (r bits per element, or `equal` at a budget): means, SEMs and the per-episode cost (`_cost`,
+    for pairing with uc)."""
     torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
     name, scheme, r, budget = p
-    return p, evaluate(scns[name], scheme, r, episodes, seed, models, budget)
+    policy = "equal" if budget is not None else None
+    ro = evaluate(*build(scns[name], scheme, policy, rate=r, budget=budget, models=models), episodes, seed)
+    cost = ro.cost.numpy()
+    return p, {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": float(ro.bits.sum(-1).mean()),
+               "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
+               "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
 
 def _at(res: dict, scheme: str, bits: float) -> dict:
@@ -148,7 +143,7 @@ def claims(res: dict) -> list[dict]:
         for lv, m in LEVEL_METRIC.items():
             ok, det = [], []
             for b in bits:  # strictly: a tie with its own skip path is no gain
-                others = [s for s in COMPRESSED if s != f"{rec}-{lv}"]
+                others = [s for s in RATED if s != f"{rec}-{lv}"]
                 best = min(others, key=lambda s: _at(res, s, b)[m])
                 mine = _at(res, f"{rec}-{lv}", b)[m]
                 ok.append(mine < _at(res, best, b)[m])
@@ -165,7 +160,7 @@ def claims(res: dict) -> list[dict]:
     single = load(SCENARIO)
     for lv, m in LEVEL_METRIC.items():
         skip = skip_scheme(single, lv.upper())  # the level's own classical code
-        best = [min(CLASSICAL, key=lambda s: _at(res, s, b)[m]) for b in bits]
+        best = [min(CODES, key=lambda s: _at(res, s, b)[m]) for b in bits]
         add(f"[classical] the paper's levels as classical codes: {skip} has the lowest {m} of the classical codes",
             [x == skip for x in best], ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best)))
         for arch in ("kgru", "kae"):
@@ -188,13 +183,13 @@ def claims(res: dict) -> list[dict]:
     add("Target: kgru-l3 within 0.5 bit/slot of the bound at 3 and 6 bits/slot (the goal)", ok, ", ".join(det))
     good = res["bound"][0]
     lb = [float(np.interp(b, good["rates"], good["J_lb"])) for b in bits]
-    worst = [min(_at(res, s, b)["lqr_cost"] for s in COMPRESSED) for b in bits]
+    worst = [min(_at(res, s, b)["lqr_cost"] for s in RATED) for b in bits]
     add("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
         ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))
     for lv, m, what in (("L1", "rec_mse", "The L1 bound"), ("L2", "est_mse", "The L2 bound (good regime)")):
         bd = res["level_bounds"][lv]
         lb = [float(np.interp(b, bd["rates"], bd["lb"])) for b in bits]
-        best = [min(COMPRESSED, key=lambda s: _at(res, s, b)[m]) for b in bits]
+        best = [min(RATED, key=lambda s: _at(res, s, b)[m]) for b in bits]
         add(f"{what} lies below every codec's {m} at every rate",
             [_at(res, x, b)[m] > j for x, b, j in zip(best, bits, lb)],
             ", ".join(f"{b:.0f}b: {j:.3f} < {x} {_at(res, x, b)[m]:.3f}" for b, j, x in zip(bits, lb, best)))

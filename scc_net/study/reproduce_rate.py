@@ -21,7 +21,6 @@ LQR cost against R, with the all-good regime's bound).
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -30,17 +29,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from scc_net.codecs.registry import ALLOC_SCHEME
 from scc_net.core.bound import bits_to_bound, format_bits_to_bound, lower_bound, steady_state
-from scc_net.codecs.classical import ALLOC_SCHEME
-from scc_net.rate.envs import level_scheme
+from scc_net.core.levels import LEVELS
 from scc_net.core.scenario import Scenario, load
+from scc_net.core.sim import evaluate
 from scc_net.rate.assemble import build
-from scc_net.core.sim import evaluate as run_heldout
+from scc_net.rate.ppo import BUDGETS  # the agents' training budgets
+from scc_net.rate.registry import level_scheme
+from scc_net.study.reproduce import sem
 
 SCENARIO = "paper-multi"
-BUDGETS = (2.0, 4.0, 8.0, 12.0, 16.0)
 TABLE_BUDGET = 4.0
-LEVELS = ("L1", "L2", "L3")
 DIVERGED = 10  # an LQR cost over 10x the uncompressed one: the loop has lost the vehicle
 BOUND_GRID = np.geomspace(0.25, 64, 49)
 
@@ -77,15 +77,15 @@ def points(extra: tuple[str, ...] = ()) -> list[tuple[str, str, float | None]]:
     return pts
 
 
-def evaluate(scn: Scenario, policy: str, scheme: str, R: float | None, episodes: int, seed: int,
-             models: Path | None) -> dict:
+def _point(p: tuple[str, str, float | None], scn: Scenario, episodes: int, seed: int, models: Path | None) -> dict:
     """One point: means, SEMs, bits per sensor in each noise segment, the per-episode metrics for pairing."""
     torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
+    policy, scheme, R = p
     if policy == "uc":
         sys_, pol = build(scn, "uc", rate=0)
     else:
         sys_, pol = build(scn, scheme, policy, budget=R, models=models)
-    ro = run_heldout(sys_, pol, episodes, seed, record=True)
+    ro = evaluate(sys_, pol, episodes, seed, record=True)
     cost = ro.cost.numpy()
     bits = ro.traj["bits"].astype(float)  # (E, T, S)
     edges = np.cumsum([0] + [n for n, _ in scn.noise.segments]) if scn.noise.segments else [0, scn.slots]
@@ -94,18 +94,10 @@ def evaluate(scn: Scenario, policy: str, scheme: str, R: float | None, episodes:
     row = {"policy": policy, "scheme": scheme, "budget": R, "bits_per_slot": float(per_ep.mean()),
            "max_episode_bits_per_slot": float(per_ep.max()),
            "budget_met": None if R is None else bool(per_ep.max() <= R * 1.01 + 1e-9),
-           "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost),
+           "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
            "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()),
            "alloc": alloc, "_per": {"lqr_cost": cost, "est_mse": ro.est.numpy(), "rec_mse": ro.rec.mean(-1).numpy()}}
     return row
-
-
-def _sem(a: np.ndarray) -> float:
-    return float(a.std(ddof=1) / math.sqrt(len(a)))
-
-
-def _point(p, scn, episodes, seed, models):
-    return evaluate(scn, *p, episodes, seed, models)
 
 
 def _aided(policy: str) -> bool:
@@ -138,7 +130,7 @@ def rate(out: Path, models: Path | None = None, episodes: int = 64, seed: int = 
     bound = {"regime": "good", "J_uc": ss["J_uc"], "rates": BOUND_GRID.tolist(), "J_lb": lower_bound(ss, BOUND_GRID)}
     for row in rows:
         ex_cost = per[row["policy"], row["scheme"], row["budget"]]["lqr_cost"] - uc_cost
-        row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": _sem(ex_cost)}
+        row |= {"lqr_cost_excess": float(ex_cost.mean()), "lqr_cost_excess_sem": sem(ex_cost)}
         if row["budget"] is not None:
             row["bits_to_bound"], row["bits_to_bound_at_least"] = bits_to_bound(
                 row["lqr_cost"], rows[0]["lqr_cost"], BOUND_GRID, np.array(bound["J_lb"]) - ss["J_uc"],
@@ -169,7 +161,7 @@ def _bad(res: dict) -> np.ndarray:
 def _paired(per: dict, a: tuple, b: tuple, metric: str) -> tuple[float, float]:
     """Mean and SEM of a − b on the same episodes."""
     d = per[a][metric] - per[b][metric]
-    return float(d.mean()), _sem(d)
+    return float(d.mean()), sem(d)
 
 
 def claims(res: dict, per: dict) -> list[dict]:

@@ -124,7 +124,7 @@ def rate_commands(scratch: bool = False) -> list[list[str]]:
 def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None, scratch: bool = False) -> float:
     """Train the rate agents into `out` (skipping any whose card has the same command); wall time in s."""
     from scc_net.codecs.models import DEFAULT_MODELS
-    from scc_net.rate.ppo import agent_name
+    from scc_net.rate.registry import agent_name
 
     log_dir = log_dir or out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
