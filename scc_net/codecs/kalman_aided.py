@@ -1,6 +1,6 @@
 """Kalman-aided learned codecs (`kgru-l*`, `kae-l*`): a small network that adds to a classical code.
 
-The skip path is a classical predictive codec (`codecs.PredictiveCodec`: sdp-dpcm(-l2), dpcm(-alloc)),
+The skip path is a classical predictive codec (`linear.PredictiveCodec`: sdp-dpcm(-l2), dpcm(-alloc)),
 which keeps everything that makes it stable: a local Kalman filter on the raw y at the
 sensor, a replica of the decoder at the encoder, and a decoder that hands the fusion the
 exact information of the codeword ((M, b) for sdp-dpcm, a rank-N_z precision for dpcm),
@@ -48,8 +48,8 @@ class Corrector(nn.Module):
 
     memory "beside": shift = step · tanh(head(f) + mem(h)), f the body's features, h = GRU(f, h): kae's
     network plus a zero-initialised memory term, so a kgru loaded with a kae's weights is that kae bit for
-    bit and training adds memory to it. "path" (a fresh kgru's, as the checkpoints trained before): the head
-    reads the GRU's state alone, h = GRU(f, h), shift = step · tanh(head(h))."""
+    bit and training adds memory to it. "path" (a fresh kgru's, and the shipped paper-single kgru-l3's and
+    paper-multi kgru's): the head reads the GRU's state alone, h = GRU(f, h), shift = step · tanh(head(h))."""
 
     def __init__(self, n_z: int, hidden: int, recurrent: bool, memory: str = "path"):
         super().__init__()

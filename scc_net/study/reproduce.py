@@ -5,7 +5,7 @@ episode), so `lqr_cost_excess` (cost minus the uncompressed cost of the same
 episode) has a far smaller standard error than the cost itself. Writes, into --out:
 
     compression.json / compression.md   every point: cost, paired excess, est/rec error, bits to the bound
-    claims.md                           the paper's claims and this issue's targets, each held or not
+    claims.md                           the paper's claims and the project's own targets, each held or not
     compression.png                     reconstruction error, estimation error, LQR cost vs bits per slot
     trajectories.png                    one episode's paths: uc, no control, each learned codec at 6 bits/slot
 """
@@ -125,7 +125,7 @@ def _at(res: dict, scheme: str, bits: float) -> dict:
 
 
 def claims(res: dict) -> list[dict]:
-    """Each paper claim and issue target, checked against the measured rows: once for the paper's codecs
+    """Each paper claim and project target, checked against the measured rows: once for the paper's codecs
     (gru/ae) and once for the Kalman-aided ones (kgru/kae)."""
     bits = [r["bits_per_slot"] for r in res["rows"] if r["scheme"] == "gru-l1"]
     uc = next(r for r in res["rows"] if r["scheme"] == "uc")["lqr_cost"]

@@ -165,7 +165,7 @@ def _paired(per: dict, a: tuple, b: tuple, metric: str) -> tuple[float, float]:
 
 
 def claims(res: dict, per: dict) -> list[dict]:
-    """The paper's claims at R = 4 and the issue's targets, each held or not, with the numbers."""
+    """The paper's claims at R = 4 and the project's own targets, each held or not, with the numbers."""
     uc = _at(res, "uc", "uc", None)["lqr_cost"]
     out = []
 

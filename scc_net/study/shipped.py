@@ -1,6 +1,6 @@
 """The training commands behind every checkpoint in models/, and a runner that replays them.
 
-`scc-net reproduce compression --retrain` (and `scc-net train shipped`) run exactly these,
+`scc-net reproduce compression --retrain` and `scc-net reproduce rate --retrain` run exactly these,
 so a shipped model's card and this list say the same thing. Chains run in order within a
 job (L2 starts from L1's weights, L3 from L2's); independent chains run in parallel.
 """
