@@ -461,12 +461,14 @@ def loopback_namespace(argv: Sequence[str]) -> list[str] | None:
     unshare = shutil.which("unshare")
     if unshare is None or shutil.which("ip") is None:
         return None
-    cmd = [unshare, "-rn", "sh", "-c", 'ip link set lo up && exec "$@"', "sh"]
-    try:
-        subprocess.run(cmd + ["true"], check=True, capture_output=True, timeout=20)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return cmd + list(argv)
+    for flags in (["-rn"], ["-n"]):  # -n alone: root where user namespaces are off
+        cmd = [unshare, *flags, "sh", "-c", 'ip link set lo up && exec "$@"', "sh"]
+        try:
+            subprocess.run(cmd + ["true"], check=True, capture_output=True, timeout=20)
+        except (OSError, subprocess.SubprocessError):
+            continue
+        return cmd + list(argv)
+    return None
 
 
 def listening_sockets() -> list[tuple[str, str, int]]:

@@ -49,15 +49,16 @@ def grid_points(schemes: Sequence[str], rates: Sequence[int]) -> list[tuple[str,
 def grid(out: Path, scenario: str = "paper-single", schemes: Sequence[str] = ("dpcm", "kgru-l3"),
          rates: Sequence[int] = (1, 2), episodes: int = 4, seed: int = 0, models: Path | None = None,
          slots: int | None = None, executor: Executor | int = 2, resume: bool = False, progress: bool = True,
-         fn=grid_point) -> dict:
-    """Evaluate the grid, write <out>/grid.json, return it (with `wall_s`, which the file leaves out)."""
+         fn=grid_point, extra: dict | None = None) -> dict:
+    """Evaluate the grid, write <out>/grid.json, return it (with `wall_s`, which the file leaves out). `fn`:
+    the point function (grid_point, or one that wraps it and takes `extra`'s arguments too)."""
     if episodes < 2:
         raise ValueError("--episodes: expected at least 2 (standard errors need two)")
     scn = load(scenario)
     t0 = time.perf_counter()
     pts = grid_points(schemes, rates)
     rows = run_points("grid", pts, fn, {"scn": scn, "episodes": episodes, "seed": seed, "models": models,
-                                        "slots": slots}, out, executor, resume=resume, progress=progress,
+                                        "slots": slots, **(extra or {})}, out, executor, resume=resume, progress=progress,
                       watch=(models,), needs=NEEDS, desc="grid")
     uc = rows[0]["_cost"]
     for row in rows:

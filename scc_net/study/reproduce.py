@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from scc_net.core.bound import (bits_to_bound, estimation_bound, format_bits_to_bound, lower_bound, reconstruction_bound, steady_state)
 from scc_net.codecs.models import LEARNED_SCHEMES, skip_scheme
 from scc_net.core.scenario import MAX_BITS, Scenario, load
 from scc_net.rate.assemble import build
 from scc_net.core.sim import evaluate as run_heldout
+from scc_net.study.executor import add_executor_args, executor_from_args
 
 SCENARIO = "paper-single"
 CLASSICAL = ("pca", "dpcm", "dpcm-alloc", "dpcm-alloc-l1", "dpcm-alloc-l2", "sdp-dpcm", "sdp-dpcm-l2")
@@ -58,9 +58,8 @@ def evaluate(scn: Scenario, scheme: str, r: int | None, episodes: int, seed: int
 
 
 def compression(out: Path, models: Path | None = None, episodes: int = 200, seed: int = 0,
-                progress: bool = True, jobs: int = 2) -> dict:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from functools import partial
+                progress: bool = True, jobs: int = 2, executor=None, resume: bool = False) -> dict:
+    from scc_net.study.points import run_points
 
     scn, multi = load(SCENARIO), load(MULTI)
     t0 = time.perf_counter()
@@ -69,12 +68,9 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
     points += [(MULTI, "uc", 0, None)] + [(MULTI, s, None, float(R)) for s in MULTI_SCHEMES for R in MULTI_BUDGETS]
     order = {p: i for i, p in enumerate(points)}
     todo = sorted(points, key=lambda p: (p[0] != MULTI, p[1] not in CLASSICAL))  # slow ones first
-    with ProcessPoolExecutor(jobs) as ex:
-        run = partial(_point, scns={SCENARIO: scn, MULTI: multi}, episodes=episodes, seed=seed, models=models)
-        futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
-        bar = tqdm(as_completed(futures), total=len(todo), desc="reproduce compression", unit="point", file=sys.stderr,
-                   disable=not progress)
-        done = [f.result() for f in bar]
+    done = run_points("compression", todo, _point, dict(scns={SCENARIO: scn, MULTI: multi}, episodes=episodes,
+                      seed=seed, models=models), out, executor or jobs, resume=resume, progress=progress,
+                      watch=(models,), desc="reproduce compression")
     done.sort(key=lambda pr: order[pr[0]])
     rows = [row for p, row in done if p[0] == SCENARIO]
     multi_rows = [row for p, row in done if p[0] == MULTI]
@@ -290,6 +286,7 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
                    help="rate: also evaluate this policy with dpcm at every budget, e.g. your own "
                         "package.module:ClassName (repeatable)")
     p.add_argument("--no-progress", action="store_true")
+    add_executor_args(p)  # --ray [ADDRESS], --ray-code, --ray-dashboard, --resume (scc_net/study/executor.py)
     return p
 
 
@@ -300,7 +297,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise ValueError("--episodes: expected at least 2 (standard errors need two)")
     if args.policy and args.what != "rate":
         raise ValueError("--policy: only for `reproduce rate`")
-    models = args.models
+    models, executor = args.models, executor_from_args(args)
     if args.retrain:
         from scc_net.study.shipped import run_chains, run_rate
         models = args.out / "models"
@@ -311,12 +308,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         from scc_net.study.reproduce_rate import claims_md as rate_claims_md
         from scc_net.study.reproduce_rate import rate
         res = rate(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs,
-                   extra=tuple(args.policy))
+                   extra=tuple(args.policy), executor=executor, resume=args.resume)
         sys.stdout.write(rate_claims_md(res["claims"]))
         print(f"reproduce: wrote {args.out}/rate.{{json,md,png}}, allocation.md, claims.md in {res['wall_s']:.0f} s",
               file=sys.stderr)
         return 0
-    res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs)
+    res = compression(args.out, models, args.episodes, args.seed, progress=not args.no_progress, jobs=args.jobs,
+                      executor=executor, resume=args.resume)
     sys.stdout.write(claims_md(res["claims"]))
     print(f"reproduce: wrote {args.out}/compression.{{json,md,png}}, claims.md, trajectories.png "
           f"in {res['wall_s']:.0f} s", file=sys.stderr)

@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from scc_net.core.bound import bits_to_bound, format_bits_to_bound, lower_bound, steady_state
 from scc_net.codecs.classical import ALLOC_SCHEME
@@ -114,9 +113,8 @@ def _aided(policy: str) -> bool:
 
 
 def rate(out: Path, models: Path | None = None, episodes: int = 64, seed: int = 0, progress: bool = True,
-         jobs: int = 2, extra: tuple[str, ...] = ()) -> dict:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from functools import partial
+         jobs: int = 2, extra: tuple[str, ...] = (), executor=None, resume: bool = False) -> dict:
+    from scc_net.study.points import run_points
 
     scn = load(SCENARIO)
     for pol in extra:  # a bad name fails here, by name, not in a pool worker
@@ -125,12 +123,8 @@ def rate(out: Path, models: Path | None = None, episodes: int = 64, seed: int = 
     pts = points(extra)
     order = {p: i for i, p in enumerate(pts)}
     todo = sorted(pts, key=lambda p: (not _aided(p[0]), -(p[2] or 0)))  # slowest first
-    with ProcessPoolExecutor(jobs) as ex:
-        run = partial(_point, scn=scn, episodes=episodes, seed=seed, models=models)
-        futures = [ex.submit(run, p) for p in todo]  # the bar counts points as they finish (sorted below)
-        bar = tqdm(as_completed(futures), total=len(todo), desc="reproduce rate", unit="point", file=sys.stderr,
-                   disable=not progress)
-        rows = [f.result() for f in bar]
+    rows = run_points("rate", todo, _point, dict(scn=scn, episodes=episodes, seed=seed, models=models), out,
+                      executor or jobs, resume=resume, progress=progress, watch=(models,), desc="reproduce rate")
     rows.sort(key=lambda r: order[(r["policy"], r["scheme"], r["budget"])])
     per = {(r["policy"], r["scheme"], r["budget"]): r.pop("_per") for r in rows}
     uc_cost = per["uc", "uc", None]["lqr_cost"]
