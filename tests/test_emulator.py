@@ -63,7 +63,7 @@ def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
 
 def lossy_scenario(folder: Path) -> Path:
     """paper-multi with Bernoulli loss and a 2-slot delay on sensor 0, Gilbert-Elliott loss and a 1-slot delay on 2."""
-    text = (Path(__file__).parents[1] / "scc_net/presets/paper-multi.toml").read_text()
+    text = (Path(__file__).parents[1] / "scc_net/core/presets/paper-multi.toml").read_text()
     text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3, delay = 2 }\n', 1)
     text = text.replace('sees = "unctl"\nn_z = 1\n',
                         'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5, delay = 1 }\n', 1)
@@ -112,8 +112,9 @@ def test_realtime_counts_deadline_misses(capsys, tmp_path):
 
 
 def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
-    """Issue 15, item 13: a dpcm codeword that misses its deadline used to put encoder and decoder out of step
-    for the rest of the run (LQR cost 3124 against 77 here). The link's acknowledgement keeps them in step."""
+    """A dpcm codeword that misses its deadline would put encoder and decoder out of step for the rest of the
+    run (LQR cost 3124 against 77 here without the acknowledgement). The link's acknowledgement keeps them in
+    step."""
     # 100 ms slots: at 50 ms a loaded machine's healthy chain missed slots too, and the cost with them.
     args = ["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "8", "--slots", "150"]
     m = _cli(capsys, "run", *args, "--mode", "realtime", "--time-scale", "1.0", "--fault", "0=late:0.2",

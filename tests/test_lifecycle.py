@@ -1,4 +1,4 @@
-"""The run's lifecycle under faults (issue 15, items 1-3): no orphans, no stalls, no misjudged codewords.
+"""The run's lifecycle under faults: no orphans, no stalls, no misjudged codewords.
 
 The multi-process tests start `scc-net run` as a process of its own, find each service's pid in its
 log's `ready (pid N)` line, and signal the launcher or one service as a user (or the kernel) would.

@@ -1,4 +1,4 @@
-"""Several hosts for real (issue 15, item 14): the services in Linux network namespaces joined by veth pairs.
+"""Several hosts for real: the services in Linux network namespaces joined by veth pairs.
 
 `hub` holds the launcher (the run's router, on tcp/0.0.0.0:7447 of its own namespace) and the
 services it starts; the others hold services started by hand from the command lines that

@@ -6,12 +6,12 @@ once fault-free and once per stopped service (SIGSTOP at slot 40 for 4 s, then S
 about 2.5 minutes.
 
 What "comes back" means here, measured (bench/stall.py, bench/blackout.py): the estimation error over slots
-120..199 is within 1.2x of the fault-free run's (before the fix it grew without bound: 41 458 at slot 190
-against about 50). The stage cost over 120..199 is 1.0x to 1.8x the fault-free run's: a stall leaves the
+120..199 is within 1.2x of the fault-free run's (a fusion that skips the slots it missed desynchronises dpcm,
+and the error grows without bound: 41 458 at slot 190 against about 50). The stage cost over 120..199 is 1.0x to 1.8x the fault-free run's: a stall leaves the
 controller blind for 40+ slots, and the plant itself needs until about slot 130 to recover from that (the
 simulator with every sensor silent in those slots, an ideal stall, has the same excess in 120..129). The
 bounds, 1.5x for the estimation error, which a desynchronised decoder breaks at once, and 3x for the cost
-(before the fix: 300x), leave room for a slower machine, whose fusion takes longer to catch up.
+(a skipping fusion: 300x), leave room for a slower machine, whose fusion takes longer to catch up.
 """
 from __future__ import annotations
 

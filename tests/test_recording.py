@@ -217,7 +217,7 @@ def _recorder(run: dict, path: Path) -> tuple[list[tuple[str, bytes]], Callable[
 
 def test_the_recorder_says_its_file_holds_the_run_only_once_it_does(run, tmp_path):
     """It acknowledges after the run's last message, not before: the launcher sends stop only on that word
-    (before, a stop that overtook the last messages cut the file's last slot)."""
+    (a stop that overtook the last messages would cut the file's last slot)."""
     msgs, body, node = _recorder(run, tmp_path / "r.mcap")
 
     async def go() -> list[int]:

@@ -1,4 +1,4 @@
-"""Who may join a run and what each service may publish (issue 15, item 12; `scc_net.emulator.security`).
+"""Who may join a run and what each service may publish (`scc_net.emulator.security`).
 
 The router and its clients are opened in this process (Zenoh sessions, no services): seconds.
 One real run is attacked from outside while it runs.

@@ -40,7 +40,7 @@ def test_per_distinct_row_computes_each_distinct_row_once_and_changes_no_bit():
 def test_a_shared_noise_schedule_gives_every_episode_the_bits_it_gets_alone():
     """paper-multi's noise follows a fixed schedule and `equal` grants the same rates everywhere, so the
     covariances are computed once for all rows: episode 0 of a batch of 64 is then episode 0 alone, to the
-    last bit of x̂ (before, the batched covariance products differed from B = 1 in the last bits)."""
+    last bit of x̂ (batched covariance products over differing rows would differ from B = 1 in the last bits)."""
     scn = load("paper-multi")
     sys_, pol = build(scn, "dpcm", policy="equal", budget=4.0)
     many = rollout(sys_, pol, draw_tapes(scn, 3, 64, 30), 30, record=True)

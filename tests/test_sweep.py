@@ -1,4 +1,4 @@
-"""Sweeps (issue 31): one executor for every study, resumable, faults handled, nothing off loopback.
+"""Sweeps: one executor for every study, resumable, faults handled, nothing off loopback.
 
 The sweep is `scc_net.study.grid` (uc, dpcm and kgru-l3 at r = 1, 2 on paper-single, 4 episodes of 100 slots):
 the shape of a `compare`. Ray runs in one local instance per module (tests/ray_runner.py: scc-net's own start,

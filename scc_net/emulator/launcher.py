@@ -18,7 +18,6 @@ import secrets
 import shlex
 import shutil
 import signal
-import socket
 import sys
 import tempfile
 import time
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from scc_net.core.ports import free_port
 from scc_net.emulator import dataflow, messages, security
 from scc_net.emulator import wire
 from scc_net.core.scenario import Scenario
@@ -45,12 +45,6 @@ STALL_TIMEOUT = 30.0
 REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 ROUTER_WAIT_S = 300  # --zenohd: how long the launcher waits for the user to start the run's router
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def new_run_id(scheme: str, seed: int) -> str:

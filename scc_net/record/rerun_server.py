@@ -32,6 +32,8 @@ import time
 from pathlib import Path
 from typing import Iterator
 
+from scc_net.core.ports import free_port
+
 NO_ANALYTICS = {"CI": "1"}
 NATIVE_GRPC_PORT = 9876  # where the native viewer and the SDK meet by default
 _PR_SET_PDEATHSIG = 1
@@ -80,13 +82,6 @@ def check_ports(**flags: int) -> None:
             raise ValueError(f"{flag} {port}: expected a port in 0..65535 (0: pick a free one)")
         if port and not port_free(port):
             raise ValueError(f"{flag} {port}: 127.0.0.1:{port} is in use (choose another, or 0 for a free one)")
-
-
-def free_port() -> int:
-    """A port free on 127.0.0.1 now (the kernel's pick)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(port: int, proc: subprocess.Popen | None, timeout: float) -> None:
