@@ -373,17 +373,18 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
 
         async def collect() -> None:
             last = time.time()
+            newest: dict[str, int] = {}
             while not col.complete():
                 if col.realtime and time.time() > end:
                     return  # what is missing is from a late or absent service: silent, as the shim counts it
+                if not col.realtime and time.time() - last > STALL_TIMEOUT:
+                    raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no new message for "
+                                       f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}")
                 try:
                     key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
                 except asyncio.TimeoutError:
-                    if not col.realtime and time.time() - last > STALL_TIMEOUT:
-                        raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no message for "
-                                           f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}") from None
                     continue
-                if not key.endswith("/resend"):  # a reader asking again is no progress of the run
+                if _news(newest, key, data):  # a reader asking again, and the copies it gets, are no progress
                     last = time.time()
                 n = col.folded
                 _ingest(col, key, data)
@@ -423,6 +424,21 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
 
 
 STALL_REPORT_S = 0.5  # an event loop that stood still longer than this (and two slots) was stopped or starved
+
+
+def _news(newest: dict[str, int], key: str, data: bytes) -> bool:
+    """Whether a message is for a slot later than any before it on its topic: the run moved on (a request to
+    send again, and the copies sent, are not)."""
+    if key.endswith("/resend"):
+        return False
+    try:
+        slot = wire.parse_header(data)[1]
+    except wire.WireError:
+        return True  # garbage is still traffic of the run
+    if slot <= newest.get(key, -1):
+        return False
+    newest[key] = slot
+    return True
 
 
 def stalled(health: dict[str, dict], period: float) -> dict[str, dict]:

@@ -47,7 +47,7 @@ HEARTBEAT_S = 0.05  # a service's event loop ticks this often; a longer gap is t
 # A service stopped this long may come back to a lapsed session (the lease is 1 s): it publishes again what it
 # put since just before the stop, once its router is back and again after each of Zenoh's reconnect backoffs.
 LAPSE_S = 0.5
-PUT_AGAIN_AFTER = (0.0, 1.5, 3.5)  # s after it is back (and connected): past each of Zenoh's reconnect tries (1 s, 3 s)
+PUT_AGAIN_AFTER = (0.1, 1.5, 3.5)  # s after its session is new: once its declarations are through, then past backoffs
 
 
 @dataclass
@@ -317,12 +317,15 @@ class Health:
             last = now
 
     async def _publish_again(self, since: float) -> None:
-        """What this service published since `since` (just before its stop), again: readers drop copies."""
+        """What this service published since `since` (just before its stop), again, once its session is new (a
+        transport opened after it came back; a session that did not lapse gets none, and it goes after
+        LAUNCHER_GRACE), and again after Zenoh's reconnect backoffs: readers drop copies."""
         back = time.time()
-        while not self.node.connected() and time.time() - back < LAUNCHER_GRACE:
+        while self.node.opened_at < back and time.time() - back < LAUNCHER_GRACE:
             await asyncio.sleep(0.01)
+        new = time.time()
         for after in PUT_AGAIN_AFTER:
-            await asyncio.sleep(max(0.0, back + after - time.time()))
+            await asyncio.sleep(max(0.0, new + after - time.time()))
             self.put_again += self.node.put_again(since)
 
     def report(self, ctx: "Context", counters: dict) -> bytes:

@@ -108,6 +108,8 @@ class Node:
         self._ready: set[str] = set()
         self._live_changed = asyncio.Event()
         self._recent: deque[tuple[float, str, bytes]] = deque()  # (time, suffix, payload) of the last RECENT_S
+        self.opened_at = 0.0  # when a transport (a session to the router, or a peer) last opened
+        self._subs.append(self.session.info.declare_transport_events_listener(self._on_transport, history=True))
         self._subs.append(self.session.liveliness().declare_subscriber(
             f"{self.prefix}/alive/**", self._on_live(self._alive), history=True))
         self._subs.append(self.session.liveliness().declare_subscriber(
@@ -140,6 +142,10 @@ class Node:
     def connected(self) -> bool:
         """Whether this client's session has its router (false while a lapsed session reconnects)."""
         return bool(list(self.session.info.routers_zid()))
+
+    def _on_transport(self, event) -> None:
+        if event.kind == zenoh.SampleKind.PUT:  # opened (DELETE: closed)
+            self.opened_at = time.time()
 
     def inbox(self, suffix: str) -> asyncio.Queue:
         """A queue of (key, payload bytes, receive time, publish time) for every sample under `suffix`."""
