@@ -231,11 +231,23 @@ class LocalPool(Executor):
         self._dispatch()
 
     def _dispatch(self) -> None:
-        for w in self._workers:
-            if w[2] is None and self._queue:
-                i, item = self._queue.pop(0)
-                w[1].send((i, item))
-                w[2] = i
+        for _ in range(10):
+            for w in list(self._workers):
+                if w[2] is None and self._queue:
+                    i, item = self._queue.pop(0)
+                    try:
+                        w[1].send((i, item))
+                        w[2] = i
+                    except OSError:  # it died idle, right after its last result: replace it, the item not yet run
+                        self._queue.insert(0, (i, item))
+                        w[0].join(1)
+                        w[1].close()
+                        self._workers.remove(w)
+                        self._spawn()
+                        break
+            else:
+                return
+        raise RuntimeError("the local pool's new workers keep dying before they start a task")
 
     def _events(self, timeout: float) -> list[tuple[str, int, Any]]:
         busy = [w for w in self._workers if w[2] is not None]

@@ -22,10 +22,8 @@ import numpy as np
 from scc_net.core.scenario import load
 from scc_net.core.sim import evaluate
 from scc_net.rate.assemble import build
-from scc_net.study.executor import Executor, Needs, add_executor_args, executor_from_args
-from scc_net.study.points import run_points
-
-NEEDS = Needs(cpus=1, memory_mb=1024, threads=1)  # an evaluation point: one core; its worker peaks near 0.6 GiB
+from scc_net.study.executor import Executor, add_executor_args, executor_from_args
+from scc_net.study.points import EVALUATION, run_points
 
 
 def _sem(a: np.ndarray) -> float:
@@ -59,7 +57,7 @@ def grid(out: Path, scenario: str = "paper-single", schemes: Sequence[str] = ("d
     pts = grid_points(schemes, rates)
     rows = run_points("grid", pts, fn, {"scn": scn, "episodes": episodes, "seed": seed, "models": models,
                                         "slots": slots, **(extra or {})}, out, executor, resume=resume, progress=progress,
-                      watch=(models,), needs=NEEDS, desc="grid")
+                      watch=(models,), needs=EVALUATION, desc="grid")
     uc = rows[0]["_cost"]
     for row in rows:
         ex = row.pop("_cost") - uc

@@ -43,6 +43,9 @@ from scc_net.study.executor import Executor, LocalPool, Needs, SweepFailed, resu
 
 PACKAGE = Path(__file__).resolve().parents[1]
 FORMAT = "scc-net-point/1"
+# An evaluation point: one core, one thread; its worker peaks under 0.5 GiB at the studies' default episodes
+# (docs/sweeps.md, memory per task); Ray schedules by the 1 GiB asked, a Ray worker's own share included.
+EVALUATION = Needs(cpus=1, memory_mb=1024, threads=1)
 
 
 # ---------------------------------------------------------------- an exact encoding of results
@@ -211,6 +214,16 @@ def _under(path: Path, roots: list[Path]) -> tuple[int, str] | None:
     return None
 
 
+def _node() -> str:
+    """This host's name, and on a Ray worker its node's address."""
+    if "ray" in sys.modules:
+        try:
+            return f"{socket.gethostname()} ({sys.modules['ray'].util.get_node_ip_address()})"
+        except Exception:  # noqa: BLE001 - not a Ray worker after all
+            pass
+    return socket.gethostname()
+
+
 def recorded_point(point: Any, fn: Callable, shared: dict, watch: Sequence[Path | str | None]) -> dict:
     """In the worker: fn(point, **shared), encoded, with the files it opened under the watched folders and
     their hashes, this worker's code, host and time."""
@@ -235,7 +248,7 @@ def recorded_point(point: Any, fn: Callable, shared: dict, watch: Sequence[Path 
             if sha is not None:
                 deps[hit] = sha
     return {"result": json.dumps(encode(value)), "deps": [[k, rel, sha] for (k, rel), sha in sorted(deps.items())],
-            "code": code_id(), "host": socket.gethostname(), "pid": os.getpid(), "seconds": seconds,
+            "code": code_id(), "host": _node(), "pid": os.getpid(), "seconds": seconds,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -288,7 +301,7 @@ def still_holds(rec: dict, code: str) -> bool:
 
 def run_points(study: str, points: Sequence, fn: Callable, shared: dict, out: Path,
                executor: Executor | int = 2, *, resume: bool = False, progress: bool = True,
-               watch: Sequence[Path | str | None] = (None,), needs: Needs = Needs(), desc: str | None = None,
+               watch: Sequence[Path | str | None] = (None,), needs: Needs = EVALUATION, desc: str | None = None,
                label: Callable[[Any], str] = default_label) -> list:
     """fn(p, **shared) for every point p, on `executor` (an Executor, or a number of local processes), each
     kept in <out>/points/<study>/ as it completes; the results in the points' order. `watch`: the folders
