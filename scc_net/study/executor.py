@@ -339,6 +339,7 @@ class RayExecutor(Executor):
         super().__init__(retries)
         self.ray = import_ray()
         self.address, self.num_cpus, self.dashboard, self.code, self.quiet = address, num_cpus, dashboard, code, quiet
+        self._refs: dict[Any, int] = {}
 
     def runtime_env(self) -> dict | None:
         ship = self.code == "ship" or (self.code == "auto" and self.address is not None)
@@ -365,10 +366,15 @@ class RayExecutor(Executor):
                       f"{'on' if self.dashboard else 'off'}); --ray ADDRESS uses a running cluster instead")
         else:
             env = self.runtime_env()
-            ray.init(address=self.address, runtime_env=env, logging_level="WARNING")
+            try:
+                ray.init(address=self.address, runtime_env=env, logging_level="WARNING")
+            except (ConnectionError, RuntimeError, ValueError, ray.exceptions.RayError) as e:
+                last = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+                raise RuntimeError(f"--ray {self.address}: cannot connect: {last[-1] if last else type(e).__name__}"
+                                   [:600]) from None
             nodes = [n for n in ray.nodes() if n.get("Alive")]
             cpus = int(ray.cluster_resources().get("CPU", 0))
-            how = f"shipping {env['working_dir']} as working_dir" if env else "using the scc_net installed there"
+            how = f"shipping {source_checkout()} as working_dir" if env else "using the scc_net installed there"
             self._say(f"--ray: connected to the Ray cluster at {self.address}: {len(nodes)} nodes, {cpus} CPUs; {how}")
 
     def _say(self, text: str) -> None:
