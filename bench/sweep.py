@@ -46,6 +46,7 @@ def main() -> None:
                      "not started outside one")
         sys.exit(subprocess.run(argv, env={**os.environ, "SCC_NET_BENCH_NETNS": "1"}).returncode)
     npts = 1 + len(SCHEMES) * len(RATES)
+    print(f"load average {os.getloadavg()[0]:.1f} at the start (this machine has {os.cpu_count()} cores)")
     print(f"{npts} points (uc; {', '.join(SCHEMES)} at r = {RATES[0]}..{RATES[-1]}) on paper-single, "
           f"{a.episodes} episodes x 500 slots each; one thread a task")
     walls, outs = {}, {}
@@ -77,6 +78,7 @@ def main() -> None:
           f"ray {ray_task * 1e3:.2f} ms")
     print(f"the sweep on Ray against the pool of 2: {walls['--ray'] - walls['--jobs 2']:+.2f} s over {npts} points "
           f"({(walls['--ray'] - walls['--jobs 2']) / npts * 1e3:+.0f} ms a point)")
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
     if not same:
         sys.exit(1)
 
