@@ -257,12 +257,13 @@ def test_the_point_store_s_encoding_is_exact():
 
     x = {"a": (1, 2.5, None, True), "f32": np.arange(6, dtype=np.float32).reshape(2, 3) / 3, "n": float("nan"),
          "inf": [-float("inf"), 1e-310, 0.1 + 0.2], "s": np.float64(1 / 3), 3: "int key", "__t__": "tagged",
-         "p": Path("a/b"), "i64": np.array([2**62], dtype=np.int64)}
+         "p": Path("a/b"), "i64": np.array([2**62], dtype=np.int64), "b": b"\x00\xff"}
     y = decode(json.loads(json.dumps(encode(x))))
     assert list(y) == list(x) and type(y["a"]) is tuple and y["a"] == x["a"]
     assert y["f32"].dtype == np.float32 and y["f32"].tobytes() == x["f32"].tobytes() and y["f32"].flags.writeable
     assert np.isnan(y["n"]) and y["inf"] == x["inf"] and type(y["s"]) is np.float64 and y["s"] == x["s"]
     assert y[3] == "int key" and y["__t__"] == "tagged" and y["p"] == Path("a/b") and y["i64"][0] == 2**62
+    assert y["b"] == b"\x00\xff"
     with pytest.raises(TypeError, match="holds a object"):
         encode(object())
 

@@ -53,7 +53,7 @@ EVALUATION = Needs(cpus=1, memory_mb=1024, threads=1)
 
 def encode(x: Any) -> Any:
     """x as JSON-able data that `decode` turns back into an equal object of the same types, bit for bit:
-    dicts, lists, tuples, str, int, float, bool, None, numpy arrays and scalars, Paths."""
+    dicts, lists, tuples, str, int, float, bool, None, bytes, numpy arrays and scalars, Paths."""
     if x is None or isinstance(x, (bool, str)):
         return x
     if isinstance(x, int) and not isinstance(x, np.integer):
@@ -77,6 +77,8 @@ def encode(x: Any) -> Any:
         return {"__t__": "dict", "items": [[encode(k), encode(v)] for k, v in x.items()]}
     if isinstance(x, Path):
         return {"__t__": "path", "v": str(x)}
+    if isinstance(x, bytes):  # e.g. a trained checkpoint a training task hands back to the driver
+        return {"__t__": "bytes", "b64": base64.b64encode(x).decode()}
     raise TypeError(f"a point's result holds a {type(x).__name__}, which the point store does not encode")
 
 
@@ -98,6 +100,8 @@ def decode(x: Any) -> Any:
         return {decode(k): decode(v) for k, v in x["items"]}
     if t == "path":
         return Path(x["v"])
+    if t == "bytes":
+        return base64.b64decode(x["b64"])
     raise ValueError(f"unknown tag {t!r} in a point record")
 
 
