@@ -49,7 +49,9 @@ def _spec(rec: Source) -> RunSpec:
     return RunSpec(**rec.spec)
 
 
-VERIFY_LAG = 64  # slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores)
+# Slots a slot's message may arrive late at the recorder: a service back from a stop publishes again what its
+# lapsed session lost up to LAUNCHER_GRACE + 3.5 s after (75 realtime slots of 0.1 s); seen: 2 in lockstep.
+VERIFY_LAG = 256
 QUIET_S = 2.0  # replay routes on after its last message until the run has been this quiet: services caught up
 # Recomputed floats agree within |Δ| <= RTOL (1 + |x|) across BLAS kernels: docs/verify.md derives it from the
 # filter's conditioning (python bench/verify_tolerance.py prints the terms), and says why it still catches damage.
@@ -206,10 +208,11 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
         return "fusion/inputs" in by and not dec(by, "fusion/inputs").body.get("grant", True)
 
     def ready(by: dict[str, bytes]) -> bool:
-        """All of a slot's messages are in: a grant unless the fusion went without, a control unless it missed
-        (one the controller predicted it always sent)."""
-        return (base <= by.keys() and ("rate/grant" in by or no_grant(by))
-                and ("controller/u" in by or (coasted(by) and "controller/inputs" not in by)))
+        """All of a slot's messages are in: a grant unless the fusion went without, and the control. A slot the
+        plant coasted waits for it too: the controller may still send it late, and what it did then (used an
+        estimate or predicted) is the next slots' starting point; one that never comes is checked VERIFY_LAG
+        slots on."""
+        return base <= by.keys() and ("rate/grant" in by or no_grant(by)) and "controller/u" in by
 
     def check_slot(t: int, by: dict[str, bytes]) -> None:
         nonlocal x_des, x_des_prev, ctl_x, ctl_u
