@@ -88,8 +88,10 @@ def _slot_messages(t: int, rng: np.random.Generator) -> list[tuple[str, bytes]]:
                  (f"sensor/{s}/tx", wire.encode_codeword(cw)),
                  (f"link/rx/{s}", wire.encode_rx(cw, wire.RxStatus.EMPTY, t)),
                  ("fusion/decoded", wire.encode_floats(wire.T.DECODED, t, np.array([s, 0.0]), np.zeros(sen.n_y)))]
+    u = rng.normal(size=2)
     msgs += [("fusion/estimate", wire.encode_floats(wire.T.ESTIMATE, t, rng.normal(size=8), np.eye(8), np.zeros(S))),
-             ("controller/u", wire.encode_floats(wire.T.CONTROL, t, rng.normal(size=2))),
+             ("controller/u", wire.encode_floats(wire.T.CONTROL, t, u)),
+             ("plant/applied", wire.encode_floats(wire.T.CONTROL, t, u)),
              ("plant/truth", wire.encode_floats(wire.T.TRUTH, t, rng.normal(size=18), np.array([1.0, 0.0])))]
     return msgs
 

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import sys
 import tempfile
 import time
@@ -49,9 +50,10 @@ def _spec(rec: Source) -> RunSpec:
     return RunSpec(**rec.spec)
 
 
-# Slots a slot's message may arrive late at the recorder: a service back from a stop publishes again what its
-# lapsed session lost up to LAUNCHER_GRACE + 3.5 s after (75 realtime slots of 0.1 s); seen: 2 in lockstep.
-VERIFY_LAG = 256
+# Slots a slot's message may arrive late at the recorder (seen: 2 in lockstep on 2 cores); in realtime, also
+# the seconds after which a service back from a stop has published again what its lapsed session lost.
+VERIFY_LAG = 64
+REPUBLISHED_WITHIN_S = 10.0
 QUIET_S = 2.0  # replay routes on after its last message until the run has been this quiet: services caught up
 # Recomputed floats agree within |Δ| <= RTOL (1 + |x|) across BLAS kernels: docs/verify.md derives it from the
 # filter's conditioning (python bench/verify_tolerance.py prints the terms), and says why it still catches damage.
@@ -196,6 +198,7 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             *(("plant/applied", "plant/truth") if applied else ("rate/grant", "controller/u"))}
 
     sizes = Sizes.of(scn)
+    lag = VERIFY_LAG + (math.ceil(REPUBLISHED_WITHIN_S / spec.period) if spec.mode == "realtime" else 0)
 
     def dec(by: dict[str, bytes], topic: str):
         """The typed message of `topic` in a slot's record."""
@@ -282,7 +285,7 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             held.setdefault(slot, {})[r.topic] = r.raw
             newest = max(newest, slot)
         # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
-        while checked in held and (ready(held[checked]) or newest - checked > VERIFY_LAG):
+        while checked in held and (ready(held[checked]) or newest - checked > lag):
             check_slot(checked, held.pop(checked))
             checked += 1
     while checked < rec.complete_slots:  # the last slots, as far as the file is complete
