@@ -127,3 +127,14 @@ def cli_json(capsys, *argv: str) -> dict:
     """`scc-net <argv> --json --no-progress`, which must succeed, as its JSON."""
     assert main(list(argv) + ["--json", "--no-progress"]) == 0
     return json.loads(capsys.readouterr().out)
+
+
+def cli_error(capsys, argv: list[str], *words: str) -> str:
+    """`scc-net <argv>`, which must fail with exit 2 and one line `scc-net: error: ...` holding every word."""
+    rc = main(argv)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("scc-net: error:"), err
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    return lines[0]

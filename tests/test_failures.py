@@ -11,21 +11,12 @@ import pytest
 
 from scc_net.cli.output import emit
 from scc_net.core import scenario
-from scc_net.cli.main import main
+
+from .conftest import cli_error
 
 ROOT = Path(__file__).parents[1]
 SAMPLE = ROOT / "scc_net/samples/paper-multi-dpcm-b6.mcap"
 QUICK = ["--slots", "3", "--no-progress"]
-
-
-def _error(capsys, argv: list[str], *words: str) -> str:
-    rc = main(argv)
-    err = capsys.readouterr().err
-    lines = err.strip().splitlines()
-    assert rc == 2 and len(lines) == 1 and lines[0].startswith("scc-net: error:"), err
-    for w in words:
-        assert w in lines[0], (w, lines[0])
-    return lines[0]
 
 
 # ---------------------------------------------------------------- scenario values (item 8)
@@ -49,7 +40,7 @@ def test_bad_scenario_values_name_their_key(capsys, tmp_path, old, new, key):
     path = _scenario(tmp_path, old, new)
     if "C = " in new:  # one row: n_z must fit
         Path(path).write_text(Path(path).read_text().replace("n_z = 3", "n_z = 1", 1))
-    _error(capsys, ["sim", "--scenario", path, "--rate", "2", "--episodes", "1", *QUICK], key)
+    cli_error(capsys, ["sim", "--scenario", path, "--rate", "2", "--episodes", "1", *QUICK], key)
 
 
 # ---------------------------------------------------------------- flags (item 8)
@@ -61,14 +52,14 @@ def test_bad_budget_is_refused_before_anything_runs(capsys, tmp_path, cmd, budge
     argv = [cmd, "--scenario", "paper-multi", "--budget", budget, *QUICK]
     argv += ["--policy", policy] if policy else []
     argv += ["--out", str(tmp_path)] if cmd == "run" else ["--episodes", "1"]
-    _error(capsys, argv, "--budget", budget)
+    cli_error(capsys, argv, "--budget", budget)
     assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("fault", ["1=slow:abc", "1=slow:nan", "1=slow:-1", "1=slow:", "x=garbage", "9=garbage",
                                    "1=late:2", "1=late:-0.1", "1=garbage:1"])
 def test_bad_fault_is_refused(capsys, tmp_path, fault):
-    _error(capsys, ["run", "--budget", "4", "--fault", fault, "--out", str(tmp_path), *QUICK], "--fault", fault)
+    cli_error(capsys, ["run", "--budget", "4", "--fault", fault, "--out", str(tmp_path), *QUICK], "--fault", fault)
     assert not list(tmp_path.iterdir())
 
 
@@ -92,7 +83,7 @@ def test_bad_checkpoint_is_one_line_naming_the_file(capsys, tmp_path, damage):
     shutil.copy(good.with_suffix(".json"), bad.with_suffix(".json"))
     bad.write_bytes({"garbage": b"\x80\x04K\x01." + bytes(range(256)) * 4, "empty": b"",
                      "truncated": good.read_bytes()[: good.stat().st_size // 2]}[damage])
-    line = _error(capsys, ["sim", "--scenario", "paper-single", "--scheme", "gru-l3", "--models", str(tmp_path),
+    line = cli_error(capsys, ["sim", "--scenario", "paper-single", "--scheme", "gru-l3", "--models", str(tmp_path),
                            "--rate", "2", "--episodes", "1", *QUICK], str(bad))
     assert "weights_only" not in line
 
@@ -101,7 +92,7 @@ def test_bad_agent_checkpoint_is_one_line_naming_the_file(capsys, tmp_path):
     bad = tmp_path / "paper-multi/ppo-l3/agent.pt"
     bad.parent.mkdir(parents=True)
     bad.write_bytes(b"PK\x03\x04 not really a zip")
-    line = _error(capsys, ["sim", "--policy", "ppo-l3", "--scheme", "dpcm", "--budget", "4", "--models", str(tmp_path),
+    line = cli_error(capsys, ["sim", "--policy", "ppo-l3", "--scheme", "dpcm", "--budget", "4", "--models", str(tmp_path),
                            "--episodes", "1", *QUICK], str(bad))
     assert "weights_only" not in line
 
@@ -125,15 +116,15 @@ def busy_port():
 
 def test_run_on_a_port_in_use_is_one_line_and_leaves_nothing(capsys, tmp_path, busy_port):
     ep = f"tcp/127.0.0.1:{busy_port}"
-    _error(capsys, ["run", "--budget", "4", "--listen", ep, "--out", str(tmp_path), *QUICK], ep)
+    cli_error(capsys, ["run", "--budget", "4", "--listen", ep, "--out", str(tmp_path), *QUICK], ep)
     assert not list(tmp_path.iterdir())
 
 
 def test_replay_on_a_port_in_use_is_one_line(capsys, busy_port):
     ep = f"tcp/127.0.0.1:{busy_port}"
-    _error(capsys, ["replay", str(SAMPLE), "--speed", "0", "--listen", ep], ep)
+    cli_error(capsys, ["replay", str(SAMPLE), "--speed", "0", "--listen", ep], ep)
 
 
 def test_a_malformed_endpoint_is_one_line(capsys, tmp_path):
-    _error(capsys, ["run", "--budget", "4", "--listen", "nonsense", "--out", str(tmp_path), *QUICK], "nonsense")
+    cli_error(capsys, ["run", "--budget", "4", "--listen", "nonsense", "--out", str(tmp_path), *QUICK], "nonsense")
     assert not list(tmp_path.iterdir())

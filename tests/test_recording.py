@@ -24,7 +24,8 @@ from scc_net.core.scenario import load, parse
 from scc_net.cli.main import main
 from scc_net.emulator.launcher import _ingest, collector
 from scc_net.emulator.messages import Sizes
-from scc_net.emulator.service import Context, RunSpec, service_names
+from scc_net.emulator.dataflow import node_names
+from scc_net.emulator.service import Context, RunSpec
 from scc_net.emulator.transport import Node
 
 from services import recorder
@@ -144,7 +145,7 @@ def test_replay_feeds_a_new_fusion(run, tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     spec = Path(run["run_dir"]) / "spec.json"
     keys = tmp_path / "keys"  # as `replay --credentials keys` makes them; replay reuses them
-    security.issue(rec.spec["run_id"], service_names(parse(rec.spec["scenario"]).S, record=True), keys)
+    security.issue(rec.spec["run_id"], node_names(parse(rec.spec["scenario"]).S, record=True), keys)
     fusion = subprocess.Popen([sys.executable, "-m", "services.fusion", "--spec", str(spec), "--standalone",
                                "--credentials", str(keys / "fusion.json"), "--connect", ep],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

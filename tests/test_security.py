@@ -23,13 +23,14 @@ from scc_net.emulator import transport
 from scc_net.emulator import wire
 from scc_net.cli.main import main
 from scc_net.emulator.launcher import free_port
-from scc_net.emulator.service import RunSpec, serve, service_names
+from scc_net.emulator.dataflow import node_names
+from scc_net.emulator.service import RunSpec, serve
 from scc_net.emulator.transport import Node, TransportError, write_router_config
 
 from .conftest import cli_json
 
 RUN = "20990101-000000-test-s0-0000"
-SERVICES = service_names(2, record=True)
+SERVICES = node_names(2, record=True)
 # One key each service publishes on, and the launcher's.
 KEYS = {"plant": "plant/truth", "sensor-0": "sensor/0/tx", "sensor-1": "sensor/1/tx", "link": "link/rx/0",
         "fusion": "fusion/estimate", "controller": "controller/u", "rate_agent": "rate/grant", "recorder": "recorder/stats",

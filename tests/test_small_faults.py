@@ -19,23 +19,12 @@ from scc_net.record import recording
 from scc_net.core import scenario
 from scc_net.emulator import service
 from scc_net.emulator import spawn
-from scc_net.cli.main import main
 from scc_net.emulator.service import Context, RunSpec, ServiceError
 
-from .conftest import FakeNode
+from .conftest import FakeNode, cli_error
 
 ROOT = Path(__file__).parents[1]
 SAMPLE = ROOT / "scc_net/samples/paper-multi-dpcm-b6.mcap"
-
-
-def _error(capsys, argv: list[str], *words: str) -> str:
-    rc = main(argv)
-    err = capsys.readouterr().err
-    lines = err.strip().splitlines()
-    assert rc == 2 and len(lines) == 1 and lines[0].startswith("scc-net: error:"), err
-    for w in words:
-        assert w in lines[0], (w, lines[0])
-    return lines[0]
 
 
 @pytest.fixture
@@ -60,7 +49,7 @@ def nothing_starts(monkeypatch, tmp_path):
 ])
 def test_run_and_sim_refuse_a_bad_flag_before_anything_starts(capsys, nothing_starts, cmd, flags, words):
     extra = ["--out", str(nothing_starts / "out")] if cmd == "run" else ["--episodes", "1"]
-    _error(capsys, [cmd, *flags, "--no-progress", *extra], *words)
+    cli_error(capsys, [cmd, *flags, "--no-progress", *extra], *words)
     assert not list(nothing_starts.iterdir())  # no run folder, no MCAP, no log
 
 
@@ -71,14 +60,14 @@ def test_run_and_sim_refuse_a_bad_flag_before_anything_starts(capsys, nothing_st
     (["--deadline", "0"], "--deadline", "0.0", "--time-scale"),
 ])
 def test_time_scale_and_deadline_each_name_their_own_flag(capsys, nothing_starts, flags, flag, value, other):
-    line = _error(capsys, ["run", *flags, "--out", str(nothing_starts), "--no-progress"], flag, f"got {value}")
+    line = cli_error(capsys, ["run", *flags, "--out", str(nothing_starts), "--no-progress"], flag, f"got {value}")
     assert other not in line
     assert not list(nothing_starts.iterdir())
 
 
 @pytest.mark.parametrize("flag", ["--episodes", "--batch"])
 def test_sim_names_which_count_is_wrong(capsys, flag):
-    line = _error(capsys, ["sim", flag, "0", "--slots", "3", "--no-progress"], flag, "got 0")
+    line = cli_error(capsys, ["sim", flag, "0", "--slots", "3", "--no-progress"], flag, "got 0")
     assert not [other for other in ("--episodes", "--batch", "--slots") if other != flag and other in line]
 
 
@@ -95,9 +84,9 @@ def test_run_help_describes_the_star_and_no_help_says_peer_mode():
 
 @pytest.mark.parametrize("argv", [["info"], ["replay"], ["replay", "--verify"]])
 def test_a_directory_given_as_a_recording_is_called_a_directory(capsys, tmp_path, argv):
-    line = _error(capsys, [*argv, str(tmp_path)], str(tmp_path), "is a directory")
+    line = cli_error(capsys, [*argv, str(tmp_path)], str(tmp_path), "is a directory")
     assert "no such file" not in line
-    _error(capsys, [*argv, str(tmp_path / "none.mcap")], "no such file")
+    cli_error(capsys, [*argv, str(tmp_path / "none.mcap")], "no such file")
 
 
 # ---------------------------------------------------------------- scenario files
@@ -137,13 +126,13 @@ def test_the_size_limits_keep_the_presets_and_the_largest_tested_scenario():
 def test_a_scenario_size_error_reaches_the_user_in_one_line(capsys, tmp_path):
     f = tmp_path / "big.toml"
     f.write_text(scenario.preset_text("paper-single").replace("n_y = 20", "n_y = 100000"))
-    _error(capsys, ["sim", "--scenario", str(f), "--episodes", "1", "--no-progress"], "sensors[0].n_y", "100000")
+    cli_error(capsys, ["sim", "--scenario", str(f), "--episodes", "1", "--no-progress"], "sensors[0].n_y", "100000")
 
 
 def test_a_scenario_file_that_is_not_utf8_is_named(capsys, tmp_path):
     f = tmp_path / "latin1.toml"
     f.write_bytes(scenario.preset_text("paper-single").replace("paper-single", "caf\xe9").encode("latin-1"))
-    _error(capsys, ["scenario", "show", str(f)], str(f), "not UTF-8")
+    cli_error(capsys, ["scenario", "show", str(f)], str(f), "not UTF-8")
 
 
 # ---------------------------------------------------------------- the recorder on a full disk

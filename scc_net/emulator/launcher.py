@@ -32,7 +32,7 @@ from scc_net.core.ports import free_port
 from scc_net.emulator import dataflow, messages, security
 from scc_net.emulator import wire
 from scc_net.core.scenario import Scenario
-from scc_net.emulator.service import RunSpec, service_names
+from scc_net.emulator.service import RunSpec
 from scc_net.emulator.shim import Once
 from scc_net.core.sim import Rollout, metrics, slot_errors
 from scc_net.emulator.spawn import Service
@@ -296,7 +296,7 @@ def collector(scn: Scenario, slots: int, realtime: bool = False, recorded: bool 
     """The launcher's reduction of a run; a `recorded` run is complete only once the recorder has it all too."""
     return Collected(slots, messages.Sizes.of(scn), [sen.n_y for sen in scn.sensors],
                      [sen.link.delay for sen in scn.sensors], realtime,
-                     frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS), frozenset(service_names(scn.S)))
+                     frozenset(REPORTERS | {RECORDER} if recorded else REPORTERS), frozenset(dataflow.node_names(scn.S)))
 
 
 def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
@@ -320,7 +320,7 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
 async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live, keys: Path,
                   external: list[str], zenohd: Path | None = None) -> dict:
     scn = spec.scn()
-    names = service_names(scn.S, spec.record is not None)
+    names = dataflow.node_names(scn.S, spec.record is not None)
     if unknown := sorted(set(external) - set(names)):
         raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
     creds = security.issue(spec.run_id, names, keys)

@@ -86,11 +86,6 @@ class RunSpec:
         return cls(**json.loads(Path(path).read_text()))
 
 
-def service_names(n_sensors: int, record: bool = False) -> list[str]:
-    """Every node of a run (`dataflow.node_names`)."""
-    return dataflow.node_names(n_sensors, record)
-
-
 def needed_together(*inboxes: "Inbox") -> None:
     """Inboxes a reader needs together, slot by slot: one found lost asks again for all of them."""
     for box in inboxes:
@@ -213,7 +208,7 @@ class Context:
 
     def inbox(self, suffix: str) -> Inbox:
         """Slot-ordered messages of `suffix`; the reader may ask their publisher to send them again."""
-        return Inbox(self.node, suffix, self.spec.slots, own_prefix(self.node.name))
+        return Inbox(self.node, suffix, self.spec.slots, dataflow.own_tree(self.node.name))
 
     def keep(self, *prefixes: str) -> "History":
         """Publish through the returned history the topics under `prefixes`, which readers cannot do without
@@ -253,11 +248,6 @@ class Context:
 
 
 Setup = Callable[["Context"], Callable[[], Awaitable[None]]]
-
-
-def own_prefix(name: str) -> str:
-    """The topic tree service `name` publishes under (`dataflow.own_tree`)."""
-    return dataflow.own_tree(name)
 
 
 class History:
@@ -417,7 +407,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, cred
             ctx.history.answer(data)
 
     async def lifecycle() -> None:
-        peers = {"launcher"} if standalone else set(service_names(scn.S, spec.record is not None)) | {"launcher"}
+        peers = {"launcher"} if standalone else set(dataflow.node_names(scn.S, spec.record is not None)) | {"launcher"}
         await node.announce(peers - {name})
         log.info("ready (pid %d)", os.getpid())  # which process is which, for whoever has to signal one
         await started.wait()
@@ -427,7 +417,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, cred
         finally:
             watch.cancel()
         if name != "recorder":  # the recorder's body runs until stop; its word is recorder/stats
-            node.put(f"{own_prefix(name)}/health", health.report(ctx, counters))
+            node.put(f"{dataflow.own_tree(name)}/health", health.report(ctx, counters))
         log.info("done")
         # Stay until the launcher says stop, so late readers still get our messages.
         await asyncio.wait_for(stop.wait(), LOCKSTEP_TIMEOUT)

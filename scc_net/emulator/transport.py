@@ -139,10 +139,6 @@ class Node:
             self._pubs[suffix].put(data)
         return len(again)
 
-    def connected(self) -> bool:
-        """Whether this client's session has its router (false while a lapsed session reconnects)."""
-        return bool(list(self.session.info.routers_zid()))
-
     def _on_transport(self, event) -> None:
         if event.kind == zenoh.SampleKind.PUT:  # opened (DELETE: closed)
             self.opened_at = time.time()

@@ -36,7 +36,7 @@ from scc_net.emulator.fusion import FusionCentre, received
 from scc_net.core.plant import mv
 from scc_net.record.recording import Recording, Stream
 from scc_net.core.rng import initial_state, link_losses
-from scc_net.emulator.service import RunSpec, service_names
+from scc_net.emulator.service import RunSpec
 from scc_net.emulator.shim import COUNTED, ON_LINK, Once, admit, lose
 from scc_net.core.kalman import kf_predict_mean
 from scc_net.core.sim import System, control_law
@@ -337,7 +337,7 @@ def info(rec: Source) -> dict:
 
 async def _replay(rec: Recording, speed: float, topics: list[str] | None, loop: bool, run_id: str,
                   listen: list[str], connect: list[str], wait_for: list[str], keys: Path, say_keys: bool) -> int:
-    names = service_names(_spec(rec).scn().S, record=True)
+    names = dataflow.node_names(_spec(rec).scn().S, record=True)
     if (keys / f"{security.LAUNCHER}.json").exists():
         creds = security.load_launcher(keys, run_id, names)
     else:
