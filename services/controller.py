@@ -29,7 +29,7 @@ def setup(ctx: Context):
     estimates = ctx.inbox("fusion/estimate")
 
     async def run() -> dict:
-        x_des = x_des_prev = ctx.x0()
+        x_des = x_des_prev = ctx.x_des0()
         x_hat = u = None  # what it controlled the last slot on, and with
         missed = predicted = 0
         for t in range(spec.slots):

@@ -31,7 +31,7 @@ def setup(ctx: Context):
 
     async def run() -> None:
         x = ctx.x0()
-        x_des = x.clone()
+        x_des = sys_.plant.x_des0(x)
         misses = 0
         lateness = []  # realtime: slot start minus its scheduled tick, seconds
         t_start = time.time()
@@ -52,7 +52,7 @@ def setup(ctx: Context):
             else:
                 u = as_batch(Control.decode(got[0], ctx.sizes).u)
             kept.put("plant/applied", Control(t, u[0].numpy()).encode())  # the actuator's word
-            cost = stage_cost(x, x_des, u, scn.q_goal, scn.r_goal)
+            cost = stage_cost(x, x_des, u, sys_.m)
             node.put("plant/truth", Truth(t, x[0].numpy(), x_des[0].numpy(), u[0].numpy(), float(cost[0]),
                                           got is None).encode())
             x, x_des = plant_step(x, x_des, u, noise.v, sys_.m)

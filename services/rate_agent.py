@@ -26,7 +26,7 @@ def setup(ctx: Context):
         pst = policy.init_state(1)
         x0 = ctx.x0()
         n_x = ctx.sizes.n_x
-        x_post, P_post, x_des = x0, scn.sigma0 * torch.eye(n_x, dtype=torch.float64).unsqueeze(0), x0.clone()
+        x_post, P_post, x_des = x0, scn.sigma0 * torch.eye(n_x, dtype=torch.float64).unsqueeze(0), ctx.x_des0()
         V = torch.zeros(1, dtype=torch.float64)
         for t in range(spec.slots):
             if t > 0:

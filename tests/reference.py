@@ -236,7 +236,8 @@ def run_episode(scn, tapes, episode: int, slots: int, scheme: str = "uc", rates:
     lost = getattr(tapes, "lost", None)
     if any(sen.link.delay for sen in scn.sensors) or (lost is not None and lost[episode].any()):
         raise NotImplementedError("the reference models ideal links only (no loss, no delay)")
-    m = model(scn.dt, scn.process_noise, scn.q_goal, scn.r_goal)
+    veh = scn.objects[0]  # the paper's scene: both vehicles share q I, q_goal I, r_goal I
+    m = model(scn.dt, float(veh.W[0, 0]), float(veh.Q[0, 0]), float(veh.R[0, 0]))
     sensors = [(np.asarray(s.C, dtype=float), s.n_z) for s in scn.sensors]
     S = len(sensors)
     x = np.array(tapes.x0[episode], dtype=float)

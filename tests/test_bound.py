@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from scc_net.core import bound
+from scc_net.core import plant as plant_mod
 from scc_net.core import scenario
-from scc_net.core.plant import Plant
 
 C8 = np.random.default_rng(0).uniform(-0.2, 0.2, (8, 8))
 
@@ -44,12 +44,12 @@ def scalar_rate_sdp(a: float, sigma2: float, theta: float, D: float) -> float:
 
 @pytest.fixture(scope="module")
 def ss1():
-    return bound.steady_state((Plant(), C8, 1.0))
+    return bound.steady_state((plant_mod.paper(), C8, 1.0))
 
 
 @pytest.fixture(scope="module")
 def ss30():
-    return bound.steady_state((Plant(), C8, 30.0))
+    return bound.steady_state((plant_mod.paper(), C8, 30.0))
 
 
 def test_expected_numbers(ss1, ss30):
@@ -191,7 +191,7 @@ def test_water_filling():
 
 
 def test_level_bounds_meet_their_limits():
-    """L2's bound falls from its R = 0 side to tr(P)/8 (the uncompressed filter's error) and lies above it; L1's
+    """L2's bound falls from its R = 0 side to tr(P)/n_x (the uncompressed filter's error) and lies above it; L1's
     from the innovation's variance (what nothing sent leaves) to 0 (y sent exactly): the all-good regime's
     floor, whatever the regime mix."""
     scn = scenario.load("paper-single")
@@ -207,7 +207,7 @@ def test_level_bounds_meet_their_limits():
     assert [f for f, _ in bound.regime_mix(scenario.load("paper-multi"))] == [1 / 4] * 4  # its four segments
 
 
-@pytest.mark.parametrize("level,head", [("L2", "tr(P)/8"), ("L1", "R=0")])
+@pytest.mark.parametrize("level,head", [("L2", "tr(P)/n_x"), ("L1", "R=0")])
 def test_cli_level(capsys, level, head):
     rc, out, err = _cli(capsys, "--scenario", "paper-single", "--rates", "3,6", "--level", level)
     assert rc == 0, err

@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 
 from scc_net.core import kalman
 from scc_net.core import quantize
+from scc_net.core import plant as plant_mod
 from scc_net.core import scenario
-from scc_net.core.plant import Plant, double_integrator, lqr_control, plant_step, stage_cost
+from scc_net.core.plant import double_integrator, lqr_control, plant_step, stage_cost
 
 T64 = torch.float64
 # Tiny batched 8x8 algebra: one intra-op thread is much faster on a small, shared machine.
@@ -23,7 +24,7 @@ torch.set_num_threads(1)
 
 
 def test_lqr_gain_matches_dlqr_on_4d_subsystem():
-    p = Plant()
+    p = plant_mod.paper()
     A4, B4 = double_integrator(0.1)
     K, S, _ = control.dlqr(A4, B4, np.eye(4), np.eye(2))
     np.testing.assert_allclose(p.K, K, rtol=1e-12, atol=1e-12)
@@ -40,29 +41,29 @@ def test_lqr_gain_matches_dlqr_on_4d_subsystem():
 
 
 def test_lqr_weights_change_the_gain():
-    p1, p2 = Plant(q_goal=1.0, r_goal=1.0), Plant(q_goal=1.0, r_goal=10.0)
+    p1, p2 = plant_mod.paper(q_goal=1.0, r_goal=1.0), plant_mod.paper(q_goal=1.0, r_goal=10.0)
     assert np.abs(p2.K).max() < np.abs(p1.K).max()  # costlier control -> smaller gain
-    K, _, _ = control.dlqr(p2.A4, p2.B4, np.eye(4), 10.0 * np.eye(2))
+    K, _, _ = control.dlqr(*plant_mod.double_integrator(0.1), np.eye(4), 10.0 * np.eye(2))
     np.testing.assert_allclose(p2.K, K, rtol=1e-12)
 
 
 def test_plant_matrices_fold_the_autonomous_lqr():
-    p = Plant()
-    A4, B4, K = p.A4, p.B4, p.K
+    p = plant_mod.paper()
+    (A4, B4), K = plant_mod.double_integrator(p.dt), p.K
     np.testing.assert_allclose(p.F, sla.block_diag(A4, A4 - B4 @ K))
     np.testing.assert_allclose(p.G, np.vstack([B4, np.zeros((4, 2))]))
     np.testing.assert_allclose(p.H, sla.block_diag(np.zeros((4, 4)), B4 @ K))
     np.testing.assert_allclose(p.theta, K.T @ (np.eye(2) + B4.T @ p.S @ B4) @ K)
-    np.testing.assert_allclose(p.Q, p.q * np.eye(8))
+    np.testing.assert_allclose(p.Q, np.eye(8))  # q = 1
 
 
 def test_plant_step_equals_explicit_two_vehicle_dynamics():
     """plant_step with the folded F, H equals both vehicles simulated with their own inputs."""
-    p = Plant()
+    p = plant_mod.paper()
     g = np.random.default_rng(1)
     x, x_des, u, v = (torch.as_tensor(g.standard_normal(s)) for s in [(5, 8), (5, 8), (5, 2), (5, 8)])
     x_next, x_des_next = plant_step(x, x_des, u, v, p.t)
-    A4, B4, K = (torch.as_tensor(a) for a in (p.A4, p.B4, p.K))
+    A4, B4, K = (torch.as_tensor(a) for a in (*plant_mod.double_integrator(p.dt), p.K))
     u_unctl = -(x[:, 4:] - x_des[:, 4:]) @ K.T
     ctl = x[:, :4] @ A4.T + u @ B4.T + v[:, :4]
     unctl = x[:, 4:] @ A4.T + u_unctl @ B4.T + v[:, 4:]
@@ -71,16 +72,18 @@ def test_plant_step_equals_explicit_two_vehicle_dynamics():
 
 
 def test_lqr_control_and_stage_cost():
-    p = Plant()
+    p = plant_mod.paper()
     g = np.random.default_rng(2)
     x_hat, x_des, x = (torch.as_tensor(g.standard_normal((3, 8))) for _ in range(3))
-    u = lqr_control(x_hat, x_des, p.t["K"])
+    u = lqr_control(x_hat, x_des, p.t)
     torch.testing.assert_close(u, -(x_hat[:, :4] - x_des[:, :4]) @ p.t["K"].T)
     # The autonomous vehicle's estimate does not enter u_ctl.
     x_hat2 = x_hat.clone()
     x_hat2[:, 4:] += 100.0
-    torch.testing.assert_close(lqr_control(x_hat2, x_des, p.t["K"]), u)
-    J = stage_cost(x, x_des, u, 2.0, 3.0)
+    torch.testing.assert_close(lqr_control(x_hat2, x_des, p.t), u)
+    p = plant_mod.paper(q_goal=2.0, r_goal=3.0)
+    u = lqr_control(x_hat, x_des, p.t)
+    J = stage_cost(x, x_des, u, p.t)
     e = (x - x_des)[:, :4]
     torch.testing.assert_close(J, 2.0 * (e * e).sum(-1) + 3.0 * (u * u).sum(-1))
 
@@ -212,7 +215,7 @@ def test_kf_full_precision_equals_gain_form_with_full_W():
 
 
 def test_kf_predict():
-    p = Plant()
+    p = plant_mod.paper()
     g = np.random.default_rng(3)
     x, xd = torch.as_tensor(g.standard_normal((2, 8))), torch.as_tensor(g.standard_normal((2, 8)))
     u = torch.as_tensor(g.standard_normal((2, 2)))

@@ -30,11 +30,11 @@ def _scenario(tmp_path: Path, old: str, new: str) -> str:
 
 
 @pytest.mark.parametrize("old,new,key", [
-    ('velocity = "random-unit"', 'velocity = "fixed"\nv_ctl = [nan, 0.0]\nv_unctl = [0.0, 1.0]', "initial.v_ctl"),
-    ('velocity = "random-unit"', 'velocity = "fixed"\nv_ctl = [0.0, 1.0]\nv_unctl = [inf, 1.0]', "initial.v_unctl"),
+    ("speed = 1.0 ", "x0 = [nan, 0.0, 0.0, 0.0] ", "objects[0].x0"),
+    ("process_noise = 1.0", "process_noise = inf", "objects[0].process_noise"),
     ("c_seed = 0", "c_seed = -1", "sensors[0].c_seed"),
-    ("c_seed = 0\nn_y = 20\nsees = \"both\"", "C = [[1e300, 0, 0, 0, 0, 0, 0, 0]]", "sensors[0].C"),
-    ("c_seed = 0\nn_y = 20\nsees = \"both\"", "C = [[nan, 0, 0, 0, 0, 0, 0, 0]]", "sensors[0].C"),
+    ("c_seed = 0\nn_y = 20\nsees = [\"vehicle\", \"autonomous\"]", "C = [[1e300, 0, 0, 0, 0, 0, 0, 0]]", "sensors[0].C"),
+    ("c_seed = 0\nn_y = 20\nsees = [\"vehicle\", \"autonomous\"]", "C = [[nan, 0, 0, 0, 0, 0, 0, 0]]", "sensors[0].C"),
 ])
 def test_bad_scenario_values_name_their_key(capsys, tmp_path, old, new, key):
     path = _scenario(tmp_path, old, new)

@@ -46,9 +46,9 @@ def test_paper_single_preset():
     s = scn.sensors[0]
     assert s.C.shape == (20, 8) and s.n_y == 20 and s.n_z == 3
     assert np.abs(s.C).max() <= 0.2 and np.abs(s.C).min() > 0  # uniform in [-0.2, 0.2], sees both
-    np.testing.assert_array_equal(s.C, scenario.draw_C(0, 20, "both"))
+    np.testing.assert_array_equal(s.C, scenario.draw_C(0, 20, np.ones(8, dtype=bool)))
     assert (scn.noise.model, scn.noise.good, scn.noise.bad, scn.noise.stay) == ("markov", 1.0, 30.0, 0.9)
-    assert scn.velocity == "random-unit"
+    assert [o.speed for o in scn.objects] == [1.0, 1.0]  # unit speed, random heading
 
 
 def test_paper_multi_structure():
@@ -63,7 +63,7 @@ def test_paper_multi_structure():
             assert np.all(s.C[:, :4] == 0) and np.all(s.C[:, 4:] != 0)
     # distinct sensors
     assert not np.array_equal(scn.sensors[0].C[:, :4], scn.sensors[1].C[:, :4])
-    assert (scn.velocity, scn.v_ctl, scn.v_unctl) == ("fixed", (1.0, 0.0), (0.0, 1.0))
+    np.testing.assert_array_equal(np.concatenate([o.x0 for o in scn.objects]), [0, 0, 1, 0, 0, 0, 0, 1])
     g, b = False, True
     blocks = [[g, b, g, b], [g, b, b, g], [b, g, g, b], [b, g, b, g]]
     assert scn.noise.model == "schedule"
@@ -87,7 +87,9 @@ def _base() -> dict:
 
 def test_defaults():
     scn = scenario.parse(_base())
-    assert (scn.dt, scn.process_noise, scn.sigma0, scn.q_goal, scn.r_goal) == (0.1, 1.0, 1e-4, 1.0, 1.0)
+    assert (scn.dt, scn.sigma0) == (0.1, 1e-4)
+    assert all(np.array_equal(o.W, np.eye(4)) and np.array_equal(o.Q, np.eye(4)) and np.array_equal(o.R, np.eye(2))
+               for o in scn.objects)
     assert scn.noise.stay == 0.9 and scn.sensors[0].link == scenario.Link()
 
 

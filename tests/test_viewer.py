@@ -68,17 +68,17 @@ def _plane_range(rrd: Path) -> tuple[list[float], list[float]] | None:
     return found
 
 
-def _framed(rrd: Path, s: dict) -> None:
-    """Every position of both vehicles lies inside the plane view, off its edges (y is flipped)."""
+def _framed(rrd: Path, s: dict, parts) -> None:
+    """Every position of the planar objects lies inside the plane view, off its edges (y is flipped)."""
     (x0, x1), (y0, y1) = _plane_range(rrd)
-    pts = np.concatenate([conv.positions(s[k]) for k in ("x", "x_hat", "x_des")])
+    pts = np.concatenate([conv.positions(s[key], parts, k) for key, k in conv.PIECES])
     pad = 0.03 * max(x1 - x0, y1 - y0)
     assert x0 + pad < pts[:, 0].min() and pts[:, 0].max() < x1 - pad
     assert y0 + pad < -pts[:, 1].max() and -pts[:, 1].min() < y1 - pad
 
 
 def _entities() -> list[str]:
-    paths = [f"/plane/{v}/{k}" for v in conv.VEHICLES for k in (*conv.KINDS, "now")]
+    paths = [f"/plane/{v}/{k}" for v in ("vehicle", "autonomous") for k in (*conv.KINDS, "now")]
     paths += [f"/bits/{w}/{s}" for w in ("granted", "admitted") for s in range(S)]
     paths += ["/queue/V", "/cost/lqr", "/error/est"] + [f"/noise/{s}" for s in range(S)]
     return paths
@@ -92,7 +92,7 @@ def test_convert_has_every_entity_with_a_row_per_slot(run_mcap, tmp_path):
     assert [(s.application_id, s.recording_id) for s in stores] == [("scc-net", rec.spec["run_id"])]
     for path in _entities():
         assert rows.get(path) == SLOTS, (path, rows.get(path))
-    assert {"/plane", "/plane/ctl/true", "/bits/granted/0", "/noise/0"} <= static  # flip and styles
+    assert {"/plane", "/plane/vehicle/true", "/bits/granted/0", "/noise/0"} <= static  # flip and styles
     # both timelines, time = slot x dt
     b = next(ch for ch in RrdReader(str(rrd)).stream().to_chunks() if ch.entity_path == "/queue/V"
              and not ch.is_static).to_record_batch()
@@ -111,14 +111,14 @@ def test_convert_has_every_entity_with_a_row_per_slot(run_mcap, tmp_path):
         states = [v[0] for _, v in cols[f"/noise/{k}#StateChange:state"]]
         assert states == ["bad" if b else "good" for b in s["bad"][:, k]]
     assert set(np.unique(s["r"])) == {1, 2}  # time-sharing shows up in the bits
-    strips = cols["/plane/ctl/true#LineStrips2D:strips"]
+    strips = cols["/plane/vehicle/true#LineStrips2D:strips"]
     ends = np.array([st[0][1] for _, st in strips])
     np.testing.assert_allclose(ends, s["x"][:, 0:2], rtol=1e-6, atol=1e-6)  # float32 in Rerun
     starts = np.array([st[0][0] for _, st in strips])
     np.testing.assert_allclose(starts[1:], ends[:-1])  # one continuous trail
-    heads = cols["/plane/unctl/now#Points2D:positions"]
+    heads = cols["/plane/autonomous/now#Points2D:positions"]
     np.testing.assert_allclose(np.array(heads[-1][1][0]), s["x"][-1, 4:6], rtol=1e-6, atol=1e-6)
-    _framed(rrd, s)  # no path cut at the panel's edge
+    _framed(rrd, s, conv.RunInfo.from_spec(rec.spec).parts)  # no path cut at the panel's edge
 
 
 def test_truncated_recording_converts_what_was_readable(run_mcap, tmp_path, capsys):
@@ -163,7 +163,7 @@ def test_live_stream_equals_conversion(run_mcap, tmp_path):
         assert cols_l[k] == cols_b[k], k
     assert stores[0].recording_id == rec.spec["run_id"]
     assert _plane_range(bulk) is not None
-    _framed(live, rec.series())  # once the run is over, the live view frames every path too
+    _framed(live, rec.series(), conv.RunInfo.from_spec(rec.spec).parts)  # once the run is over, the live view frames every path too
 
 
 def test_granted_bits_per_scheme():
@@ -318,7 +318,8 @@ def test_colours_are_the_plots_and_equal_grants_stay_visible():
 
     rgb = lambda c: tuple(round(255 * v) for v in to_rgb(c))  # noqa: E731
     assert conv.CTL == rgb(plots.CTL) and conv.UNCTL == rgb(plots.UNCTL) and conv.BAD == rgb(plots.BAD)
-    assert conv.COLORS["ctl", "true"] == conv.CTL and conv.COLORS["unctl", "true"] == conv.UNCTL
+    assert conv.COLORS["controlled", "true"] == conv.CTL and conv.COLORS["autonomous", "true"] == conv.UNCTL
+    assert conv.PASSIVE == rgb(plots.PASSIVE) == conv.COLORS["passive", "true"]
     widths = [conv.bits_width(s, 4) for s in range(4)]
     assert widths == sorted(widths, reverse=True) and len(set(widths)) == 4  # nested, none hidden
 

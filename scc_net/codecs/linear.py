@@ -254,18 +254,18 @@ class DPCM(PredictiveCodec):
 
     Encoder and decoder run the same local Kalman filter on this sensor's
     *decoded* data only, so they stay in lockstep without feedback. The local
-    model has the controlled vehicle follow u = −K(x̃_ctl − x_des) on the local
+    model has the controlled objects follow u = −K(x̃_ctl − x_des) on the local
     estimate (exact for one sensor, where the local filter is the fusion's; the
     sensor never sees u_ctl). Each slot:
       ν = y − C x̃_t|t-1,  S = C Σ̃ Cᵀ + W = L Lᵀ  (whitening),  G = L⁻¹ C Σ̃,
-      D = top-N_z eigenvectors of G Θ̄ Gᵀ, Θ̄ = blkdiag(Θ/tr Θ, 0) + 0.1 I/8: the directions
+      D = top-N_z eigenvectors of G Θ̄ Gᵀ, Θ̄ = Θ_x/tr Θ + 0.1 I/n_x (Θ_x: Θ on the controlled states): the directions
           whose measurement most reduces the controller's weighted error (sign canonical),
       c = Dᵀ L⁻¹ ν  (unit variance), quantized with the Gaussian-optimal step.
     The decoder hands the filter ŷ = C x̃ + L D ĉ with the exact precision of that
     projected measurement, Λ = L⁻ᵀ D (I − M + δ_r I)⁻¹ Dᵀ L⁻¹ (rank N_z), M = Dᵀ L⁻¹ C Σ̃ Cᵀ L⁻ᵀ D.
 
     `level` picks the error the directions serve, the paper's three: L3 the Θ̄-weighted state error
-    above (`dpcm`); L2 the state error itself, Θ̄ = I/8 (est_mse); L1 the reconstruction of y, whose
+    above (`dpcm`); L2 the state error itself, Θ̄ = I/n_x (est_mse); L1 the reconstruction of y, whose
     error L(e − D ĉ) weighs whitened directions by LᵀL (rec_mse), in place of G Θ̄ Gᵀ.
     """
 
@@ -275,22 +275,23 @@ class DPCM(PredictiveCodec):
         if level not in ("L1", "L2", "L3"):
             raise ValueError(f"level: expected L1, L2 or L3, got {level!r}")
         self.C = torch.as_tensor(C)
-        self.m = plant.t
+        self.plant, self.m = plant, plant.t
         self.sigma0 = sigma0
         self.steps, self.mse = gauss_tables(MAX_BITS)
         self.eye_y = torch.eye(self.n_y, dtype=torch.float64)
         self.level = level
         # Direction weight (L2, L3): Θ (the controller's share of the LQR cost) on the controlled
-        # vehicle plus a small MSE term so the other directions still get refined (L3), or the MSE alone (L2).
-        theta = np.zeros((8, 8))
-        theta[:4, :4] = plant.theta / np.trace(plant.theta)
-        self.weight = torch.as_tensor(theta + mse_weight * np.eye(8) / 8 if level == "L3" else np.eye(8) / 8)
+        # objects plus a small MSE term so the other directions still get refined (L3), or the MSE alone (L2).
+        n = plant.n_x
+        theta = plant.theta_x / np.trace(plant.theta_x)
+        self.weight = torch.as_tensor(theta + mse_weight * np.eye(n) / n if level == "L3" else np.eye(n) / n)
 
     downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
 
     def init_state(self, x0):
-        P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(x0.shape[0], 8, 8)
-        s = (x0, P0, x0)  # local prior x̃_t|t-1, Σ̃_t|t-1, desired state x_des,t
+        n = self.plant.n_x
+        P0 = self.sigma0 * torch.eye(n, dtype=x0.dtype).expand(x0.shape[0], n, n)
+        s = (x0, P0, self.plant.x_des0(x0))  # local prior x̃_t|t-1, Σ̃_t|t-1, reference x_des,t
         return s, s
 
     def prior_state(self, x, P, x_des):
@@ -305,14 +306,14 @@ class DPCM(PredictiveCodec):
 
     def _basis(self, P, w):
         """(L, L⁻¹, D (B, n_y, n_c), their weights λ (B, n_c)): the whitening and the coded directions, from Σ̃, W."""
-        PC = P @ self.C.T  # (B, 8, n_y)
+        PC = P @ self.C.T  # (B, n_x, n_y)
         CPC = self.C @ PC
         L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
         Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
         if self.level == "L1":
             Q = L.transpose(-1, -2) @ L
         else:
-            G = Li @ PC.transpose(-1, -2)  # (B, n_y, 8): whitened innovation vs state error
+            G = Li @ PC.transpose(-1, -2)  # (B, n_y, n_x): whitened innovation vs state error
             Q = G @ self.weight @ G.transpose(-1, -2)
         lam, U = torch.linalg.eigh(Q)
         D, lam = U[:, :, -self.n_c:], lam[:, -self.n_c:]
@@ -360,13 +361,13 @@ class DPCM(PredictiveCodec):
         p = slot.model
         out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec)
         x_post = kf_update_mean(x, p.P_post, [self.C], [out], [r > 0], p.gains)
-        u = lqr_control(x_post, x_des, self.m["K"])
+        u = lqr_control(x_post, x_des, self.m)
         return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None
 
 
 class DPCMAlloc(BitRowWire, DPCM):
     """`dpcm-alloc` (L3), `dpcm-alloc-l1`, `dpcm-alloc-l2`: dpcm whose slot of N_z r bits is spent on its top
-    n_c directions (`n_c`: min(n_y, 8, 6 N_z), at L1 min(n_y, 6 N_z)), b_j bits each, by
+    n_c directions (`n_c`: min(n_y, n_x, 6 N_z), at L1 min(n_y, 6 N_z)), b_j bits each, by
     `quantize.allocate_bits` on the eigenvalues λ_j (what coefficient j removes from the level's error; the
     whitened coefficients are independent, so these add): N_z = 1 no longer means one number a slot.
     Directions without bits drop out of D in Λ; δ_r becomes diag δ_b; the wire is a bit row (`BitRowWire`)."""
@@ -380,11 +381,11 @@ class DPCMAlloc(BitRowWire, DPCM):
 
     @property
     def n_c(self) -> int:
-        """Directions a slot may code: at most N_z·6 (the bits) and n_y; at L2 and L3 also 8, the state's
-        dimension (the level's weight G Θ̄ Gᵀ has rank 8). L1 reconstructs y, noise and all, so each of
+        """Directions a slot may code: at most N_z·6 (the bits) and n_y; at L2 and L3 also n_x, the state's
+        dimension (the level's weight G Θ̄ Gᵀ has rank n_x). L1 reconstructs y, noise and all, so each of
         the n_y whitened directions removes what it carries (λ = its share of S)."""
         cap = self.n_z * MAX_BITS
-        return min(self.n_y, cap) if self.level == "L1" else min(self.n_y, 8, cap)
+        return min(self.n_y, cap) if self.level == "L1" else min(self.n_y, self.plant.n_x, cap)
 
     def _basis(self, P, w):
         L, Li, D, lam = super()._basis(P, w)
@@ -401,7 +402,7 @@ class DPCMAlloc(BitRowWire, DPCM):
 
     def rate_information(self, w, P):
         _, Li, D, lam = self._basis(P, w)
-        J = [torch.zeros(P.shape[0], 8, 8, dtype=P.dtype)]
+        J = [torch.zeros(P.shape[0], P.shape[-1], P.shape[-1], dtype=P.dtype)]
         for r in range(1, MAX_BITS + 1):
             bits = self._bits(lam, torch.full((P.shape[0],), r))
             H, _, R_m = self._projection(P, Li, self._sent(D, bits), bits)

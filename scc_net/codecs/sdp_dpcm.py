@@ -20,8 +20,8 @@ carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b =
 reports its own increment and the fusion adds them: exact for one sensor, an approximation
 (correlated increments counted as independent) for several.
 
-Which block is coded, by `level`: at L3 (`sdp-dpcm`) the controlled vehicle's (weighted by Θ)
-for a sensor that sees it, else the autonomous vehicle's (weighted by I), the other block only
+Which states are coded, by `level`: at L3 (`sdp-dpcm`) those of the controlled objects the sensor
+sees (weighted by Θ), or if it sees none, those of the objects it sees (weighted by I), the others only
 predicted; at L2 (`sdp-dpcm-l2`) every state the sensor sees, weighted by I (est_mse), so the
 SDP is that of the L2 bound (`bound.estimation_bound`) restricted to what the sensor sees.
 """
@@ -49,14 +49,39 @@ NOT_INFORMED = 1e30  # measurement variance of a direction with no bits
 
 def _steady_filter(plant: Plant, C: np.ndarray, sigma2: float, seen: np.ndarray) -> np.ndarray:
     """W̃ = P⁻ − P on the `seen` states: the covariance of the sensor filter's update x̂ − x̂⁻ in steady
-    state (a vehicle the sensor does not see gets no update, and its marginal dynamics no steady state)."""
-    Cs, F = C[:, seen], plant.F[np.ix_(seen, seen)]
+    state (an object the sensor does not see gets no update, and its marginal dynamics no steady state)."""
+    Cs, F, Q = C[:, seen], plant.F[np.ix_(seen, seen)], plant.Q[np.ix_(seen, seen)]
     W = sigma2 * np.eye(C.shape[0])
-    P_pred = sla.solve_discrete_are(F.T, Cs.T, plant.Q[np.ix_(seen, seen)], W)
+    try:
+        P_pred = sla.solve_discrete_are(F.T, Cs.T, Q, W)
+    except (np.linalg.LinAlgError, ValueError):
+        P_pred = _riccati_iterated(F, Cs, Q, W)
     S = Cs @ P_pred @ Cs.T + W
     K = np.linalg.solve(S, Cs @ P_pred).T
     Wt = K @ S @ K.T
     return 0.5 * (Wt + Wt.T)
+
+
+def _riccati_iterated(F: np.ndarray, C: np.ndarray, Q: np.ndarray, W: np.ndarray, slots: int = 1000) -> np.ndarray:
+    """P⁻ after `slots` filter steps from Q: where the sensor cannot detect a mode on the unit circle (a pole's
+    IMU and the cart's position) there is no DARE solution, but the update it makes settles all the same."""
+    P = Q.copy()
+    for _ in range(slots):
+        S = C @ P @ C.T + W
+        P = F @ (P - P @ C.T @ np.linalg.solve(S, C @ P)) @ F.T + Q
+        P = 0.5 * (P + P.T)
+    return P
+
+
+def _full_rank(Wt: np.ndarray) -> np.ndarray:
+    """W̃ as the SDP's whitening needs it, positive definite: a sensor with fewer rows than the states it
+    codes updates only a subspace each slot (the dynamics carry it to the rest), so its W̃ is singular;
+    a floor of 1e-6 of its largest eigenvalue on the others stands for that subspace's spread."""
+    lam = np.linalg.eigvalsh(Wt)
+    floor = 1e-6 * lam[-1]
+    if lam[0] > floor:
+        return Wt
+    return Wt + floor * np.eye(len(Wt))
 
 
 def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.ndarray) -> np.ndarray:
@@ -75,44 +100,65 @@ def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.
     return bits
 
 
-@functools.lru_cache(maxsize=32)
-def _tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
-            regimes: tuple[float, ...], level: str) -> tuple[slice, np.ndarray, np.ndarray]:
-    """(coded block, H (regime, r, directions, block size), bits (regime, r, directions)) for r = 0..6
+def _fingerprint(plant: Plant) -> bytes:
+    """The plant as the tables depend on it: F, the process noise, Θ over the controlled states, the layout."""
+    sizes = np.array([o.n for o in plant.objects] + [int(o.controlled) for o in plant.objects], dtype=np.int64)
+    return b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in (plant.F, plant.Q, plant.theta_x)) \
+        + sizes.tobytes()
+
+
+def _tables(C: np.ndarray, n_z: int, plant: Plant, regimes: tuple[float, ...],
+            level: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(coded states, H (regime, r, directions, coded states), bits (regime, r, directions)) for r = 0..6
     (r = 0: nothing), from the disk cache (`diskcache`) when this code has solved them before."""
+    return _tables_of(np.ascontiguousarray(C, dtype=np.float64).tobytes(), C.shape[0], n_z, _fingerprint(plant),
+                      regimes, level, plant)
+
+
+@functools.lru_cache(maxsize=32)
+def _tables_of(C_bytes: bytes, n_y: int, n_z: int, fingerprint: bytes, regimes: tuple[float, ...], level: str,
+               plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from scc_net.core import bound
-    from scc_net.core import plant
+    from scc_net.core import plant as plant_module
     from scc_net.core import quantize
 
-    key = (C_bytes, n_y, n_z, dt, q, q_goal, r_goal, regimes, level)
-    start, H, bits = cached_arrays("sdp-dpcm", key, lambda: _solve_tables(*key),
-                                   code=(sys.modules[__name__], bound, plant, quantize))
-    return slice(int(start), int(start) + H.shape[-1]), H, bits
+    key = (C_bytes, n_y, n_z, fingerprint, regimes, level)
+    coded, H, bits = cached_arrays("sdp-dpcm", key, lambda: _solve_tables(C_bytes, n_y, n_z, plant, regimes, level),
+                                   code=(sys.modules[__name__], bound, plant_module, quantize))
+    return coded, H, bits
 
 
-def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goal: float, r_goal: float,
-                  regimes: tuple[float, ...], level: str) -> list[np.ndarray]:
+def _coded_states(plant: Plant, C: np.ndarray, level: str) -> tuple[np.ndarray, np.ndarray]:
+    """(coded, seen): the states the code sends (first) and all the sensor sees, as index arrays."""
+    seen_obj = [(o, sl) for o, sl in zip(plant.objects, plant.slices) if np.any(C[:, sl] != 0)]
+    seen = np.concatenate([np.arange(sl.start, sl.stop) for _, sl in seen_obj])
+    if level == "L2":
+        return seen, seen
+    ctl = [np.arange(sl.start, sl.stop) for o, sl in seen_obj if o.controlled]
+    if not ctl:  # it sees no controlled object: code the first object it sees
+        ctl = [np.arange(seen_obj[0][1].start, seen_obj[0][1].stop)]
+    coded = np.concatenate(ctl)
+    return coded, np.concatenate([coded, np.setdiff1d(seen, coded)])
+
+
+def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, plant: Plant, regimes: tuple[float, ...],
+                  level: str) -> list[np.ndarray]:
     from scc_net.core.bound import optimal_sensor
 
-    C = np.frombuffer(C_bytes).reshape(n_y, 8)
-    plant = Plant(dt, q, q_goal, r_goal)
+    C = np.frombuffer(C_bytes).reshape(n_y, plant.n_x)
     _, mse = gauss_tables(MAX_DIR_BITS)
-    sees = [bool(np.any(C[:, v] != 0)) for v in (slice(0, 4), slice(4, 8))]
-    seen = np.concatenate([np.arange(4 * v, 4 * v + 4) for v in (0, 1) if sees[v]])
-    if level == "L2":
-        blk = slice(int(seen[0]), int(seen[-1]) + 1)  # what it sees: one vehicle, or both
-    else:
-        blk = slice(0, 4) if sees[0] else slice(4, 8)
-    n = blk.stop - blk.start
-    A = plant.F[blk, blk]
-    theta = plant.theta if level == "L3" and blk.start == 0 else np.eye(n)
+    coded, seen = _coded_states(plant, C, level)
+    n = len(coded)
+    A = plant.F[np.ix_(coded, coded)]
+    controlled = bool(np.isin(coded, plant.ctl).all())
+    theta = plant.theta_x[np.ix_(coded, coded)] if level == "L3" and controlled else np.eye(n)
     # L3 codes N_z directions; L2 every direction the bits can reach (est_mse counts all of them, and N_z·r
     # bits spread over N_z coefficients leave the rest of the block to prediction alone).
-    n_dir = n_z if level == "L3" else min(n, n_z * MAX_BITS)
+    n_dir = min(n_z, n) if level == "L3" else min(n, n_z * MAX_BITS)
     H = np.zeros((len(regimes), MAX_BITS + 1, n_dir, n))
     bits = np.zeros((len(regimes), MAX_BITS + 1, n_dir), dtype=np.int64)
     for i, s2 in enumerate(regimes):
-        Wt = _steady_filter(plant, C, s2, seen)[:n, :n]  # the coded block comes first in `seen`
+        Wt = _full_rank(_steady_filter(plant, C, s2, seen)[:n, :n])  # the coded block comes first in `seen`
         for r in range(1, MAX_BITS + 1):
             P, Pp = optimal_sensor(A, Wt, theta, n_z * r)
             L = np.linalg.cholesky(Pp)
@@ -121,7 +167,7 @@ def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, dt: float, q: float, q_goa
             U = U[:, :n_dir] * np.sign(U[np.abs(U[:, :n_dir]).argmax(0), np.arange(n_dir)])  # canonical sign
             H[i, r] = U.T @ Li  # c = h x̂ has unit prior variance in steady state
             bits[i, r] = _allocate(Pp, H[i, r], theta, n_z * r, mse.numpy())
-    return [np.array(blk.start), H, bits]
+    return [coded, H, bits]
 
 
 class SDPPlan(NamedTuple):
@@ -129,7 +175,7 @@ class SDPPlan(NamedTuple):
 
     bits: torch.Tensor  # (B, n_c) bits of each direction
     K: torch.Tensor  # the sensor filter's gain
-    H: torch.Tensor  # (B, n_c, 8) coded directions
+    H: torch.Tensor  # (B, n_c, n_x) coded directions
     s: torch.Tensor  # their prior standard deviations
     Kz: torch.Tensor  # the gain of x̌ on the codeword
     Pc: torch.Tensor  # Cov(x̂ | codewords) after it
@@ -151,13 +197,12 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         if level not in ("L2", "L3"):
             raise ValueError(f"level: expected L2 or L3, got {level!r}")
         self.C = torch.as_tensor(C)
-        self.m = plant.t
+        self.plant, self.m = plant, plant.t
         self.sigma0, self.good, self.bad = sigma0, good, bad
-        blk, H, bits = _tables(np.ascontiguousarray(C, dtype=np.float64).tobytes(), C.shape[0], n_z, plant.dt,
-                               plant.q, plant.q_goal, plant.r_goal, (good, bad), level)
-        H8 = np.zeros(H.shape[:-1] + (8,))
-        H8[..., blk] = H
-        self.H, self.dir_bits = torch.as_tensor(H8), torch.as_tensor(bits)
+        coded, H, bits = _tables(C, n_z, plant, (good, bad), level)
+        Hx = np.zeros(H.shape[:-1] + (plant.n_x,))
+        Hx[..., coded] = H
+        self.H, self.dir_bits = torch.as_tensor(Hx), torch.as_tensor(bits)
         self.steps, self.mse = gauss_tables(MAX_DIR_BITS)
         self.width = n_z * MAX_BITS
 
@@ -168,9 +213,9 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
 
     # ---- state: (x̌ prior, Cov(x̂ | codewords) posterior, sensor filter prior cov, x_des); encoder adds x̂ prior
     def init_state(self, x0):
-        B = x0.shape[0]
-        P0 = self.sigma0 * torch.eye(8, dtype=x0.dtype).expand(B, 8, 8).clone()
-        shared = (x0, x0.new_zeros(B, 8, 8), P0, x0)
+        B, n = x0.shape[0], self.plant.n_x
+        P0 = self.sigma0 * torch.eye(n, dtype=x0.dtype).expand(B, n, n).clone()
+        shared = (x0, x0.new_zeros(B, n, n), P0, self.plant.x_des0(x0))
         return (x0, shared), shared
 
     def shared(self, state):
@@ -187,18 +232,18 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         C = self.C
         PC = Pf_pred @ C.T
         S = C @ PC + torch.diag_embed(w)
-        K = torch.linalg.solve(S, PC.transpose(-1, -2)).transpose(-1, -2)  # (B, 8, n_y)
+        K = torch.linalg.solve(S, PC.transpose(-1, -2)).transpose(-1, -2)  # (B, n_x, n_y)
         Pf_post = Pf_pred - K @ PC.transpose(-1, -2)
         Pf_post = 0.5 * (Pf_post + Pf_post.transpose(-1, -2))
         F = self.m["F"]
         Ppx = F @ Pc @ F.T + (Pf_pred - Pf_post)  # Cov(x̂_t | codewords before t)
         regime = (w[:, 0] > 0.5 * (self.good + self.bad)).long()
-        H = self.H[regime, r]  # (B, n_c, 8)
+        H = self.H[regime, r]  # (B, n_c, n_x)
         bits = self.dir_bits[regime, r]  # (B, n_c)
         s = torch.sqrt(((H @ Ppx) * H).sum(-1).clamp(min=1e-300))  # row-wise: the same bits at any batch size
         var = torch.where(bits > 0, self.mse[bits] * s**2, torch.full_like(s, NOT_INFORMED))
         Sz = H @ Ppx @ H.transpose(-1, -2) + torch.diag_embed(var)
-        Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, 8, n_c)
+        Kz = torch.linalg.solve(Sz, H @ Ppx).transpose(-1, -2)  # (B, n_x, n_c)
         Pc = Ppx - Kz @ H @ Ppx
         Pc = 0.5 * (Pc + Pc.transpose(-1, -2))
         # What this codeword tells the fusion about x, in information form (see the module docstring).
@@ -222,7 +267,7 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         x_c = x_p + (p.Kz @ (p.s * c_hat).unsqueeze(-1)).squeeze(-1)
         b = mv(p.info_post, x_c) - mv(p.info_prior, x_p)
         out = Decoded(mv(self.C, x_c), p.w_hat, state_info=(p.M, b))
-        u = lqr_control(x_c, x_des, self.m["K"])
+        u = lqr_control(x_c, x_des, self.m)
         m = self.m
         x_next = mv(m["F"], x_c) + mv(m["G"], u) + mv(m["H"], x_des)
         return out, (x_next, p.Pc, p.Pf_next, mv(m["A"], x_des)), u

@@ -9,29 +9,30 @@ semidefinite programming approach", IEEE TAC 2018.
 **Construction.** Put every sensor's observation at one encoder (stack the C^s,
 W = blkdiag(σ_s² I)); distributed encoders can only do worse, so this is a valid
 lower bound for them. That encoder can run the full steady-state Kalman filter on
-the model of `scc_net.core.plant` (x' = F x + G u + H x_des + v, v ~ N(0, q I)), with
+the model of `scc_net.core.plant` (x' = F x + G u + H x_des + v, v ~ N(0, Q)), with
 
-    P⁻ = DARE(F, C, qI, W),  Sᵢ = C P⁻ Cᵀ + W,  L = P⁻ Cᵀ Sᵢ⁻¹,  P = P⁻ − L C P⁻.
+    P⁻ = DARE(F, C, Q, W),  Sᵢ = C P⁻ Cᵀ + W,  L = P⁻ Cᵀ Sᵢ⁻¹,  P = P⁻ − L C P⁻.
 
 The cost splits as J = tr(S Q_ctl) + tr(Θ P_ctl) + tr(Θ E[(x̂ − x̌)(x̂ − x̌)ᵀ]_ctl) with
-x̂ the filter's estimate, x̌ the controller's, Θ = Kᵀ(R_goal + B4ᵀ S B4)K; the first
-two terms are the uncompressed cost J_uc. The controlled vehicle's block of x̂ is a
+x̂ the filter's estimate, x̌ the controller's, Θ = Kᵀ(R_c + B_cᵀ S B_c)K; the first
+two terms are the uncompressed cost J_uc. The controlled objects' block of x̂ is a
 fully observed Gauss–Markov process,
 
-    x̂_ctl,t+1 = A4 x̂_ctl,t + B4 u_t + w̃_t,   w̃ ~ N(0, W̃),  W̃ = (L Sᵢ Lᵀ)_ctl = (P⁻ − P)_ctl,
+    x̂_ctl,t+1 = A_c x̂_ctl,t + B_c u_t + w̃_t,   w̃ ~ N(0, W̃),  W̃ = (L Sᵢ Lᵀ)_ctl = (P⁻ − P)_ctl,
 
 and the least tr(Θ P) (P: the error covariance of the controller's estimate of
 x̂_ctl, a posteriori) at directed information R bits per slot is the SDP
 
     min tr(Θ P)  s.t.  ½ (log det W̃ − log det Π) / ln 2 ≤ R,  Π ≻ 0,
-                       P ⪯ A4 P A4ᵀ + W̃,  [[P − Π, P A4ᵀ], [A4 P, A4 P A4ᵀ + W̃]] ⪰ 0,
+                       P ⪯ A_c P A_cᵀ + W̃,  [[P − Π, P A_cᵀ], [A_c P, A_c P A_cᵀ + W̃]] ⪰ 0,
 
 so J_lb(R) = J_uc + that minimum. Directed information lower-bounds the expected
 length of any causal code, fixed- or variable-length. The SDP is solved in
 coordinates where W̃ = I (x ↦ W̃^{-1/2} x; the raw problem is badly conditioned),
 with cvxpy and Clarabel (log det is exponential-cone representable). J_lb(R) is
-non-increasing in R and tends to J_uc as R → ∞; A4 has all its eigenvalues at 1,
-so every R > 0 is feasible and J_lb → ∞ as R → 0.
+non-increasing in R and tends to J_uc as R → ∞. It is finite only above the data-rate
+theorem's minimum Σ log₂|λ_i| over A_c's eigenvalues with |λ_i| ≥ 1 (`min_rate_bits`); the
+paper's A_c has all its eigenvalues at 1, so there every R > 0 is feasible and J_lb → ∞ as R → 0.
 
 **Noise regimes.** scc-net's sensor noise switches (a Markov chain or a schedule).
 The bound is computed for fixed regimes, and they bound the switching system
@@ -63,7 +64,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
-from scc_net.core.plant import N_X, N_X_CTL, Plant
+from scc_net.core.plant import Plant
 from scc_net.core.scenario import PRESETS, Scenario, ScenarioError, load
 
 DEFAULT_RATES = (0.5, 1, 2, 3, 4, 6, 9, 12, 18)
@@ -113,8 +114,8 @@ def _resolve(src: Any, regime: Any) -> tuple[Plant, np.ndarray, np.ndarray, str,
         raise TypeError("steady_state: expected a Scenario or a tuple (plant, C, W)")
     plant, C, W = src
     Cs = [np.atleast_2d(np.asarray(c, dtype=float)) for c in (C if isinstance(C, (list, tuple)) else [C])]
-    if any(c.shape[1] != N_X for c in Cs):
-        raise ValueError(f"C: expected {N_X} columns (y = C x)")
+    if any(c.shape[1] != plant.n_x for c in Cs):
+        raise ValueError(f"C: expected {plant.n_x} columns (y = C x)")
     Cst = np.vstack(Cs)
     Wa = np.asarray(W, dtype=float)
     s2 = None
@@ -135,7 +136,7 @@ def steady_state(src: Any, regime: Any = "good") -> dict:
     """Steady-state fusion Kalman filter with every observation at one place.
 
     `src` is a Scenario (then `regime` is a name from `regimes(src)` or σ² per sensor)
-    or a tuple (plant, C, W): C one (n_y, 8) matrix or a list of them, W a σ², σ² per
+    or a tuple (plant, C, W): C one (n_y, n_x) matrix or a list of them, W a σ², σ² per
     sensor or the full noise covariance (`regime` is then ignored). Returns J_uc =
     tr(S Q_ctl) + tr(Θ P_ctl) and W_tilde = (L Sᵢ Lᵀ)_ctl, plus the filter's matrices
     (P_pred, P, L, S_innov) and what `lower_bound` needs (A_ctl, theta).
@@ -149,14 +150,14 @@ def steady_state(src: Any, regime: Any = "good") -> dict:
     L = np.linalg.solve(S_innov, C @ P_pred).T  # P⁻ Cᵀ Sᵢ⁻¹ (Sᵢ, P⁻ symmetric)
     P = P_pred - L @ C @ P_pred
     P = 0.5 * (P + P.T)
-    c = slice(0, N_X_CTL)
-    W_tilde = (L @ S_innov @ L.T)[c, c]
-    J_process = float(np.trace(plant.S) * plant.q)  # tr(S Q_ctl), Q_ctl = q I4
-    J_est = float(np.trace(plant.theta @ P[c, c]))
+    c = np.ix_(plant.ctl, plant.ctl)
+    W_tilde = (L @ S_innov @ L.T)[c]
+    J_process = float(np.trace(plant.S @ plant.Q[c]))  # tr(S Q_ctl): the controlled objects' process noise
+    J_est = float(np.trace(plant.theta @ P[c]))
     return {
         "regime": name, "sigma2": s2, "J_uc": J_process + J_est, "J_process": J_process, "J_estimation": J_est,
         "W_tilde": 0.5 * (W_tilde + W_tilde.T), "P_pred": P_pred, "P": P, "L": L, "S_innov": S_innov,
-        "A_ctl": plant.A4, "theta": plant.theta, "F": plant.F, "C": C,
+        "A_ctl": plant.A_c, "theta": plant.theta, "F": plant.F, "C": C,
     }
 
 
@@ -214,7 +215,7 @@ def rate_cost(A: np.ndarray, W: np.ndarray, Theta: np.ndarray, rates: Sequence[f
     import cvxpy as cp
 
     A1, T1, _ = _whiten(A, W, Theta)
-    r_min, marginal = min_stabilizing_rate(A)  # the raw A: whitening blurs A4's Jordan blocks
+    r_min, marginal = min_stabilizing_rate(A)  # the raw A: whitening blurs A_c's Jordan blocks
     n = A1.shape[0]
     P, Pi = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
     R = cp.Parameter(nonneg=True)
@@ -274,16 +275,17 @@ def lower_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> list[
 
 
 def estimation_bound(src: Any, rates: Sequence[float], regime: Any = "good") -> tuple[float, list[float]]:
-    """L2's limit: (tr P / 8, the least est_mse E‖x − x̂‖²/8 at R bits per slot, for each R).
+    """L2's limit: (tr P / n_x, the least est_mse E‖x − x̂‖²/n_x at R bits per slot, for each R).
 
-    The construction above with the whole 8-d state in place of the controlled vehicle's block: the
+    The construction above with the whole state in place of the controlled objects' block: the
     fusion's error is the full filter's (tr P) plus its distance to the filter's estimate, whose process
-    x̂_t+1 = F x̂_t + … + w̃ has w̃ ~ N(0, P⁻ − P); the SDP with Θ = I/8 gives the least of the latter.
+    x̂_t+1 = F x̂_t + … + w̃ has w̃ ~ N(0, P⁻ − P); the SDP with Θ = I/n_x gives the least of the latter.
     In the good regime a valid lower bound for the switching system, by the same argument as J_lb."""
     ss = _steady(src, regime)
     W = ss["P_pred"] - ss["P"]
-    base = float(np.trace(ss["P"])) / N_X
-    return base, [base + v for v in rate_cost(ss["F"], 0.5 * (W + W.T), np.eye(N_X) / N_X, rates)]
+    n = ss["F"].shape[0]
+    base = float(np.trace(ss["P"])) / n
+    return base, [base + v for v in rate_cost(ss["F"], 0.5 * (W + W.T), np.eye(n) / n, rates)]
 
 
 def water_filling(lam: np.ndarray, R: float) -> float:
@@ -343,7 +345,7 @@ def bits_to_bound(J: float, J_uc_sim: float, bound_R: np.ndarray, bound_excess: 
 
 BOUNDED = {  # level -> (what it bounds, the name of its R = ∞ column)
     "L3": ("J_lb(R), the LQR cost", "J_uc"),
-    "L2": ("the estimation error est_mse = E‖x − x̂‖²/8", "tr(P)/8"),
+    "L2": ("the estimation error est_mse = E‖x − x̂‖²/n_x", "tr(P)/n_x"),
     "L1": ("the reconstruction error rec_mse = E‖y − ŷ‖²/N_y", "R=0"),
 }
 
@@ -374,7 +376,14 @@ def bound_table(scn: Scenario, rates: Sequence[float] = DEFAULT_RATES, level: st
         meaning = _meaning(name) if level == "L3" else _meaning(name).replace("cost", "est_mse")
         rows.append({"regime": name, "sigma2": ss["sigma2"], "J_uc": uc, "J_lb": lb, "meaning": meaning})
     return {"scenario": scn.name, "sensors": scn.S, "level": level, "rates": [float(r) for r in rates], "regimes": rows,
-            "solve_s": time.perf_counter() - t0}
+            "min_rate_bits": min_rate_bits(scn), "solve_s": time.perf_counter() - t0}
+
+
+def min_rate_bits(scn: Scenario) -> float:
+    """The data-rate theorem's minimum for the scene: Σ log₂|λ_i| over the controlled objects' eigenvalues
+    with |λ_i| >= 1, bits per slot over all sensors. Below it no code keeps the loop's cost bounded (Nair and
+    Evans 2004; Tatikonda and Mitter 2004); 0 for the paper's marginally stable double integrators."""
+    return min_stabilizing_rate(scn.plant().A_c)[0]
 
 
 # ---------------------------------------------------------------- CLI
@@ -431,6 +440,8 @@ def format_table(res: dict) -> str:
     out = [title, line(head)]
     out += [line(b) for b in body]
     out += [f"{r['regime']}: {r['meaning']}" for r in rows if not r["regime"].startswith("seg")]
+    out.append(f"data-rate limit: {res['min_rate_bits']:.3f} bits per slot (Σ log2|λ| over the controlled objects' "
+               "eigenvalues with |λ| >= 1; below it no code keeps the cost bounded)")
     if res["level"] == "L1":
         out.append("L1's bound is the long-run one only: its target y carries the noise, so a regime alone "
                    "bounds only its own slots")

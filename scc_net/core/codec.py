@@ -36,7 +36,7 @@ class Codec:
         self.n_y, self.n_z = n_y, n_z
 
     def init_state(self, x0: torch.Tensor) -> tuple[State, State]:
-        """(encoder state, decoder state) at the start of an episode with initial states x0 (B, 8)."""
+        """(encoder state, decoder state) at the start of an episode with initial states x0 (B, n_x)."""
         return None, None
 
     def encode(self, y: torch.Tensor, w: torch.Tensor, r: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
@@ -67,7 +67,7 @@ class Codec:
         raise NotImplementedError
 
     def rate_information(self, w: torch.Tensor, P: torch.Tensor) -> torch.Tensor | None:
-        """(MAX_BITS + 1, B, 8, 8): the Fisher information about x that r = 0..MAX_BITS bits of this code give,
-        coded against the prior covariance P (B, 8, 8) with noise diag W (B, n_y). The greedy allocator scores
+        """(MAX_BITS + 1, B, n_x, n_x): the Fisher information about x that r = 0..MAX_BITS bits of this code give,
+        coded against the prior covariance P (B, n_x, n_x) with noise diag W (B, n_y). The greedy allocator scores
         bits with it; None: it models the code as dpcm's."""
         return None

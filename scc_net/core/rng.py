@@ -5,7 +5,7 @@ episode index). A service that owns a source (the plant, a link) rebuilds exactl
 the numbers the in-process simulator uses, and episode e of a batch equals
 episode e run alone.
 
-Stream names: "plant/initial", "plant/process", "sensor/<s>/noise",
+Stream names: "plant/initial" (random headings), "plant/initial/cov" (x0_cov), "plant/process", "sensor/<s>/noise",
 "sensor/<s>/state", "link/<s>/loss", "fault/<s>" (fault injection).
 """
 from __future__ import annotations
@@ -14,8 +14,8 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 
-from scc_net.core.plant import N_X
 from scc_net.core.scenario import Scenario
 
 
@@ -28,13 +28,35 @@ def stream(seed: int, name: str, episode: int = 0) -> np.random.Generator:
 
 
 def initial_state(scn: Scenario, seed: int, episode: int) -> np.ndarray:
-    """x_0 = [0, 0, v_ctl, 0, 0, v_unctl]; random-unit speeds have a uniform heading."""
-    if scn.velocity == "fixed":
-        v_ctl, v_unctl = scn.v_ctl, scn.v_unctl
-    else:
-        phi = stream(seed, "plant/initial", episode).uniform(0.0, 2 * np.pi, 2)
-        v_ctl, v_unctl = (np.cos(phi[0]), np.sin(phi[0])), (np.cos(phi[1]), np.sin(phi[1]))
-    return np.array([0.0, 0.0, *v_ctl, 0.0, 0.0, *v_unctl])
+    """x_0: each object's x0, a random heading for those with a `speed` (the paper's random-unit velocity,
+    [0, 0, cos φ, sin φ] with φ uniform), and x0_cov's Gaussian spread."""
+    x = np.concatenate([o.x0 for o in scn.objects])
+    plant = scn.plant()
+    headed = [(o, sl) for o, sl in zip(scn.objects, plant.slices) if o.speed is not None]
+    if headed:
+        phi = stream(seed, "plant/initial", episode).uniform(0.0, 2 * np.pi, len(headed))
+        for (o, sl), p in zip(headed, phi):
+            x[sl.start + 2:sl.start + 4] = (o.speed * np.cos(p), o.speed * np.sin(p))
+    if any(o.x0_cov.any() for o in scn.objects):
+        L = _sqrt_psd(sla.block_diag(*(o.x0_cov for o in scn.objects)))
+        x = x + L @ stream(seed, "plant/initial/cov", episode).standard_normal(len(x))
+    return x
+
+
+def _sqrt_psd(M: np.ndarray) -> np.ndarray:
+    """L with L Lᵀ = M for a symmetric positive semi-definite M (Cholesky needs definite)."""
+    lam, U = np.linalg.eigh(M)
+    return U * np.sqrt(np.clip(lam, 0.0, None))
+
+
+def process_noise(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarray:
+    """(slots, n_x) v_t ~ N(0, W): a diagonal W scales the standard normals (for W = q I exactly
+    sqrt(q) times them), a full one multiplies them by its square root."""
+    n = stream(seed, "plant/process", episode).standard_normal((slots, scn.n_x))
+    W = scn.plant().Q
+    if np.count_nonzero(W - np.diag(np.diag(W))) == 0:
+        return n * np.sqrt(np.diag(W))
+    return n @ _sqrt_psd(W).T
 
 
 def noise_states(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarray:
@@ -75,8 +97,8 @@ def link_losses(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarra
 class Tapes:
     """All exogenous randomness of E episodes of T slots (numpy float64)."""
 
-    x0: np.ndarray  # (E, 8)
-    v: np.ndarray  # (E, T, 8) process noise, already scaled by sqrt(q)
+    x0: np.ndarray  # (E, n_x)
+    v: np.ndarray  # (E, T, n_x) process noise, v_t ~ N(0, W)
     n: list[np.ndarray]  # per sensor (E, T, n_y) standard normal
     bad: np.ndarray  # (E, T, S) bool
     lost: np.ndarray  # (E, T, S) bool, link impairments
@@ -88,10 +110,9 @@ class Tapes:
 
 def draw_tapes(scn: Scenario, seed: int, episodes: int, slots: int, first_episode: int = 0) -> Tapes:
     eps = range(first_episode, first_episode + episodes)
-    sq = np.sqrt(scn.process_noise)
     return Tapes(
         x0=np.stack([initial_state(scn, seed, e) for e in eps]),
-        v=np.stack([sq * stream(seed, "plant/process", e).standard_normal((slots, N_X)) for e in eps]),
+        v=np.stack([process_noise(scn, seed, e, slots) for e in eps]),
         n=[
             np.stack([stream(seed, f"sensor/{s}/noise", e).standard_normal((slots, sen.n_y)) for e in eps])
             for s, sen in enumerate(scn.sensors)

@@ -7,8 +7,8 @@ B independent episodes advance together in float64 torch. One slot t:
   3. fusion            x̂_t, Σ_t|t from the prior and every codeword that has arrived
                        (a link with a delay of d slots delivers slot t's codeword at t + d:
                        the filter re-runs the last D = max d slots, see `fuse_window`)
-  4. controller        u_t = −K (x̂_t,ctl − x_des,t,ctl)
-  5. cost              J_t = e_tᵀ Q_goal e_t + u_tᵀ R_goal u_t   (e_t: TRUE deviation)
+  4. controller        u_t = −K (x̂_t,ctl − x_des,t,ctl)   (ctl: the controlled objects' states)
+  5. cost              J_t = e_tᵀ Q_c e_t + u_tᵀ R_c u_t   (e_t: TRUE deviation)
   6. plant             x_t+1 = F x_t + G u_t + H x_des,t + v_t
   7. fusion predicts   x̂_t+1|t, Σ_t+1|t;   virtual queue V_t+1 = V_t + Σ_s R_t^s − R
 
@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from scc_net.core.codec import Codec
 from scc_net.core.kalman import Decoded, kf_predict, kf_update
-from scc_net.core.plant import N_X, Plant, lqr_control, mv, plant_step, stage_cost
+from scc_net.core.plant import Plant, lqr_control, mv, plant_step, stage_cost
 from scc_net.core.policy import PolicyObs, RatePolicy
 from scc_net.core.rng import Tapes, draw_tapes
 from scc_net.core.scenario import Scenario
@@ -64,12 +64,12 @@ class System:
 
 class SimState(NamedTuple):
     t: int
-    x: torch.Tensor  # (B, 8) true state
-    x_des: torch.Tensor  # (B, 8) desired states of both vehicles
-    x_prior: torch.Tensor  # (B, 8) prior of the oldest slot in the fusion window (x̂_t|t-1 when D = 0)
-    P_prior: torch.Tensor  # (B, 8, 8)
-    x_post: torch.Tensor  # (B, 8) x̂_t-1 (last slot's estimate; x_0 at the start)
-    P_post: torch.Tensor  # (B, 8, 8)
+    x: torch.Tensor  # (B, n_x) true state
+    x_des: torch.Tensor  # (B, n_x) the objects' references
+    x_prior: torch.Tensor  # (B, n_x) prior of the oldest slot in the fusion window (x̂_t|t-1 when D = 0)
+    P_prior: torch.Tensor  # (B, n_x, n_x)
+    x_post: torch.Tensor  # (B, n_x) x̂_t-1 (last slot's estimate; x_0 at the start)
+    P_post: torch.Tensor  # (B, n_x, n_x)
     V: torch.Tensor  # (B,) virtual queue
     enc: tuple  # per sensor
     dec: tuple  # per sensor
@@ -86,7 +86,7 @@ class Pending(NamedTuple):
 
 
 class SlotNoise(NamedTuple):
-    v: torch.Tensor  # (B, 8) process noise
+    v: torch.Tensor  # (B, n_x) process noise
     n: list[torch.Tensor]  # per sensor (B, n_y) standard normal
     bad: torch.Tensor  # (B, S) bool
     lost: torch.Tensor  # (B, S) bool: the link loses this slot's codeword (and acknowledges the loss)
@@ -95,24 +95,25 @@ class SlotNoise(NamedTuple):
 
 class SlotOut(NamedTuple):
     cost: torch.Tensor  # (B,)
-    est_err: torch.Tensor  # (B,) ‖x − x̂‖² / 8
+    est_err: torch.Tensor  # (B,) ‖x − x̂‖² / n_x
     rec_err: torch.Tensor  # (B, S) ‖y − ŷ‖² / n_y (ŷ = 0 for a sensor that sent nothing)
     bits: torch.Tensor  # (B, S) payload bits
     sent: torch.Tensor  # (B, S) bool
     q: list[torch.Tensor]  # per sensor (B, n_z) codeword indices
-    x: torch.Tensor  # (B, 8) true state at t
-    x_hat: torch.Tensor  # (B, 8)
+    x: torch.Tensor  # (B, n_x) true state at t
+    x_hat: torch.Tensor  # (B, n_x)
     x_des: torch.Tensor
-    u: torch.Tensor  # (B, 2)
+    u: torch.Tensor  # (B, n_u)
     y: list[torch.Tensor]
     y_hat: list[torch.Tensor]
 
 
 def reset(sys_: System, x0: torch.Tensor) -> SimState:
     B = x0.shape[0]
-    P0 = sys_.scn.sigma0 * torch.eye(N_X, dtype=DTYPE).expand(B, N_X, N_X).clone()
+    n = sys_.plant.n_x
+    P0 = sys_.scn.sigma0 * torch.eye(n, dtype=DTYPE).expand(B, n, n).clone()
     enc, dec = zip(*(c.init_state(x0) for c in sys_.codecs))
-    return SimState(0, x0, x0.clone(), x0.clone(), P0, x0.clone(), P0.clone(), x0.new_zeros(B), enc, dec)
+    return SimState(0, x0, sys_.plant.x_des0(x0), x0.clone(), P0, x0.clone(), P0.clone(), x0.new_zeros(B), enc, dec)
 
 
 def noise_variance(sys_: System, bad: torch.Tensor) -> torch.Tensor:
@@ -172,12 +173,12 @@ def queue_step(V: torch.Tensor, bits: torch.Tensor, budget: float) -> torch.Tens
 
 
 def control_law(sys_: System, x_hat: torch.Tensor, x_des: torch.Tensor) -> torch.Tensor:
-    u = lqr_control(x_hat, x_des, sys_.m["K"])
+    u = lqr_control(x_hat, x_des, sys_.m)
     return u if sys_.control else torch.zeros_like(u)
 
 
 def slot_errors(x, x_hat, ys, y_hats) -> tuple[torch.Tensor, torch.Tensor]:
-    """(‖x − x̂‖²/8 (B,), ‖y − ŷ‖²/n_y (B, S)); ŷ must already be 0 where nothing was sent."""
+    """(‖x − x̂‖²/n_x (B,), ‖y − ŷ‖²/n_y (B, S)); ŷ must already be 0 where nothing was sent."""
     rec = torch.stack([((y - yh) ** 2).mean(-1) for y, yh in zip(ys, y_hats)], -1)
     return ((x - x_hat) ** 2).mean(-1), rec
 
@@ -204,7 +205,7 @@ def step(sys_: System, st: SimState, r: torch.Tensor, noise: SlotNoise) -> tuple
         bits.append(codec.bits(r_s))
     x_hat, P, oldest = fuse_window(sys_, st.x_prior, st.P_prior, st.window, Pending(meas, sent, st.x_des))
     u = control_law(sys_, x_hat, st.x_des)
-    cost = stage_cost(st.x, st.x_des, u, sys_.plant.q_goal, sys_.plant.r_goal)
+    cost = stage_cost(st.x, st.x_des, u, sys_.m)
     x_next, x_des_next = plant_step(st.x, st.x_des, u, noise.v, sys_.m)
     x_prior, P_prior, window = advance_window(sys_, st.x_prior, st.P_prior, st.window,
                                               Pending(meas, sent, st.x_des, u), oldest)

@@ -54,8 +54,8 @@ class FusionCentre:
         self.n_u = self.sys.m["K"].shape[0]
         self.dec = [c.init_state(x0)[1] for c in self.sys.codecs]
         self.x_prior = x0
-        self.P_prior = scn.sigma0 * torch.eye(8, dtype=torch.float64).unsqueeze(0)
-        self.x_des = x0.clone()
+        self.P_prior = scn.sigma0 * torch.eye(self.sys.plant.n_x, dtype=torch.float64).unsqueeze(0)
+        self.x_des = self.sys.plant.x_des0(x0)
         self.window: tuple[Pending, ...] = ()
         self.var: dict[int, torch.Tensor] = {}  # by slot, for codewords that arrive late
         self.r: dict[int, np.ndarray] = {}

@@ -243,8 +243,12 @@ class Context:
         return self.tick(t + 2) if self.realtime else None
 
     def x0(self) -> torch.Tensor:
-        """The known initial state (x̂_0|0 = x_0, paper), as a (1, 8) tensor."""
+        """The known initial state (x̂_0|0 = x_0, paper), as a (1, n_x) tensor."""
         return torch.as_tensor(initial_state(self.scn, self.spec.seed, 0)).unsqueeze(0)
+
+    def x_des0(self) -> torch.Tensor:
+        """The references at t = 0 (`Plant.x_des0`), (1, n_x)."""
+        return self.scn.plant().x_des0(self.x0())
 
 
 Setup = Callable[["Context"], Callable[[], Awaitable[None]]]

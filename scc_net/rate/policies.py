@@ -83,7 +83,7 @@ class Greedy(RatePolicy):
     whitened innovation along the best N_z directions with the Gaussian quantizer's
     relative error δ_r, i.e. Fisher information Hᵀ(I − M + δ_r I)⁻¹H about x; a code with a
     model of its own (`Codec.rate_information`: dpcm-alloc) is scored by that instead (L2, L3).
-    Losses: L1 Σ_s E‖y − ŷ‖²/n_y / S (ŷ = 0 when silent), L2 tr Σ_t|t / 8,
+    Losses: L1 Σ_s E‖y − ŷ‖²/n_y / S (ŷ = 0 when silent), L2 tr Σ_t|t / n_x,
     L3 tr(Θ Σ_t|t,ctl) (the LQR cost's share of the estimation error).
     `lookahead` (L2, L3) scores the mean of this slot's loss and the next slot's, were the
     same grants made again: the myopic loss never pays for refining a state that matters
@@ -104,23 +104,27 @@ class Greedy(RatePolicy):
         self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.good, self.bad = scn.noise.good, scn.noise.bad
         self.delta = gauss_tables(MAX_BITS)[1]  # δ_r, relative MSE of the r-bit Gaussian quantizer
-        omega = np.eye(8) / 8 if level == "L2" else np.zeros((8, 8))
+        n = plant.n_x
+        omega = np.eye(n) / n if level == "L2" else np.zeros((n, n))
         if level == "L3":
-            omega[:4, :4] = plant.theta
+            omega = plant.theta_x.copy()
         self.omega = torch.as_tensor(omega)
-        self.A_inv = torch.linalg.inv(self.m["A"])
+        try:
+            self.A_inv = torch.linalg.inv(self.m["A"])
+        except torch.linalg.LinAlgError:  # a singular A (a deadbeat object): the references' last step, in least squares
+            self.A_inv = torch.linalg.pinv(self.m["A"])
         # Directions: the level's weight plus a little MSE, as the DPCM codec picks them.
-        self.weight = self.omega / max(float(torch.trace(self.omega)), 1e-12) + 0.1 * torch.eye(8, dtype=torch.float64) / 8
+        self.weight = self.omega / max(float(torch.trace(self.omega)), 1e-12) + 0.1 * torch.eye(n, dtype=torch.float64) / n
 
     def _prior(self, obs: PolicyObs) -> tuple[torch.Tensor, torch.Tensor]:
         if obs.t == 0:
             return obs.x_post, obs.P_post
         x_des_prev = mv(self.A_inv, obs.x_des)
-        u = lqr_control(obs.x_post, x_des_prev, self.m["K"])
+        u = lqr_control(obs.x_post, x_des_prev, self.m)
         return kf_predict(obs.x_post, obs.P_post, u, x_des_prev, self.m)
 
     def _sensor_model(self, s: int, w: torch.Tensor, x: torch.Tensor, P: torch.Tensor):
-        """(H (B, n_z, 8), M (B, n_z, n_z), E‖y‖² = ‖C x̂⁻‖² + tr S, tr S, top-n_z eigenvalues of S summed)."""
+        """(H (B, n_z, n_x), M (B, n_z, n_z), E‖y‖² = ‖C x̂⁻‖² + tr S, tr S, top-n_z eigenvalues of S summed)."""
         C = self.C[s]
         S_cov = C @ P @ C.T + torch.diag_embed(w.unsqueeze(-1).expand(-1, C.shape[0]))
         L = torch.linalg.cholesky(S_cov)
@@ -149,9 +153,9 @@ class Greedy(RatePolicy):
         return 0.5 * (loss + (self.omega * P_next).sum((-1, -2)))
 
     def _information(self, H: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
-        """(MAX_BITS + 1, B, 8, 8): the Fisher information about x of r = 0..6 bits on one sensor."""
+        """(MAX_BITS + 1, B, n_x, n_x): the Fisher information about x of r = 0..6 bits on one sensor."""
         eye = torch.eye(H.shape[1], dtype=H.dtype)
-        J = [torch.zeros(H.shape[0], 8, 8, dtype=H.dtype)]
+        J = [torch.zeros(H.shape[0], H.shape[-1], H.shape[-1], dtype=H.dtype)]
         J += [H.transpose(-1, -2) @ torch.linalg.solve(eye - M + self.delta[r] * eye, H) for r in range(1, MAX_BITS + 1)]
         return torch.stack(J)
 

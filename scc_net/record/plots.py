@@ -1,6 +1,7 @@
 """Figures of one emulator run, from its MCAP recording: `scc-net plot FILE [--out DIR]`.
 
-    trajectories.png  the plane: true, estimated and desired paths of both vehicles
+    trajectories.png  the scene: true, estimated and desired paths of the objects with a planar position
+                      (coloured by role, labelled by name); every other object's states over time
     bits.png          bits per sensor per slot (granted, admitted), bad noise state shaded; virtual queue V
     cost.png          per-slot LQR cost J_t and its running mean; estimation error against the filter's Sigma
 
@@ -23,9 +24,12 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from scc_net.core import layout  # noqa: E402
 from scc_net.record.recording import Recording, output_dir, read  # noqa: E402
 
 CTL, UNCTL = "tab:blue", "tab:red"  # as in the paper's Fig. 3
+PASSIVE = "tab:green"
+ROLE_COLORS = {"controlled": CTL, "autonomous": UNCTL, "passive": PASSIVE}  # an object's colour
 BAD = "#fbd3bd"  # shading of slots in the bad noise state
 GRANT = "0.62"  # granted bits: a grey step area under the admitted line
 SMOOTH_ABOVE = 150  # slots: above this, admitted bits are drawn as a moving mean
@@ -119,18 +123,20 @@ def _save(fig: Figure, path: Path) -> Path:
 # ---------------------------------------------------------------- figures
 
 
-def plot_trajectories(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
-    fig, ax = plt.subplots(figsize=(8.5, 7.4), layout="constrained")
+def _plane(ax, parts: list[layout.Part], d: dict[str, np.ndarray]) -> None:
+    """The planar objects' paths: true solid, estimate dotted, desired dashed (a passive object has
+    none), start and end marked, each labelled with its name at its end."""
     T = len(d["x"])
-    for off, color in ((0, CTL), (4, UNCTL)):
-        if T == 0:
-            break
-        x, xh, xd = d["x"][:, off:off + 2], d["x_hat"][:, off:off + 2], d["x_des"][:, off:off + 2]
-        ax.plot(xd[:, 0], xd[:, 1], ls="--", lw=1.3, color=color, alpha=0.75)
+    for p in parts if T else []:
+        color, sl = ROLE_COLORS[p.role], slice(p.start, p.start + 2)
+        x, xh = d["x"][:, sl], d["x_hat"][:, sl]
+        if p.role != "passive":
+            ax.plot(d["x_des"][:, p.start], d["x_des"][:, p.start + 1], ls="--", lw=1.3, color=color, alpha=0.75)
         ax.plot(xh[:, 0], xh[:, 1], ls=":", lw=1.4, color=color)
         ax.plot(x[:, 0], x[:, 1], ls="-", lw=1.2, color=color, alpha=0.85)
         ax.plot(*x[0], "o", ms=8, mfc="white", mec=color, mew=2, zorder=5)
         ax.plot(*x[-1], "s", ms=7, color=color, zorder=5)
+        ax.annotate(p.name, x[-1], xytext=(5, 4), textcoords="offset points", color=color, fontsize=8.5, zorder=6)
     if T == 0:
         _empty(ax)
     ax.set_aspect("equal", adjustable="datalim")
@@ -138,21 +144,64 @@ def plot_trajectories(rec: Recording, d: dict[str, np.ndarray], path: Path) -> P
     ax.set_xlabel("p_x [m]")
     ax.set_ylabel("p_y [m]")
     k = dict(color="0.25")
-    handles = [Line2D([], [], color=CTL, lw=3, label="controlled vehicle"),
-               Line2D([], [], color=UNCTL, lw=3, label="autonomous vehicle"),
-               Line2D([], [], ls="-", lw=1.2, label="true  x", **k),
-               Line2D([], [], ls=":", lw=1.4, label="estimate  x̂", **k),
-               Line2D([], [], ls="--", lw=1.3, label="desired  x_des", **k),
-               Line2D([], [], ls="", marker="o", ms=8, mfc="white", mec="0.25", mew=2, label="start"),
-               Line2D([], [], ls="", marker="s", ms=7, label=f"end (slot {max(T - 1, 0)})", **k)]
+    roles = [(r, [p.name for p in parts if p.role == r]) for r in ROLE_COLORS]
+    handles = [Line2D([], [], color=ROLE_COLORS[r], lw=3, label=textwrap.shorten(f"{r}: {', '.join(names)}", 40,
+                                                                                  placeholder=" ..."))
+               for r, names in roles if names]
+    handles += [Line2D([], [], ls="-", lw=1.2, label="true  x", **k),
+                Line2D([], [], ls=":", lw=1.4, label="estimate  x̂", **k),
+                Line2D([], [], ls="--", lw=1.3, label="desired  x_des", **k),
+                Line2D([], [], ls="", marker="o", ms=8, mfc="white", mec="0.25", mew=2, label="start"),
+                Line2D([], [], ls="", marker="s", ms=7, label=f"end (slot {max(T - 1, 0)})", **k)]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=9)
+
+
+def _states(ax, p: layout.Part, d: dict[str, np.ndarray], dt: float | None) -> None:
+    """An object without a planar position: each state over the slots, true solid, estimate dashed."""
+    T = len(d["x"])
+    t = np.arange(T)
+    for j, name in enumerate(p.state_names if T else ()):
+        ax.plot(t, d["x"][:, p.start + j], color=f"C{j}", lw=1.2, label=name)
+        ax.plot(t, d["x_hat"][:, p.start + j], color=f"C{j}", lw=1.2, ls="--")
+    if T:
+        ax.legend(**{**_ABOVE, "ncols": len(p.state_names)})
+        ax.set_xlim(-0.5, T - 0.5)
+    else:
+        _empty(ax)
+    ax.set_title(f"{p.name} ({p.role}, {p.dynamics}): true solid, estimate dashed", fontsize=9, loc="left", pad=3)
+    ax.grid(True, alpha=0.3)
+    _slot_axis(ax, dt)
+
+
+def plot_trajectories(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
+    parts = layout.parts(rec.spec["scenario"])
+    planar, others = [p for p in parts if p.planar], [p for p in parts if not p.planar]
+    heights = ([3.0] if planar else []) + [1.0] * len(others)
+    fig = plt.figure(figsize=(8.5 if not others else 10, (7.4 if planar else 1.6) + 2.6 * len(others)),
+                     layout="constrained")
+    axes = fig.subplots(len(heights), 1, gridspec_kw={"height_ratios": heights}, squeeze=False)[:, 0]
+    if planar:
+        _plane(axes[0], planar, d)
+    for ax, p in zip(axes[1:] if planar else axes, others):
+        _states(ax, p, d, rec.spec["scenario"].get("dt"))
     _suptitle(fig, rec, "Trajectories")
     return _save(fig, path)
+
+
+def _sees(sees, parts: list[layout.Part]) -> str:
+    """The objects a sensor sees, by name: `sees` is a list of names, or one of the paper's words
+    both (every object), ctl (the controlled ones), unctl (the others)."""
+    if isinstance(sees, str):
+        names = [p.name for p in parts if sees == "both" or (p.role == "controlled") == (sees == "ctl")]
+    else:
+        names = [str(n) for n in sees]
+    return textwrap.shorten(", ".join(names), 60, placeholder=" ...")
 
 
 def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
     S, T = rec.n_sensors, len(d["x"])
     sensors = rec.spec["scenario"]["sensors"]
+    parts = layout.parts(rec.spec["scenario"])
     n_z = np.array([int(s.get("n_z", 1)) for s in sensors], float)
     granted = d["r"] * n_z[None, :]
     admitted, offered = d["bits_admitted"], d["bits_offered"]
@@ -180,7 +229,8 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         else:
             _empty(ax)
         link = sensors[s].get("link")
-        desc = f"sensor {s}  (n_z = {int(n_z[s])}" + (f", sees {sensors[s]['sees']}" if "sees" in sensors[s] else "")
+        sees = f", sees {_sees(sensors[s]['sees'], parts)}" if "sees" in sensors[s] else ""
+        desc = f"sensor {s}  (n_z = {int(n_z[s])}" + sees
         desc += (", link " + ", ".join(f"{k}={v}" for k, v in link.items()) if link else "") + ")"
         mean = f"mean {granted[:, s].mean():.2f} granted, {admitted[:, s].mean():.2f} admitted" if T else ""
         ax.set_title(desc, fontsize=9, loc="left", pad=3)
@@ -223,6 +273,7 @@ def plot_bits(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
 
 def plot_cost(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
     T = len(d["x"])
+    n_x = sum(p.n for p in layout.parts(rec.spec["scenario"]))
     t = np.arange(T)
     fig, (axc, axe, axs) = plt.subplots(3, 1, figsize=(10, 9), sharex=True, layout="constrained",
                                         gridspec_kw={"height_ratios": [1.2, 1, 1]})
@@ -238,11 +289,11 @@ def plot_cost(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         axc.legend(**_ABOVE)
 
         err = d["x"] - d["x_hat"]
-        mse = (err ** 2).sum(1) / 8
+        mse = (err ** 2).sum(1) / n_x
         tr = np.trace(d["Sigma"], axis1=1, axis2=2)
-        axe.plot(t, mse, color=UNCTL, lw=1.0, label=f"‖x − x̂‖²/8  (mean {mse.mean():.4g})")
-        axe.plot(t, tr / 8, color="0.2", lw=1.4, ls="--", label="tr Σ / 8  (filter's expected value)")
-        _maybe_log(axe, np.concatenate([mse, tr / 8]))
+        axe.plot(t, mse, color=UNCTL, lw=1.0, label=f"‖x − x̂‖²/{n_x}  (mean {mse.mean():.4g})")
+        axe.plot(t, tr / n_x, color="0.2", lw=1.4, ls="--", label=f"tr Σ / {n_x}  (filter's expected value)")
+        _maybe_log(axe, np.concatenate([mse, tr / n_x]))
         axe.legend(**_ABOVE)
 
         nrm = np.sqrt((err ** 2).sum(1))
@@ -250,12 +301,12 @@ def plot_cost(rec: Recording, d: dict[str, np.ndarray], path: Path) -> Path:
         axs.plot(t, np.sqrt(np.maximum(tr, 0)), color="0.2", lw=1.4, ls="--", label="√tr Σ  (reference)")
         axs.legend(**_ABOVE)
         axs.set_xlim(-0.5, T - 0.5)
-    axc.set_title("LQR cost of the controlled vehicle (true deviation)", fontsize=9, loc="left", pad=3)
+    axc.set_title("LQR cost of the controlled objects (true deviation)", fontsize=9, loc="left", pad=3)
     axc.set_ylabel("J_t")
-    axe.set_title("estimation error (squared, per state element)", fontsize=9, loc="left", pad=3)
-    axe.set_ylabel("[m², (m/s)²]")
+    axe.set_title(f"estimation error (squared, per state element: n_x = {n_x})", fontsize=9, loc="left", pad=3)
+    axe.set_ylabel("[(state units)²]")
     axs.set_title("estimation error norm against the filter's √tr Σ", fontsize=9, loc="left", pad=3)
-    axs.set_ylabel("[m, m/s]")
+    axs.set_ylabel("[state units]")
     for ax in (axc, axe, axs):
         ax.grid(True, alpha=0.3, which="major")
     _slot_axis(axs, rec.spec["scenario"].get("dt"))
@@ -281,8 +332,8 @@ def add_plot_parser(subparsers) -> argparse.ArgumentParser:
     """Register `plot` on the subparsers of `scc-net`; returns its parser."""
     p = subparsers.add_parser("plot", help="figures of a recorded run (PNG)", description=(
         "Read an MCAP recording of `scc-net run` and write trajectories.png (true, estimated and desired "
-        "paths of both vehicles), bits.png (bits granted and admitted per sensor with the noise state, and the "
-        "virtual queue) and cost.png (per-slot LQR cost and estimation error). A truncated recording is "
+        "paths of the objects in the plane, every other object's states over time), bits.png (bits granted and "
+        "admitted per sensor with the noise state, and the virtual queue) and cost.png (per-slot LQR cost and estimation error). A truncated recording is "
         "plotted up to its last complete slot."))
     p.add_argument("file", type=Path, metavar="FILE", help="a run.mcap, or a run folder holding one")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",

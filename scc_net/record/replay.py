@@ -189,8 +189,8 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
     decoded: dict[tuple[int, int], Decoded] = {}  # (origin slot, sensor) -> what the fusion published
     link_stats = None
     checked = 0
-    x_des = x0.clone()
-    x_des_prev = x0.clone()
+    x_des = scn.plant().x_des0(x0)
+    x_des_prev = x_des.clone()
     ctl_x, ctl_u = x0.clone(), None  # what the controller controlled the last slot on, and with
 
     applied = int(rec.metadata["run"].get("format", 1)) >= 2  # the plant says what it applied

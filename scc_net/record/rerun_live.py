@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from scc_net.record.rerun_convert import (APP_ID, RunInfo, blueprint, log, log_properties, log_static, plane_bounds, positions)
+from scc_net.record.rerun_convert import (APP_ID, PIECES, RunInfo, blueprint, log, log_properties, log_static,
+                                          plane_bounds, positions)
 from scc_net.record.rerun_server import NATIVE_GRPC_PORT, WebServer, grpc_url, spawn_native
 
 if TYPE_CHECKING:
@@ -67,7 +68,7 @@ class LiveView:
             Path(save).parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(save)))
         try:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint(self.run.S))
+            self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
         except BaseException:
             self.stop()
             raise
@@ -112,9 +113,9 @@ class LiveView:
             run = buf[i:j]
             slots = np.array([t for t, _ in run])
             pieces = {k: np.concatenate([p[k] for _, p in run]) for k in keys}
-            pos = [positions(pieces[k]) for k in ("x", "x_hat", "x_des") if k in pieces]
-            if pos:
-                pos = np.concatenate(pos)
+            pos = np.concatenate([np.empty((0, 2))] + [positions(pieces[key], self.run.parts, k) for key, k in PIECES
+                                                         if key in pieces])
+            if len(pos):
                 self._extent += [pos.min(axis=0), pos.max(axis=0)]
             moves = "x" in keys or "x_hat" in keys
             prev = self._prev if t0 == self._last + 1 else {}  # a gap starts new segments
@@ -201,11 +202,14 @@ class LiveView:
                     self._log_rx_one(t, s, b)
             self.flush()
             if self._extent:  # the run is over: frame every path whole, as the file's view does
-                self.rec.send_blueprint(blueprint(self.run.S, plane_bounds(np.array(self._extent))))
+                self.rec.send_blueprint(self._blueprint(plane_bounds(np.array(self._extent))))
             self.rec.flush()
             self.rec.disconnect()  # before the server goes, or the gRPC sink complains
         if not keep_serving:
             self.stop()
+
+    def _blueprint(self, bounds=None):
+        return blueprint(self.run.S, self.run.planar, self.run.series, bounds)
 
     def stop(self) -> None:
         """Stop a web server we started (if any)."""
