@@ -16,7 +16,7 @@ import sys
 from typing import Sequence
 
 from scc_net import __version__
-from scc_net.cli import recordings, scenario, simulate, train
+from scc_net.cli import compare, recordings, scenario, simulate, train
 from scc_net.core.scenario import ScenarioError
 
 
@@ -39,6 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     add_plot_parser(sub)
     add_view_parser(sub)
     add_bound_parser(sub)
+    compare.add_compare_parser(sub)
     return ap
 
 
@@ -55,6 +56,8 @@ def _command(ap: argparse.ArgumentParser, args: argparse.Namespace, argv: list[s
     if args.cmd == "reproduce":
         from scc_net.study.reproduce import cmd_reproduce
         return cmd_reproduce(args)
+    if args.cmd == "compare":
+        return compare.cmd_compare(args)
     commands = {"train": lambda a: train.cmd_train(a, argv), "sim": simulate.cmd_sim, "run": simulate.cmd_run,
                 "replay": recordings.run_recording_cmd, "info": recordings.run_recording_cmd,
                 "scenario": scenario.cmd_scenario}
