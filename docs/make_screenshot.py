@@ -30,9 +30,9 @@ CHROMIUM = "/usr/bin/chromium"
 
 
 def _marks(png: bytes) -> int:
-    """Pixels in the controlled vehicle's true-trajectory colour (the plane has rendered)."""
+    """Pixels in the controlled objects' true-trajectory colour (the plane has rendered)."""
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    return int((np.abs(a - np.array(COLORS["ctl", "true"])).sum(axis=2) < 40).sum())
+    return int((np.abs(a - np.array(COLORS["controlled", "true"])).sum(axis=2) < 40).sum())
 
 
 def main() -> int:

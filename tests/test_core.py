@@ -13,7 +13,7 @@ from scc_net.core import kalman
 from scc_net.core import quantize
 from scc_net.core import plant as plant_mod
 from scc_net.core import scenario
-from scc_net.core.plant import double_integrator, lqr_control, plant_step, stage_cost
+from scc_net.core.plant import Plant, double_integrator, lqr_control, plant_step, stage_cost
 
 T64 = torch.float64
 # Tiny batched 8x8 algebra: one intra-op thread is much faster on a small, shared machine.

@@ -42,6 +42,8 @@ def _leftovers(run_id: str) -> list[str]:
     ("paper-single", "kgru-l2", ["--rate", "1"]),  # over sdp-dpcm-l2: 3 bits over 8 directions, corrections on
     ("paper-multi", "kgru-l3", ["--budget", "6"]),
     ("paper-multi", "kgru-l1", ["--policy", "equal", "--budget", "2"]),  # one bit every other slot, corrections on
+    ("cartpole", "dpcm", ["--rate", "2"]),  # a scene of one non-planar, unstable object (n_x = 4, n_u = 1)
+    ("crossing", "dpcm-alloc", ["--policy", "greedy-l3", "--budget", "12"]),  # ten objects, six sensors, n_x = 28
 ])
 def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
     args = ["--scenario", preset, "--scheme", scheme, *rate, "--slots", SLOTS, "--seed", "7"]

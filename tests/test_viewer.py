@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from scc_net.cli import main as cli
@@ -25,6 +26,7 @@ from scc_net.record import rerun_convert as conv
 from scc_net.record.rerun_live import LiveView
 
 from .conftest import RECORDED_SLOTS
+from .test_plots import synthetic_run
 
 SLOTS = RECORDED_SLOTS
 SAMPLE = recording.SAMPLES / "paper-multi-dpcm-b6.mcap"
@@ -118,7 +120,11 @@ def test_convert_has_every_entity_with_a_row_per_slot(run_mcap, tmp_path):
     np.testing.assert_allclose(starts[1:], ends[:-1])  # one continuous trail
     heads = cols["/plane/autonomous/now#Points2D:positions"]
     np.testing.assert_allclose(np.array(heads[-1][1][0]), s["x"][-1, 4:6], rtol=1e-6, atol=1e-6)
-    _framed(rrd, s, conv.RunInfo.from_spec(rec.spec).parts)  # no path cut at the panel's edge
+    run = conv.RunInfo.from_spec(rec.spec)
+    _framed(rrd, s, run.parts)  # no path cut at the panel's edge
+    views = _views(conv.layout_of(rrd))
+    assert views == _views(conv.blueprint(run.S, run.planar, run.series))
+    assert views[0] == ("Spatial2DView", "/", "controlled blue, autonomous red; estimate light, desired dark")
 
 
 def test_truncated_recording_converts_what_was_readable(run_mcap, tmp_path, capsys):
@@ -339,3 +345,96 @@ def test_a_browser_opens_only_with_open(monkeypatch, capsys):
     assert opened == [] and capsys.readouterr().out == server.url + "\n"  # the URL, for the user to open
     viewer.announce(server, "scc-net view", open_browser=True)
     assert opened == [server.url]
+
+
+def _views(bp) -> list[tuple[str, str, str]]:
+    """(kind, origin, name) of every view of a blueprint, in layout order."""
+    def walk(node):
+        if isinstance(node, rrb.View):
+            return [(type(node).__name__, str(node.origin), str(node.name))]
+        return [v for child in node.contents for v in walk(child)]
+    return walk(bp.root_container)
+
+
+def test_cartpole_converts_to_time_series_of_its_states(tmp_path):
+    rec = synthetic_run("cartpole")
+    s, run = rec.series(), conv.RunInfo.from_spec(rec.spec)
+    assert run.n_x == 4 and run.planar == () and run.series == ("cart",)
+    rrd = conv.to_rerun(rec, tmp_path / "cartpole.rrd")
+    rows, cols, static, _ = _read(rrd)
+    assert not any(p.startswith("/plane") for p in [*rows, *static])  # nothing planar
+    for j, name in enumerate(("p", "p_dot", "theta", "theta_dot")):
+        for kind, key in (("true", "x"), ("estimate", "x_hat")):
+            path = f"/states/cart/{name}/{kind}"
+            assert rows[path] == len(s["x"]) and path in static, path
+            np.testing.assert_allclose([v[0] for _, v in cols[f"{path}#Scalars:scalars"]], s[key][:, j])
+    est = np.array([v[0] for _, v in cols["/error/est#Scalars:scalars"]])
+    np.testing.assert_allclose(est, ((s["x"] - s["x_hat"]) ** 2).sum(axis=1) / 4)  # over n_x = 4
+    views = _views(conv.layout_of(rrd))
+    assert views == _views(conv.blueprint(run.S, run.planar, run.series))  # the file's entities say the same
+    assert views[0] == ("TimeSeriesView", "/states/cart", "cart: states, estimate light")
+    assert not any(kind == "Spatial2DView" for kind, _, _ in views)
+
+
+def test_crossing_draws_all_ten_objects_in_the_plane(tmp_path, monkeypatch):
+    rec = synthetic_run("crossing")
+    s, run = rec.series(), conv.RunInfo.from_spec(rec.spec)
+    assert len(run.planar) == 10 and run.series == () and run.n_x == 28
+    rrd = conv.to_rerun(rec, tmp_path / "crossing.rrd")
+    rows, cols, _, _ = _read(rrd)
+    T = len(s["x"])
+    for name, role in run.planar:
+        kinds = ("true", "estimate", "now") + (() if role == "passive" else ("desired",))
+        for k in kinds:
+            assert rows.get(f"/plane/{name}/{k}") == T, (name, k)
+        assert (f"/plane/{name}/desired" in rows) == (role != "passive")  # a walker has no reference
+    assert not any(p.startswith("/states") for p in rows)
+    ends = np.array([st[0][1] for _, st in cols["/plane/walker3/true#LineStrips2D:strips"]])
+    np.testing.assert_allclose(ends, s["x"][:, 20:22], rtol=1e-6, atol=1e-6)  # walker3: states 20, 21
+    est = np.array([v[0] for _, v in cols["/error/est#Scalars:scalars"]])
+    np.testing.assert_allclose(est, ((s["x"] - s["x_hat"]) ** 2).sum(axis=1) / 28)
+    views = _views(conv.layout_of(rrd))
+    assert views == _views(conv.blueprint(run.S, run.planar, run.series))
+    assert views[0] == ("Spatial2DView", "/", "controlled blue, autonomous red, passive green; "
+                                              "estimate light, desired dark")
+    _framed(rrd, s, run.parts)
+    assert _layout_args(rrd, monkeypatch) == (6, list(run.planar), [])  # in the scene's order, with roles
+
+
+def test_live_stream_of_a_cartpole_equals_its_conversion(tmp_path):
+    """LiveView on a scene without planar objects: the same entities and values as to_rerun."""
+    rec = synthetic_run("cartpole", T=12)
+    s = rec.series()
+    bulk = conv.to_rerun(rec, tmp_path / "bulk.rrd")
+    view = LiveView(rec.spec, mode="save", save=tmp_path / "live.rrd", flush_s=0.0)
+    for t in range(len(s["x"])):
+        truth = SimpleNamespace(x=s["x"][t], x_des=s["x_des"][t], cost=s["cost"][t])
+        view.log_slot(t, truth, s["x_hat"][t], s["r"][t], s["bits_admitted"][t], s["V"][t], s["bad"][t])
+    view.close()
+    rows_b, cols_b, _, _ = _read(bulk)
+    rows_l, cols_l, _, _ = _read(tmp_path / "live.rrd")
+    assert rows_l == rows_b and cols_l.keys() == cols_b.keys()
+    for k in cols_b:
+        assert cols_l[k] == cols_b[k], k
+    assert _views(conv.layout_of(tmp_path / "live.rrd")) == _views(conv.layout_of(bulk))
+
+
+def _layout_args(rrd: Path, monkeypatch) -> tuple:
+    """The sensors, planar (name, role) and time-series objects `layout_of` finds in a file."""
+    seen = []
+    monkeypatch.setattr(conv, "blueprint", lambda S, planar, series, bounds: seen.append((S, planar, series)))
+    conv.layout_of(rrd)
+    return seen[0]
+
+
+def test_names_that_need_escaping_round_trip(tmp_path, monkeypatch):
+    """An object's name may hold spaces and dots: its entities and the rebuilt layout still find it."""
+    rec = synthetic_run("crossing", T=5)
+    objects = rec.spec["scenario"]["objects"]
+    objects[4] = {**objects[4], "name": "walker 1.a"}
+    run = conv.RunInfo.from_spec(rec.spec)
+    rrd = conv.to_rerun(rec, tmp_path / "escaped.rrd")
+    rows, _, _, _ = _read(rrd)
+    assert rows[f"/plane/{conv.esc('walker 1.a')}/true"] == 5
+    assert _views(conv.layout_of(rrd)) == _views(conv.blueprint(run.S, run.planar, run.series))
+    assert _layout_args(rrd, monkeypatch) == (run.S, list(run.planar), list(run.series))

@@ -34,6 +34,7 @@ from scc_net.record.rerun_server import free_port, port_free, rerun_executable
 
 CHROMIUM = Path("/usr/bin/chromium")
 SAMPLE = SAMPLES / "paper-multi-dpcm-b6.mcap"
+PAPER = (("vehicle", "controlled"), ("autonomous", "autonomous"))  # the sample's planar objects
 SMALL, LARGE = (1000, 650), (1920, 1080)  # window sizes: a small laptop's browser, a full HD screen
 RENDER_TIMEOUT = 150.0  # breaks off as soon as the panels show data (about 15 s on an idle 2-core machine)
 POLL_S = 0.3
@@ -76,7 +77,7 @@ def _panels(a: np.ndarray, S: int) -> dict[str, np.ndarray]:
     plane; the bits, the noise strips and each time series below their title bars (and the middle of
     each band, away from its edges); the y labels of the series."""
     H, W = a.shape[:2]
-    r = _view_rects(conv.blueprint(S).root_container, (40, H - 35, 0, W), {})
+    r = _view_rects(conv.blueprint(S, PAPER).root_container, (40, H - 35, 0, W), {})
 
     def middle(lo: int, hi: int) -> slice:
         return slice(int(lo + 0.2 * (hi - lo)), int(hi - 0.2 * (hi - lo)))
@@ -134,8 +135,8 @@ def _shows_data(png: bytes, S: int) -> dict[str, int]:
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     p = _panels(a, S)
     return {
-        "ctl path": int(_near(p["plane"], conv.COLORS["ctl", "true"]).sum()),
-        "unctl path": int(_near(p["plane"], conv.COLORS["unctl", "true"]).sum()),
+        "controlled path": int(_near(p["plane"], conv.COLORS["controlled", "true"]).sum()),
+        "autonomous path": int(_near(p["plane"], conv.COLORS["autonomous", "true"]).sum()),
         "cost line": int(_near(p["cost"], conv.CTL).sum()),
         "error line": int(_near(p["error"], conv.UNCTL).sum()),
         "noise strips": int((_near(p["noise"], conv.GOOD, 20) | _near(p["noise"], conv.BAD, 20)).sum()),
@@ -148,7 +149,7 @@ def _shows_data(png: bytes, S: int) -> dict[str, int]:
 
 def _needed(S: int) -> dict[str, int]:
     """What every panel must show: pixel counts, and every sensor's noise lane and legend line."""
-    return {"ctl path": 300, "unctl path": 300, "cost line": 60, "error line": 60, "noise strips": 3000,
+    return {"controlled path": 300, "autonomous path": 300, "cost line": 60, "error line": 60, "noise strips": 3000,
             "noise lanes": S, "bits legend": S, "cost y labels": 15}
 
 

@@ -33,7 +33,8 @@ def add_compare_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--budgets", default=None, metavar="2,4", help="bits per slot over all sensors, for --policies")
     p.add_argument("--episodes", type=int, default=D.episodes, help="episodes per point (default: %(default)s)")
     p.add_argument("--slots", type=int, default=None, help="slots per episode (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=D.seed)
+    p.add_argument("--seed", type=int, default=D.seed, help="the noise's seed: every point runs its episodes 0..E-1 "
+                   "(default: %(default)s)")
     p.add_argument("--models", type=Path, default=None, metavar="DIR", help="checkpoints of learned schemes")
     p.add_argument("--out", type=Path, default=D.out, metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=2, metavar="N", help="local worker processes (default: %(default)s)")

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from scc_net.core.codec import Codec, State
-from scc_net.core.kalman import Decoded, kf_info, kf_predict_cov, kf_predict_mean, kf_update_mean
+from scc_net.core.kalman import Decoded, cholesky, kf_info, kf_predict_cov, kf_predict_mean, kf_update_mean
 from scc_net.core.plant import Plant, lqr_control, mv
 from scc_net.core.quantize import (allocate_bits, from_bit_row, gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_bit_rows, to_bit_row, unpack_bit_row)
 from scc_net.core.rows import per_distinct_row
@@ -308,7 +308,7 @@ class DPCM(PredictiveCodec):
         """(L, L⁻¹, D (B, n_y, n_c), their weights λ (B, n_c)): the whitening and the coded directions, from Σ̃, W."""
         PC = P @ self.C.T  # (B, n_x, n_y)
         CPC = self.C @ PC
-        L = torch.linalg.cholesky(CPC + torch.diag_embed(w))
+        L = cholesky(CPC + torch.diag_embed(w))
         Li = torch.linalg.solve_triangular(L, self.eye_y.expand_as(L), upper=False)
         if self.level == "L1":
             Q = L.transpose(-1, -2) @ L

@@ -113,3 +113,16 @@ def kf_update(
     """Fuse every sensor's decoded observation; `sent[s]` (B,) bool masks sensors that sent nothing."""
     P, gains = kf_update_cov(P_pred, C, meas, sent)
     return kf_update_mean(x_pred, P, C, meas, sent, gains), P
+
+
+def cholesky(S: torch.Tensor) -> torch.Tensor:
+    """Cholesky factors of a batch of covariances. A loop that has lost its state (an unstable plant below the
+    data-rate minimum) drives S to 1e14 and beyond, where rounding leaves it indefinite: those rows get
+    symmetrised and a jitter of 1e-12 of their diagonal, so the run goes on and its cost shows the loss."""
+    L, info = torch.linalg.cholesky_ex(S)
+    if not bool(info.any()):
+        return L
+    Ss = 0.5 * (S + S.transpose(-1, -2))
+    jitter = 1e-12 * torch.diagonal(Ss, dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1e-300)
+    fixed = torch.linalg.cholesky_ex(Ss + jitter[:, None, None] * torch.eye(S.shape[-1], dtype=S.dtype))[0]
+    return torch.where((info != 0)[:, None, None], fixed, L)

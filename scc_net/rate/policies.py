@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from scc_net.core.kalman import kf_predict
+from scc_net.core.kalman import cholesky, kf_predict
 from scc_net.core.plant import lqr_control, mv
 from scc_net.core.policy import Fixed, PolicyObs, RatePolicy
 from scc_net.core.scenario import MAX_BITS, Scenario
@@ -127,7 +127,7 @@ class Greedy(RatePolicy):
         """(H (B, n_z, n_x), M (B, n_z, n_z), E‖y‖² = ‖C x̂⁻‖² + tr S, tr S, top-n_z eigenvalues of S summed)."""
         C = self.C[s]
         S_cov = C @ P @ C.T + torch.diag_embed(w.unsqueeze(-1).expand(-1, C.shape[0]))
-        L = torch.linalg.cholesky(S_cov)
+        L = cholesky(S_cov)
         G = torch.linalg.solve_triangular(L, C @ P, upper=False)  # whitened innovation vs state error
         _, U = torch.linalg.eigh(G @ self.weight @ G.transpose(-1, -2))
         D = U[:, :, -int(self.n_z[s]):]

@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.patheffects import withStroke  # noqa: E402
 
 from scc_net.core import layout  # noqa: E402
 from scc_net.record.recording import Recording, output_dir, read  # noqa: E402
@@ -136,7 +137,8 @@ def _plane(ax, parts: list[layout.Part], d: dict[str, np.ndarray]) -> None:
         ax.plot(x[:, 0], x[:, 1], ls="-", lw=1.2, color=color, alpha=0.85)
         ax.plot(*x[0], "o", ms=8, mfc="white", mec=color, mew=2, zorder=5)
         ax.plot(*x[-1], "s", ms=7, color=color, zorder=5)
-        ax.annotate(p.name, x[-1], xytext=(5, 4), textcoords="offset points", color=color, fontsize=8.5, zorder=6)
+        ax.annotate(p.name, x[-1], xytext=(5, 4), textcoords="offset points", color=color, fontsize=8.5, zorder=6,
+                    path_effects=[withStroke(linewidth=2.5, foreground="white")])  # legible across other paths
     if T == 0:
         _empty(ax)
     ax.set_aspect("equal", adjustable="datalim")

@@ -191,16 +191,17 @@ class Recording:
         """Per-slot arrays over the complete slots: x, x_des, u, cost, x_hat, Sigma, bad, r, V,
         bits_admitted (T, S), bits_offered (T, S)."""
         T, S = self.complete_slots, self.n_sensors
+        n, m = self.sizes.n_x, self.sizes.n_u
         by = lambda prefix: {r.body["slot"]: r.body for r in self.topic(prefix) if 0 <= r.body.get("slot", -1) < T}
         truth, est = by("plant/truth"), by("fusion/estimate")
         noise, grant, queue = by("plant/noise"), by("rate/grant"), by("rate/queue")
         out = {
-            "x": np.array([truth[t]["x"] for t in range(T)]).reshape(T, 8),
-            "x_des": np.array([truth[t]["x_des"] for t in range(T)]).reshape(T, 8),
-            "u": np.array([truth[t]["u"] for t in range(T)]).reshape(T, 2),
+            "x": np.array([truth[t]["x"] for t in range(T)]).reshape(T, n),
+            "x_des": np.array([truth[t]["x_des"] for t in range(T)]).reshape(T, n),
+            "u": np.array([truth[t]["u"] for t in range(T)]).reshape(T, m),
             "cost": np.array([truth[t]["cost"] for t in range(T)]),
-            "x_hat": np.array([est[t]["x_hat"] for t in range(T)]).reshape(T, 8),
-            "Sigma": np.array([est[t]["Sigma"] for t in range(T)]).reshape(T, 8, 8),
+            "x_hat": np.array([est[t]["x_hat"] for t in range(T)]).reshape(T, n),
+            "Sigma": np.array([est[t]["Sigma"] for t in range(T)]).reshape(T, n, n),
             "bad": np.array([noise[t]["bad"] if t in noise else [False] * S for t in range(T)]).reshape(T, S),
             "r": np.array([grant[t]["r"] if t in grant else [0] * S for t in range(T)]).reshape(T, S),
             "V": np.array([queue[t]["V"] if t in queue else np.nan for t in range(T)]),

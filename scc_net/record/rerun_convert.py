@@ -424,31 +424,33 @@ def layout_of(rrd: Path | str):
     stores = reader.recordings()
     if not stores or stores[0].application_id != APP_ID:
         return None
-    sensors: set[str] = set()
-    planar: set[str] = set()  # entity path parts, escaped
-    series: set[str] = set()
-    points = []
-    scene: dict[str, str] = {}  # object name -> role, in scene order
-    for ch in reader.stream(store=stores[0]).to_chunks():
+    f = _entities(reader.stream(store=stores[0]).to_chunks())
+    scene = f["scene"] or {_unescape(p): "" for p in sorted(f["planar"] | f["series"])}  # no order: by name
+    return blueprint(len(f["sensors"]), [(n, r) for n, r in scene.items() if esc(n) in f["planar"]],
+                     [n for n in scene if esc(n) in f["series"]],
+                     plane_bounds(np.array(f["points"])) if f["points"] else None)
+
+
+def _entities(chunks) -> dict[str, Any]:
+    """What a file's chunks hold: its sensors' noise entities, the (escaped) names of the objects in the
+    plane and of those with time series, every point of the plane's paths, and the scene's objects
+    and roles in order from the run's properties (empty for a file without them)."""
+    f: dict[str, Any] = {"sensors": set(), "planar": set(), "series": set(), "points": [], "scene": {}}
+    for ch in chunks:
         path = ch.entity_path
         top, _, rest = path.lstrip("/").partition("/")
         if top == "noise":
-            sensors.add(path)
-        elif top == "plane" and rest:
-            planar.add(rest.split("/")[0])
-            if not ch.is_static and not path.endswith("/now"):
+            f["sensors"].add(path)
+        elif top in ("plane", "states") and rest:
+            f["planar" if top == "plane" else "series"].add(rest.split("/")[0])
+            if top == "plane" and not ch.is_static and not path.endswith("/now"):
                 col = ch.to_record_batch().column("LineStrips2D:strips").to_pylist()
-                points.extend(pt for row in col for strip in row or [] for pt in strip)
-        elif top == "states" and rest:
-            series.add(rest.split("/")[0])
+                f["points"].extend(pt for row in col for strip in row or [] for pt in strip)
         elif path == "/__properties/run":
             b = ch.to_record_batch()
             if {"objects", "roles"} <= set(b.schema.names):
-                scene = dict(zip(b.column("objects").to_pylist()[-1], b.column("roles").to_pylist()[-1]))
-    if not scene:  # a file without the scene's order: by name, roles unknown
-        scene = {_unescape(p): "" for p in sorted(planar | series)}
-    return blueprint(len(sensors), [(n, r) for n, r in scene.items() if esc(n) in planar],
-                     [n for n in scene if esc(n) in series], plane_bounds(np.array(points)) if points else None)
+                f["scene"] = dict(zip(b.column("objects").to_pylist()[-1], b.column("roles").to_pylist()[-1]))
+    return f
 
 
 def _unescape(part: str) -> str:

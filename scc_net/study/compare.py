@@ -45,7 +45,8 @@ METRICS = ("lqr_cost", "est_mse", "rec_mse", "bits_per_slot")
 
 
 def _sem(a: np.ndarray) -> float:
-    return float(a.std(ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
+    with np.errstate(over="ignore", invalid="ignore"):  # a lost loop's costs reach 1e300: its SEM is inf
+        return float(a.std(ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
 
 
 def compare_point(p: tuple[str, str, str, float], scn, episodes: int, seed: int, models: Path | None,
