@@ -4,7 +4,8 @@
 
 1. Lockstep: `scc-net run` on paper-multi with dpcm (equal budget 4); slots per
    second of the plant's slot loop (process start-up excluded); the same with the
-   shipped kgru-l3 codecs, and with no codec work (`none`, no recorder).
+   shipped kgru-l3 codecs, and with no codec work (`none`, no recorder); and on the
+   large scene, crossing (ten objects, n_x = 28, six sensors; dpcm, equal budget 12).
    Start-up: from the command to the start of slot 0 (the launcher's start message).
 2. Hop floor, measured in the same run of this script: the same processes and
    chain of hops (plant -> S sensors -> link shim -> fusion -> controller ->
@@ -129,6 +130,9 @@ def main() -> None:
     lock = _run([*multi, "--scheme", "dpcm"])
     with tempfile.TemporaryDirectory() as keys:
         floor = asyncio.run(_floor(a.slots, keys))
+    large = _run(["--scenario", "crossing", "--budget", "12", "--slots", str(a.slots), "--scheme", "dpcm"])
+    with tempfile.TemporaryDirectory() as keys:
+        floor6 = asyncio.run(_floor(a.slots, keys, S=6))
     learned = _run([*multi, "--scheme", "kgru-l3"])
     bare = _run([*multi, "--scheme", "none", "--no-record"])
     rt = _run(["--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", str(a.rt_slots),
@@ -138,6 +142,8 @@ def main() -> None:
         "floor_slots_per_s": floor,
         "lockstep_over_floor": floor / lock["slots_per_s"],
         "kgru_l3_slots_per_s": learned["slots_per_s"],
+        "crossing_slots_per_s": large["slots_per_s"],
+        "floor6_slots_per_s": floor6,
         "none_no_record_slots_per_s": bare["slots_per_s"],
         "startup_s": lock["startup_s"],
         "kgru_l3_startup_s": learned["startup_s"],
@@ -153,6 +159,8 @@ def main() -> None:
     print(f"lockstep emulator (paper-multi, dpcm, 4 sensors, recorder): {res['lockstep_slots_per_s']:8.1f} slots/s")
     print(f"hop floor (same chain, empty messages):                     {res['floor_slots_per_s']:8.1f} slots/s")
     print(f"emulator time per slot / floor's:                           {res['lockstep_over_floor']:8.2f} x")
+    print(f"lockstep, crossing (n_x = 28, 6 sensors, dpcm):             {res['crossing_slots_per_s']:8.1f} slots/s")
+    print(f"hop floor with 6 sensors:                                   {res['floor6_slots_per_s']:8.1f} slots/s")
     print(f"lockstep, kgru-l3 codecs:                                   {res['kgru_l3_slots_per_s']:8.1f} slots/s")
     print(f"lockstep, no codec work (none), no recorder:                {res['none_no_record_slots_per_s']:8.1f} slots/s")
     print(f"start-up, command to slot 0: dpcm {res['startup_s']:.2f} s, kgru-l3 {res['kgru_l3_startup_s']:.2f} s")

@@ -16,7 +16,8 @@ torch.set_num_threads(1)
 
 KEYS = ("lqr_cost", "lqr_cost_sem", "est_mse", "rec_mse", "bits_per_slot", "bits_per_sensor",
         "codewords_sha256", "episodes", "slots", "seed")
-RATE = {"paper-single": ["--rate", "2"], "paper-multi": ["--budget", "4"]}
+RATE = {"paper-single": ["--rate", "2"], "paper-multi": ["--budget", "4"], "cartpole": ["--rate", "2"], "crossing": ["--budget", "12"]}
+BITS = {"paper-single": 6.0, "paper-multi": 4.0, "cartpole": 4.0, "crossing": 12.0}  # what RATE spends a slot
 
 
 def _sim(capsys, *extra, preset="paper-single", scheme="dpcm", slots="20", episodes="2"):
@@ -46,7 +47,7 @@ def test_sim_every_scheme_json(capsys, preset, scheme):
     elif scheme == "none":
         assert m["bits_per_slot"] == 0
     else:
-        assert m["bits_per_slot"] == pytest.approx(6.0 if preset == "paper-single" else 4.0)
+        assert m["bits_per_slot"] == pytest.approx(BITS[preset])
 
 
 def test_sim_seed_changes_result(capsys):

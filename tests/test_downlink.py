@@ -41,7 +41,7 @@ def test_fusion_equals_a_centralized_kalman_filter(scheme):
     T, B = 40, 1
     tapes = rng.draw_tapes(scn, 5, B, T)
     st = sim.reset(sys_, torch.as_tensor(tapes.x0))
-    m = {k: v.numpy() for k, v in sys_.m.items()}
+    m = {k: v.numpy() for k, v in sys_.m.items() if isinstance(v, torch.Tensor)}
     x, P = tapes.x0[0].copy(), scn.sigma0 * np.eye(8)
     x_des = tapes.x0[0].copy()
     r = torch.tensor([[2, 1]])

@@ -66,9 +66,9 @@ def test_lockstep_equals_simulator(capsys, tmp_path, preset, scheme, rate):
 def lossy_scenario(folder: Path) -> Path:
     """paper-multi with Bernoulli loss and a 2-slot delay on sensor 0, Gilbert-Elliott loss and a 1-slot delay on 2."""
     text = (Path(__file__).parents[1] / "scc_net/core/presets/paper-multi.toml").read_text()
-    text = text.replace('sees = "ctl"\nn_z = 1\n', 'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3, delay = 2 }\n', 1)
-    text = text.replace('sees = "unctl"\nn_z = 1\n',
-                        'sees = "unctl"\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5, delay = 1 }\n', 1)
+    text = text.replace('sees = ["vehicle"]\nn_z = 1\n', 'sees = ["vehicle"]\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3, delay = 2 }\n', 1)
+    text = text.replace('sees = ["autonomous"]\nn_z = 1\n',
+                        'sees = ["autonomous"]\nn_z = 1\nlink = { loss = "gilbert-elliott", p_gb = 0.2, p_bg = 0.5, delay = 1 }\n', 1)
     path = folder / "lossy.toml"
     path.write_text(text)
     return path

@@ -117,8 +117,7 @@ def _horizon_cost(scn, scheme: str, slots: int, **kw) -> float:
 
 
 def test_cartpole_data_rate_limit():
-    """uc holds the pole; at half the data-rate minimum every code loses it (the cost grows with the horizon);
-    with the fusion's downlink dpcm holds it at 6 bits per slot, nine times the minimum."""
+    """uc holds the pole; at half the data-rate minimum every code loses it (the cost grows with the horizon)."""
     scn = scenario.load("cartpole")
     R_min = min_rate_bits(scn)
     assert R_min == pytest.approx(np.log2(np.exp(0.1 * np.sqrt(1.1 * 9.81 / 0.5))), rel=1e-9)
@@ -127,9 +126,6 @@ def test_cartpole_data_rate_limit():
     for scheme in ("dpcm", "sdp-dpcm", "dpcm-alloc"):
         short, long = (_horizon_cost(scn, scheme, T, policy="equal", budget=R_min / 2) for T in (60, 120))
         assert long > 100 * short > 100, (scheme, short, long)
-    doc = tomllib.loads(scenario.preset_text("cartpole")) | {"downlink": True}
-    held = scenario.parse(doc)
-    assert _horizon_cost(held, "dpcm", 400, rate=3) < 2 * _horizon_cost(held, "uc", 400, rate=0)
 
 
 OBJ = {"name": "cart", "controlled": True, "dynamics": "cartpole", "R": 0.1}

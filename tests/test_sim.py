@@ -248,8 +248,8 @@ def test_lost_codewords_leave_the_codec_in_step(multi, scheme):
     """A predictive encoder re-runs a lost slot at r = 0 (the link's acknowledgement), as its decoder does. Without
     that, encoder and decoder drift apart for good: dpcm's cost was 59 522 here against 94 on a lossless link."""
     text = scenario.preset_text("paper-multi")
-    lossy = scenario.parse(tomllib.loads(text.replace('sees = "ctl"\nn_z = 1\n',
-                                                      'sees = "ctl"\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3 }\n', 1)))
+    lossy = scenario.parse(tomllib.loads(text.replace('sees = ["vehicle"]\nn_z = 1\n',
+                                                      'sees = ["vehicle"]\nn_z = 1\nlink = { loss = "bernoulli", p = 0.3 }\n', 1)))
     T = 300
     cost = {}
     for scn in (multi, lossy):

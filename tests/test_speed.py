@@ -85,23 +85,23 @@ def test_sdp_tables_are_solved_once_then_read_back_bit_for_bit_and_a_damaged_ent
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     scn = load("paper-single")
     solve = sdp_dpcm._solve_tables
-    sdp_dpcm._tables.cache_clear()
+    sdp_dpcm._tables_of.cache_clear()
     first = make_codec("sdp-dpcm", scn, 0)
     (entry,) = (tmp_path / "scc-net").glob("sdp-dpcm-*.npz")
 
     def unsolvable(*a):
         raise AssertionError("solved again although the disk has the tables")
 
-    sdp_dpcm._tables.cache_clear()
+    sdp_dpcm._tables_of.cache_clear()
     monkeypatch.setattr(sdp_dpcm, "_solve_tables", unsolvable)
     again = make_codec("sdp-dpcm", scn, 0)
     assert torch.equal(again.H, first.H) and torch.equal(again.dir_bits, first.dir_bits)
     entry.write_bytes(b"\x00garbage")  # a damaged entry: solved again, and rewritten whole
-    sdp_dpcm._tables.cache_clear()
+    sdp_dpcm._tables_of.cache_clear()
     monkeypatch.setattr(sdp_dpcm, "_solve_tables", solve)
     third = make_codec("sdp-dpcm", scn, 0)
     assert torch.equal(third.H, first.H) and entry.stat().st_size > 1000
-    sdp_dpcm._tables.cache_clear()
+    sdp_dpcm._tables_of.cache_clear()
 
 
 def test_sixty_four_sensors_run_on_one_machine_and_equal_the_simulator(capsys, tmp_path):

@@ -25,8 +25,8 @@ def add_compare_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=D.scenario, metavar="NAME|FILE",
                    help=f"preset ({', '.join(PRESETS)}) or a TOML file (default: %(default)s)")
     p.add_argument("--schemes", default=",".join(D.schemes), metavar="A,B", help="codec schemes (default: %(default)s)")
-    p.add_argument("--policies", default=",".join(D.policies), metavar="P,Q",
-                   help="rate policies, with --budgets (default: %(default)s; with --budgets and no --policies: equal)")
+    p.add_argument("--policies", default=None, metavar="P,Q",
+                   help="rate policies, with --budgets (default: equal; with --rates the fixed policy)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--rates", default=",".join(map(str, D.rates)), metavar="1,2",
                    help="bits per latent element per sensor, fixed policy (default: %(default)s)")
@@ -47,11 +47,11 @@ def config_of(a: argparse.Namespace) -> CompareConfig:
     from scc_net.study.compare import parse_list
 
     budgets = parse_list(a.budgets, float, "--budgets") if a.budgets is not None else ()
-    policies = tuple(x for x in a.policies.split(",") if x)
-    if budgets and policies == D.policies and "--policies" not in sys.argv:
-        policies = ("equal",)
+    policies = tuple(x for x in (a.policies or ("equal" if budgets else "fixed")).split(",") if x)
     if budgets and "fixed" in policies:
         raise ValueError("--policies: fixed takes --rates, not --budgets")
+    if not budgets and policies != ("fixed",):
+        raise ValueError("--policies: with --rates the policy is fixed; give --budgets for other policies")
     return CompareConfig(scenario=a.scenario, schemes=tuple(x for x in a.schemes.split(",") if x), policies=policies,
                          rates=() if budgets else parse_list(a.rates, int, "--rates"), budgets=budgets,
                          episodes=a.episodes, slots=a.slots, seed=a.seed, models=a.models, out=a.out)

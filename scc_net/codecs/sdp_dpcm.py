@@ -73,15 +73,31 @@ def _riccati_iterated(F: np.ndarray, C: np.ndarray, Q: np.ndarray, W: np.ndarray
     return P
 
 
-def _full_rank(Wt: np.ndarray) -> np.ndarray:
+FLOORS = (1e-6, 1e-3)  # of W̃'s largest eigenvalue, tried in turn: the first whose SDP solves
+
+
+def _full_rank(Wt: np.ndarray, floor: float) -> np.ndarray:
     """W̃ as the SDP's whitening needs it, positive definite: a sensor with fewer rows than the states it
     codes updates only a subspace each slot (the dynamics carry it to the rest), so its W̃ is singular;
-    a floor of 1e-6 of its largest eigenvalue on the others stands for that subspace's spread."""
+    `floor` times its largest eigenvalue on the others stands for that subspace's spread."""
     lam = np.linalg.eigvalsh(Wt)
-    floor = 1e-6 * lam[-1]
-    if lam[0] > floor:
+    if lam[0] > 1e-6 * lam[-1]:
         return Wt
-    return Wt + floor * np.eye(len(Wt))
+    return Wt + floor * lam[-1] * np.eye(len(Wt))
+
+
+def _optimal_sensor(A: np.ndarray, Wt: np.ndarray, theta: np.ndarray, rate: float):
+    """`bound.optimal_sensor` on W̃ made full rank: the smallest floor first, a larger one where the SDP is
+    too ill-conditioned to solve (a sensor seeing many more states than it has rows)."""
+    from scc_net.core.bound import optimal_sensor
+
+    for floor in FLOORS:
+        try:
+            return optimal_sensor(A, _full_rank(Wt, floor), theta, rate)
+        except RuntimeError:
+            if floor == FLOORS[-1]:
+                raise
+    raise AssertionError("unreachable")
 
 
 def _allocate(Pp: np.ndarray, H: np.ndarray, theta: np.ndarray, R: int, mse: np.ndarray) -> np.ndarray:
@@ -143,8 +159,6 @@ def _coded_states(plant: Plant, C: np.ndarray, level: str) -> tuple[np.ndarray, 
 
 def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, plant: Plant, regimes: tuple[float, ...],
                   level: str) -> list[np.ndarray]:
-    from scc_net.core.bound import optimal_sensor
-
     C = np.frombuffer(C_bytes).reshape(n_y, plant.n_x)
     _, mse = gauss_tables(MAX_DIR_BITS)
     coded, seen = _coded_states(plant, C, level)
@@ -158,9 +172,9 @@ def _solve_tables(C_bytes: bytes, n_y: int, n_z: int, plant: Plant, regimes: tup
     H = np.zeros((len(regimes), MAX_BITS + 1, n_dir, n))
     bits = np.zeros((len(regimes), MAX_BITS + 1, n_dir), dtype=np.int64)
     for i, s2 in enumerate(regimes):
-        Wt = _full_rank(_steady_filter(plant, C, s2, seen)[:n, :n])  # the coded block comes first in `seen`
+        Wt = _steady_filter(plant, C, s2, seen)[:n, :n]  # the coded block comes first in `seen`
         for r in range(1, MAX_BITS + 1):
-            P, Pp = optimal_sensor(A, Wt, theta, n_z * r)
+            P, Pp = _optimal_sensor(A, Wt, theta, n_z * r)
             L = np.linalg.cholesky(Pp)
             Li = np.linalg.inv(L)
             _, U = np.linalg.eigh(Li @ P @ Li.T)  # ascending: the best-informed directions first

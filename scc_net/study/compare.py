@@ -44,9 +44,17 @@ class CompareConfig:
 METRICS = ("lqr_cost", "est_mse", "rec_mse", "bits_per_slot")
 
 
+LOST = 1e3  # an episode whose cost is over this many times uc's mean has lost the loop (its state diverged)
+
+
 def _sem(a: np.ndarray) -> float:
-    with np.errstate(over="ignore", invalid="ignore"):  # a lost loop's costs reach 1e300: its SEM is inf
-        return float(a.std(ddof=1) / math.sqrt(len(a))) if len(a) > 1 else math.nan
+    """The standard error of the mean, scaled first: a lost loop's costs reach 1e300, whose squares overflow."""
+    if len(a) < 2:
+        return math.nan
+    scale = float(np.max(np.abs(a))) if np.all(np.isfinite(a)) else math.inf
+    if not 0 < scale < math.inf:
+        return 0.0 if scale == 0 else math.nan
+    return float((a / scale).std(ddof=1) / math.sqrt(len(a)) * scale)
 
 
 def compare_point(p: tuple[str, str, str, float], scn, episodes: int, seed: int, models: Path | None,
@@ -105,7 +113,10 @@ def compare(cfg: CompareConfig, executor: Executor | int = 2, resume: bool = Fal
         ex, ee = row.pop("_cost") - uc_cost, row.pop("_est") - uc_est
         row |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": _sem(ex),
                 "est_mse_excess": float(ee.mean()), "est_mse_excess_sem": _sem(ee)}
-        if bnd and "R" in bnd and row["scheme"] != "uc" and math.isfinite(row["lqr_cost"]):
+        cost = ex + uc_cost
+        row["episodes_lost"] = int(np.sum(~(cost < LOST * rows[0]["lqr_cost"])))
+        row["lost"] = row["episodes_lost"] > 0
+        if bnd and "R" in bnd and row["scheme"] != "uc" and not row["lost"]:
             R, J = np.array(bnd["R"]), np.array(bnd["J_lb"])
             ok = np.isfinite(J)
             b, least = bound.bits_to_bound(row["lqr_cost"], rows[0]["lqr_cost"], R[ok], J[ok] - bnd["J_uc"],
@@ -123,7 +134,7 @@ def compare(cfg: CompareConfig, executor: Executor | int = 2, resume: bool = Fal
 
 
 COLUMNS = ("scheme", "policy", "rate", "budget", "bits_per_slot", "lqr_cost", "lqr_cost_sem", "lqr_cost_excess",
-           "lqr_cost_excess_sem", "est_mse", "est_mse_excess", "est_mse_excess_sem", "rec_mse", "bits_to_bound")
+           "lqr_cost_excess_sem", "est_mse", "est_mse_excess", "est_mse_excess_sem", "rec_mse", "bits_to_bound", "episodes_lost")
 
 
 def write_csv(res: dict, path: Path) -> None:
@@ -151,12 +162,17 @@ def markdown(res: dict) -> str:
         lines.append(f"| {r['scheme']} | {r['policy']} | {rb} | {_g(r['bits_per_slot'])} | {_g(r['lqr_cost'])} | "
                      f"{_g(r['lqr_cost_excess'])} ± {_g(r['lqr_cost_excess_sem'], 2)} | {_g(r['est_mse'])} | "
                      f"{_g(r['est_mse_excess'])} ± {_g(r['est_mse_excess_sem'], 2)} | {_g(r['rec_mse'])} | "
-                     f"{bound.format_bits_to_bound(r)} |")
+                     f"{_lost(r, res['episodes']) if r['lost'] else bound.format_bits_to_bound(r)} |")
     b = res["bound"]
     lines += ["", "bits to bound: how many more bits per slot than the rate-cost bound (good regime, every observation "
-              "at one encoder) the point needs for its cost; ≈ 0: as good as uncompressed; > x: beyond the bound's grid."
+              "at one encoder) the point needs for its cost; ≈ 0: as good as uncompressed; > x: beyond the bound's grid; "
+              f"lost in k of E: k episodes cost over {LOST:g} times uc's mean (the loop lost the state there; the mean is theirs)."
               if b and "R" in b else f"No rate-cost bound: {b['reason'] if b else 'not computed'}.", ""]
     return "\n".join(lines)
+
+
+def _lost(r: dict, E: int) -> str:
+    return f"lost in {r['episodes_lost']} of {E}"
 
 
 def figure(res: dict, path: Path) -> None:
@@ -167,12 +183,17 @@ def figure(res: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8), layout="constrained")
     rows = [r for r in res["rows"] if r["scheme"] != "uc"]
-    for key in dict.fromkeys((r["scheme"], r["policy"]) for r in rows):
-        pts = sorted((r["bits_per_slot"], r["lqr_cost"]) for r in rows if (r["scheme"], r["policy"]) == key
-                     and math.isfinite(r["lqr_cost"]) and r["lqr_cost"] > 0)
-        if pts:
-            ax.plot(*zip(*pts), "o-", label=key[0] if key[1] == "fixed" else f"{key[0]} / {key[1]}")
     uc = res["rows"][0]["lqr_cost"]
+    ceiling = LOST * uc  # lost points are drawn there, as crosses: their costs (up to 1e300) say nothing more
+    for key in dict.fromkeys((r["scheme"], r["policy"]) for r in rows):
+        mine = sorted((r["bits_per_slot"], min(r["lqr_cost"], ceiling), r["lost"]) for r in rows
+                      if (r["scheme"], r["policy"]) == key)
+        line, = ax.plot([b for b, _, _ in mine], [c for _, c, _ in mine], "-", lw=1.2,
+                        label=key[0] if key[1] == "fixed" else f"{key[0]} / {key[1]}")
+        for b, c, lost in mine:
+            ax.plot(b, c, "x" if lost else "o", color=line.get_color(), ms=7 if lost else 5)
+    if any(r["lost"] for r in rows):
+        ax.axhline(ceiling, color="0.6", lw=0.8, ls="-.", label=f"lost (x): cost over {LOST:g} x uc, drawn here")
     ax.axhline(uc, color="0.3", ls=":", label=f"uc ({uc:.3g})")
     b = res["bound"]
     if b and "R" in b:
