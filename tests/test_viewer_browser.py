@@ -286,3 +286,41 @@ def test_live_run_web_in_chromium(tmp_path):
         if proc.poll() is None:
             _stop(proc, grpc, web)
     assert proc.returncode == 0
+
+
+def _state_lines(png: bytes, width_share: float) -> list[int]:
+    """Pixels of each cart-pole state's true line (`conv.STATE_COLORS`) in the left column of the window."""
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    left = a[40:-35, : int(a.shape[1] * width_share)]
+    return [int(_near(left, conv.STATE_COLORS[j]).sum()) for j in range(4)]
+
+
+def test_view_web_of_a_non_planar_scene_in_chromium(tmp_path):
+    """cartpole has no planar object: its left column is the cart's time series, and every state's line draws."""
+    run = subprocess.run([sys.executable, "-m", "scc_net", "run", "--scenario", "cartpole", "--scheme", "uc",
+                          "--slots", "60", "--out", str(tmp_path), "--record", str(tmp_path / "cp.mcap"),
+                          "--no-progress", "--json"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    web, grpc = free_port(), free_port()
+    proc = _start(["view", str(tmp_path / "cp.mcap"), "--web", "--port", str(web), "--grpc-port", str(grpc)], tmp_path)
+    errors: list[str] = []
+    try:
+        with _chromium() as browser:
+            url = _url_from(proc, 60)
+            page = browser.new_page(viewport={"width": LARGE[0], "height": LARGE[1]})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url + "&renderer=webgl")
+            share = conv.COLUMN_SHARES[0] / sum(conv.COLUMN_SHARES)
+            t0, lines = time.time(), [0] * 4
+            while time.time() - t0 < RENDER_TIMEOUT and not errors and min(lines) < 150:
+                shot = page.screenshot()
+                lines = _state_lines(shot, share)
+                time.sleep(POLL_S)
+            page.close()
+    finally:
+        if proc.poll() is None:
+            _stop(proc, grpc, web)
+    assert not errors, errors
+    assert min(lines) >= 150, lines  # p, p_dot, theta, theta_dot: each one's line on screen
