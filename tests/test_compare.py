@@ -44,3 +44,27 @@ def test_compare_writes_the_table_paired_against_uc(capsys, tmp_path):
 ])
 def test_compare_refuses_bad_arguments_by_name(capsys, tmp_path, extra, words):
     cli_error(capsys, ["compare", "--out", str(tmp_path), "--no-progress", *extra], *words)
+
+
+def test_sigterm_keeps_the_finished_points_and_says_how_to_resume(tmp_path):
+    """kill (SIGTERM) as Ctrl-C: exit 130, the points finished so far kept, and the command that finishes them."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "cmp"
+    proc = subprocess.Popen([sys.executable, "-m", "scc_net", "compare", "--scenario", "paper-single", "--schemes",
+                             "dpcm", "--rates", "1,2,3,4,5,6", "--episodes", "2", "--slots", "300", "--jobs", "1",
+                             "--out", str(out), "--no-progress"], stderr=subprocess.PIPE, text=True)
+    store = out / "points" / "compare"
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(store.glob("*.json"))) < 2 and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130, err
+    kept = len(list(store.glob("*.json")))
+    assert 2 <= kept < 7 and f"points finished, kept in {store}; to finish the others:" in err, err
+    assert err.rstrip().splitlines()[-2].endswith("--resume") and "Traceback" not in err, err
+    assert not (out / "compare.json").exists()

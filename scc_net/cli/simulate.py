@@ -223,7 +223,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget, models=str(args.models.resolve()) if args.models else None,
     )
-    from scc_net.record.rerun_server import signals_interrupt
+    from scc_net.core.interrupt import signals_interrupt
 
     with signals_interrupt():  # SIGTERM/SIGHUP (kill, a closed terminal) unwind as Ctrl-C does: services stopped
         return _run_with_view(args, spec, scn, system, run)

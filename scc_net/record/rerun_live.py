@@ -224,7 +224,7 @@ class LiveView:
         self.close()
 
     def wait(self) -> None:
-        """Web mode: serve until Ctrl-C (or SIGTERM/SIGHUP under `rerun_server.signals_interrupt`), then stop."""
+        """Web mode: serve until Ctrl-C (or SIGTERM/SIGHUP under `core.interrupt.signals_interrupt`), then stop."""
         if self.server is not None:
             self.server.wait()
             self.server = None

@@ -12,11 +12,10 @@ busy for as long as it runs (measured: 100 % of a core idle, 0 % for an empty on
 pushed into the empty server through the SDK instead (`push`).
 
 The server dies with us: SIGTERM and SIGHUP end the commands that serve as Ctrl-C does
-(`signals_interrupt`), and on Linux the child also gets SIGTERM from the kernel if we die anyway.
+(`core.interrupt.signals_interrupt`), and on Linux the child also gets SIGTERM from the kernel if we die anyway.
 """
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import http.client
 import http.server
@@ -30,7 +29,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Iterator
 
 from scc_net.core.ports import free_port
 
@@ -260,25 +258,6 @@ class WebServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
-
-
-@contextlib.contextmanager
-def signals_interrupt() -> Iterator[None]:
-    """SIGTERM and SIGHUP (a closed terminal) raise KeyboardInterrupt, as Ctrl-C does, so `finally`
-    blocks stop the server; the previous handlers come back afterwards. Main thread only."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    prev = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, h in prev.items():
-            signal.signal(s, h)
 
 
 def spawn_native(rrd: Path | None = None, grpc_port: int = NATIVE_GRPC_PORT) -> subprocess.Popen | None:

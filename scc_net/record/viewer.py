@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Sequence
 
 from scc_net.record.rerun_convert import convert, layout_of
-from scc_net.record.rerun_server import WebServer, check_ports, signals_interrupt, spawn_native
+from scc_net.core.interrupt import signals_interrupt
+from scc_net.record.rerun_server import WebServer, check_ports, spawn_native
 
 
 def add_port_args(p: argparse.ArgumentParser) -> None:

@@ -186,6 +186,8 @@ def _log(log: Path | None, text: str) -> None:
 def _pool_worker(conn: mpc.Connection) -> None:
     """A local pool's worker: the task's function and shared arguments once, then items until None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the driver, which stops the workers
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # the driver's stop: end quietly (a fork inherits its handlers)
+        signal.signal(sig, signal.SIG_DFL)
     fn, shared, threads = conn.recv()
     while (msg := conn.recv()) is not None:
         i, item = msg

@@ -39,6 +39,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from scc_net.core.interrupt import signals_interrupt
 from scc_net.study.executor import Executor, LocalPool, Needs, SweepFailed, resume_command
 
 PACKAGE = Path(__file__).resolve().parents[1]
@@ -355,9 +356,10 @@ def run_points(study: str, points: Sequence, fn: Callable, shared: dict, out: Pa
         finished[0] += 1
 
     try:
-        ex.run(recorded_point, [points[i] for i in todo], {"fn": fn, "shared": shared, "watch": list(watch)}, needs,
-               on_result=on_result, labels=[labels[i] for i in todo], desc=desc or study, progress=progress,
-               log=log, total=len(points), initial=done_before)
+        with signals_interrupt():  # SIGTERM and SIGHUP too: keep what finished and say how to go on
+            ex.run(recorded_point, [points[i] for i in todo], {"fn": fn, "shared": shared, "watch": list(watch)}, needs,
+                   on_result=on_result, labels=[labels[i] for i in todo], desc=desc or study, progress=progress,
+                   log=log, total=len(points), initial=done_before)
     except SweepFailed as e:
         raise SweepFailed(f"{e}; the {finished[0]} finished points of {len(points)} are kept in {store.dir}: fix it "
                           f"and finish with --resume", e.label) from None
