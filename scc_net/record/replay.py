@@ -198,7 +198,8 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             *(("plant/applied", "plant/truth") if applied else ("rate/grant", "controller/u"))}
 
     sizes = Sizes.of(scn)
-    lag = VERIFY_LAG + (math.ceil(REPUBLISHED_WITHIN_S / spec.period) if spec.mode == "realtime" else 0)
+    realtime = spec.mode == "realtime"
+    lag = VERIFY_LAG + (math.ceil(REPUBLISHED_WITHIN_S / spec.period) if realtime else 0)
 
     def dec(by: dict[str, bytes], topic: str):
         """The typed message of `topic` in a slot's record."""
@@ -285,7 +286,9 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
             held.setdefault(slot, {})[r.topic] = r.raw
             newest = max(newest, slot)
         # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
-        while checked in held and (ready(held[checked]) or newest - checked > lag):
+        # In realtime a slot waits the whole lag: a service back from a stop publishes again what its lapsed
+        # session lost, so a slot's `controller/inputs` (the controller predicted) can come after its control.
+        while checked in held and ((not realtime and ready(held[checked])) or newest - checked > lag):
             check_slot(checked, held.pop(checked))
             checked += 1
     while checked < rec.complete_slots:  # the last slots, as far as the file is complete
