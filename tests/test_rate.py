@@ -24,7 +24,7 @@ from scc_net.core.sim import System, rollout
 def test_env_passes_gymnasium_checker(level):
     env = RateEnv(level=level, horizon=8, codecs="dpcm")
     check_env(env, skip_render_check=True)
-    assert env.observation_space.shape == (n_features(level, 4),)
+    assert env.observation_space.shape == (n_features(level, 4, 8),)
 
 
 def test_vector_env_is_the_simulator():
@@ -47,7 +47,7 @@ def test_vector_env_is_the_simulator():
 def test_vector_env_autoresets_and_rejects_bad_actions():
     env = RateVectorEnv(num_envs=2, horizon=3, codecs="dpcm", budget=[2.0, 16.0])
     obs, info = env.reset(seed=0)
-    assert obs.shape == (2, n_features("L3", 4)) and obs.dtype == np.float32
+    assert obs.shape == (2, n_features("L3", 4, 8)) and obs.dtype == np.float32
     assert set(info["budget"]) <= {2.0, 16.0}
     for _ in range(3):
         obs, rew, term, trunc, _ = env.step(env.action_space.sample())
@@ -105,7 +105,7 @@ def test_ppo_improves_on_a_tiny_problem(tmp_path):
     cfg, card = _tiny(tmp_path, init="none")
     scn = parse(TINY)
     torch.manual_seed(cfg.seed)  # the weights training started from
-    before = ppo.heldout(agent.Agent(n_features("L3", 2), 2, cfg.hidden), cfg, scn)[1.0]
+    before = ppo.heldout(agent.Agent(n_features("L3", 2, 8), 2, cfg.hidden), cfg, scn)[1.0]
     trained, _ = agent.load_agent(tmp_path / "tiny" / "ppo-scratch-l3-dpcm" / "agent.pt", scn)
     after = ppo.heldout(trained, cfg, scn)[1.0]
     assert after == card["selected_heldout"]["1"]
@@ -184,7 +184,7 @@ def test_an_untrained_aided_agent_is_its_teacher_only_where_it_realises_the_mode
     default) the other 4 % shifts its grants now and then; `sharp_mode` grants the teacher's rate exactly."""
     scn = load("paper-multi")
     torch.manual_seed(0)
-    net = agent.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    net = agent.Agent(n_features("L1", scn.S, scn.n_x, aided=True), scn.S, aided=True, kappa0=5.0)
     sys_, teacher = build(scn, "dpcm", "equal", budget=16.0)
     tapes = draw_tapes(scn, 3, 2, 60)
     ref = rollout(sys_, teacher, tapes, 60).bits
@@ -203,7 +203,7 @@ def test_a_gated_agent_is_its_teacher_where_off_and_itself_where_on():
     both budgets in one batch each row follows its own budget."""
     scn = load("paper-multi")
     torch.manual_seed(0)
-    net = agent.Agent(n_features("L1", scn.S, aided=True), scn.S, aided=True, kappa0=5.0)
+    net = agent.Agent(n_features("L1", scn.S, scn.n_x, aided=True), scn.S, aided=True, kappa0=5.0)
     tapes = draw_tapes(scn, 3, 2, 60)
     codecs = codecs_for("dpcm", scn)
     R = torch.tensor([16.0, 8.0], dtype=torch.float64)

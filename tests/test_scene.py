@@ -190,3 +190,16 @@ def test_bound_reports_the_data_rate_minimum(capsys):
     assert res["min_rate_bits"] == pytest.approx(0.6702, abs=1e-4)
     assert main(["bound", "--scenario", "paper-multi", "--rates", "2", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["min_rate_bits"] == 0.0
+
+
+@pytest.mark.parametrize("name,n_x", [("cartpole", 4), ("crossing", 28)])
+def test_the_rate_env_takes_its_sizes_from_the_scene(name, n_x):
+    """The vector env's L3 observation is S + 3 + 3 n_x (+ the teacher's one-hots): sized by the scene, not the paper."""
+    from scc_net.rate.envs import RateVectorEnv, n_features
+
+    env = RateVectorEnv(name, "L3", num_envs=2, budget=4.0, horizon=6, codecs="dpcm")
+    S = env.scn.S
+    assert env.scn.n_x == n_x and env.single_observation_space.shape == (n_features("L3", S, n_x),) == (S + 3 + 3 * n_x,)
+    obs, _ = env.reset(seed=0)
+    obs, reward, *_ = env.step(np.ones((2, S), dtype=np.int64))
+    assert obs.shape == (2, S + 3 + 3 * n_x) and np.isfinite(obs).all() and np.isfinite(reward).all()

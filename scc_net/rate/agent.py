@@ -19,7 +19,7 @@ from scc_net.core.policy import PolicyObs, RatePolicy
 from scc_net.core.scenario import MAX_BITS, Scenario
 from scc_net.core.sim import System
 from scc_net.core.torchfile import save_atomic
-from scc_net.rate.envs import features
+from scc_net.rate.envs import features, state_scale
 from scc_net.rate.policies import BudgetGuard, diffuse, make_teacher
 from scc_net.rate.registry import level_scheme
 
@@ -82,6 +82,7 @@ class PPOPolicy(RatePolicy):
     def __init__(self, agent: Agent, level: str, budget: float | torch.Tensor, horizon: int, scn: Scenario,
                  teacher_name: str | None = None, codecs: list | None = None, gate: list[float] | None = None):
         self.agent, self.level, self.R, self.T = agent, level, torch.as_tensor(budget, dtype=torch.float64), horizon
+        self.scale = state_scale(scn)
         self.n_z = torch.tensor([s.n_z for s in scn.sensors])
         self.levels = torch.arange(MAX_BITS + 1, dtype=torch.float64)
         self.teacher = make_teacher(teacher_name, level, scn, self.R, horizon, codecs) if teacher_name else None
@@ -101,7 +102,7 @@ class PPOPolicy(RatePolicy):
         if self.on is not None and not bool(self.on.any()):
             return proposal, (h, acc, taught)  # gated off everywhere: the teacher, without running the agent
         with torch.no_grad():
-            logits, _, h = self.agent(features(self.level, obs, self.R, self.T, proposal).unsqueeze(0), h)
+            logits, _, h = self.agent(features(self.level, obs, self.R, self.T, proposal, self.scale).unsqueeze(0), h)
         p = torch.softmax(logits[0].double(), -1)
         mean = (p * self.levels).sum(-1)  # (B, S) E_π[r]
         if self.sharp_mode:

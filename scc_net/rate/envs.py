@@ -41,27 +41,30 @@ from scc_net.rate.registry import level_scheme
 POS_SCALE = 50.0  # m: the vehicles travel about 50 m in a 500-slot paper episode
 
 
-def n_features(level: str, S: int, aided: bool = False) -> int:
-    return S + 3 + {"L1": 0, "L2": 16, "L3": 24}[check_level(level)] + (S * (MAX_BITS + 1) if aided else 0)
+def n_features(level: str, S: int, n_x: int, aided: bool = False) -> int:
+    per_state = {"L1": 0, "L2": 2, "L3": 3}[check_level(level)]  # L2: log Σ's diagonal and x̂; L3: also x_des
+    return S + 3 + per_state * n_x + (S * (MAX_BITS + 1) if aided else 0)
 
 
-def _scale_state(x: torch.Tensor) -> torch.Tensor:
-    """Positions / 50 m, velocities as they are (m/s), so every entry is O(1)."""
-    s = torch.tensor([POS_SCALE, POS_SCALE, 1.0, 1.0] * 2, dtype=x.dtype)
-    return x / s
+def state_scale(scn: Scenario) -> torch.Tensor:
+    """(n_x,) what each state is divided by in the features: a planar object's position by 50 m, every other
+    state (velocities in m/s, a pole's angle) by 1, so that every entry is O(1)."""
+    parts = [torch.tensor([POS_SCALE, POS_SCALE] + [1.0] * (o.n - 2)) if o.planar else torch.ones(o.n)
+             for o in scn.objects]
+    return torch.cat(parts).to(torch.float64)
 
 
 def features(level: str, obs: PolicyObs, budget: torch.Tensor, horizon: int,
-             proposal: torch.Tensor | None = None) -> torch.Tensor:
+             proposal: torch.Tensor | None = None, scale: torch.Tensor | None = None) -> torch.Tensor:
     """U_l,t as one float32 vector per episode (B, n_features); `proposal` (B, S): a teacher's rates, one-hot last."""
     B = obs.V.shape[0]
     parts = [obs.bad.to(torch.float64), (obs.V / 16.0).clamp(-10, 10).unsqueeze(-1),
              (budget / 16.0).expand(B).unsqueeze(-1), torch.full((B, 1), obs.t / horizon, dtype=torch.float64)]
     if level in ("L2", "L3"):
         diag = torch.diagonal(obs.P_post, dim1=-2, dim2=-1)
-        parts += [torch.log(diag.clamp_min(1e-12)) / 10.0, _scale_state(obs.x_post)]
+        parts += [torch.log(diag.clamp_min(1e-12)) / 10.0, obs.x_post / scale]
     if level == "L3":
-        parts.append(_scale_state(obs.x_des))
+        parts.append(obs.x_des / scale)
     if proposal is not None:
         parts.append(torch.nn.functional.one_hot(proposal, MAX_BITS + 1).flatten(-2).to(torch.float64))
     return torch.cat(parts, -1).to(torch.float32)
@@ -94,7 +97,9 @@ class RateVectorEnv(VectorEnv):
         self.proposal: torch.Tensor | None = None
         self.delays = np.array(self.sys.delays)
         S = self.scn.S
-        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_features(level, S, teacher is not None),), np.float32)
+        self.scale = state_scale(self.scn)
+        n_in = n_features(level, S, self.scn.n_x, teacher is not None)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (n_in,), np.float32)
         self.single_action_space = gym.spaces.MultiDiscrete(np.full(S, MAX_BITS + 1))
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -118,7 +123,7 @@ class RateVectorEnv(VectorEnv):
         obs = sim.observation(self.state, bad)
         if self.teacher is not None:
             self.proposal, self._teacher_state = self._teacher.act(obs, self._teacher_state)
-        return features(self.level, obs, self.R, self.T, self.proposal).numpy()
+        return features(self.level, obs, self.R, self.T, self.proposal, self.scale).numpy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """options={"episode": e} starts at training episode e of this seed (a resumed run)."""

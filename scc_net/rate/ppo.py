@@ -276,7 +276,7 @@ def _setup(cfg: PPOConfig, scn: Scenario) -> Learner:
     if envs.T % cfg.num_steps:
         raise ValueError(f"num_steps: must divide the horizon T = {envs.T}, got {cfg.num_steps}")
     aided = taught is not None
-    agent = Agent(n_features(cfg.level, scn.S, aided), scn.S, cfg.hidden, aided, cfg.kappa0)
+    agent = Agent(n_features(cfg.level, scn.S, scn.n_x, aided), scn.S, cfg.hidden, aided, cfg.kappa0)
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
     return Learner(cfg, envs, agent, opt, torch.Generator().manual_seed(cfg.seed), RunningStd(cfg.gamma, cfg.num_envs))
 
@@ -317,7 +317,7 @@ def ship(run: Run, lr: Learner, scn: Scenario, path: Path, name: str, argv: list
     """Save the best held-out weights (gated per budget where there is a teacher) and the clone; card, curve."""
     cfg, envs = lr.cfg, lr.envs
     meta = {"format": FORMAT, "level": cfg.level, "scenario": scn.name, "n_sensors": scn.S, "teacher": envs.teacher,
-            "n_features": n_features(cfg.level, scn.S, envs.teacher is not None), "hidden": cfg.hidden,
+            "n_features": n_features(cfg.level, scn.S, scn.n_x, envs.teacher is not None), "hidden": cfg.hidden,
             "codecs": cfg.codecs}
     shipped = run.shipped()
     gate = None
