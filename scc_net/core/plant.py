@@ -24,7 +24,7 @@ autonomous under the same LQR (`scenario` presets paper-single and paper-multi).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import control
 import numpy as np
@@ -51,7 +51,6 @@ class Object:
     reference: str = "free"  # "free" or "zero"
     dynamics: str = "lti"  # the built-in it came from, for the viewer ("lti" otherwise)
     speed: float | None = None  # planar objects: an initial speed with a uniform random heading (paper)
-    state_names: tuple[str, ...] = field(default=())
 
     @property
     def n(self) -> int:
@@ -72,7 +71,7 @@ class Object:
 
     def same(self, other: "Object") -> bool:
         arrays = ("A", "B", "Q", "R", "W", "x0", "x0_cov")
-        scalars = ("name", "controlled", "policy", "reference", "dynamics", "speed", "state_names")
+        scalars = ("name", "controlled", "policy", "reference", "dynamics", "speed")
         return all(getattr(self, k) == getattr(other, k) for k in scalars) and all(
             np.array_equal(getattr(self, k), getattr(other, k)) for k in arrays)
 
@@ -178,18 +177,25 @@ class Plant:
         return next(o.name for o, sl in zip(self.objects, self.slices) if sl.start <= i < sl.stop)
 
 
-def paper(dt: float = 0.1, q: float = 1.0, q_goal: float = 1.0, r_goal: float = 1.0) -> Plant:
-    """The paper's plant ("LQR Parameter"): two planar double integrators, `vehicle` controlled and
+def paper_objects(dt: float = 0.1, q: float = 1.0, q_goal: float = 1.0, r_goal: float = 1.0,
+                  x0: tuple[np.ndarray, np.ndarray] | None = None, speed: float | None = None) -> tuple[Object, Object]:
+    """The paper's scene ("LQR Parameter"): two planar double integrators, `vehicle` controlled and
     `autonomous` under the same LQR (Q = q_goal I, R = r_goal I), process noise q I, both tracking
-    their free motion."""
+    their free motion from x0 (default 0) or, with `speed`, from the origin at that speed in a random heading."""
     A, B = double_integrator(dt)
+    x0 = x0 or (np.zeros(4), np.zeros(4))
 
-    def vehicle(name: str, controlled: bool) -> Object:
+    def vehicle(name: str, controlled: bool, start: np.ndarray) -> Object:
         return Object(name=name, controlled=controlled, A=A, B=B, Q=q_goal * np.eye(4), R=r_goal * np.eye(2),
-                      W=q * np.eye(4), x0=np.zeros(4), x0_cov=np.zeros((4, 4)), reference="free",
-                      dynamics="double-integrator", state_names=("p_x", "p_y", "v_x", "v_y"))
+                      W=q * np.eye(4), x0=np.asarray(start, dtype=float), x0_cov=np.zeros((4, 4)), reference="free",
+                      dynamics="double-integrator", speed=speed)
 
-    return Plant((vehicle("vehicle", True), vehicle("autonomous", False)), dt)
+    return vehicle("vehicle", True, x0[0]), vehicle("autonomous", False, x0[1])
+
+
+def paper(dt: float = 0.1, q: float = 1.0, q_goal: float = 1.0, r_goal: float = 1.0) -> Plant:
+    """The paper's plant: `paper_objects` joined."""
+    return Plant(paper_objects(dt, q, q_goal, r_goal), dt)
 
 
 def mv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -49,14 +49,19 @@ def _sqrt_psd(M: np.ndarray) -> np.ndarray:
     return U * np.sqrt(np.clip(lam, 0.0, None))
 
 
-def process_noise(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarray:
-    """(slots, n_x) v_t ~ N(0, W): a diagonal W scales the standard normals (for W = q I exactly
-    sqrt(q) times them), a full one multiplies them by its square root."""
-    n = stream(seed, "plant/process", episode).standard_normal((slots, scn.n_x))
+def noise_factor(scn: Scenario) -> np.ndarray:
+    """What turns standard normals into v ~ N(0, W): sqrt of a diagonal W's entries, as a vector (for
+    W = q I exactly sqrt(q) times them), or a full W's square root, as a matrix."""
     W = scn.plant().Q
     if np.count_nonzero(W - np.diag(np.diag(W))) == 0:
-        return n * np.sqrt(np.diag(W))
-    return n @ _sqrt_psd(W).T
+        return np.sqrt(np.diag(W))
+    return _sqrt_psd(W)
+
+
+def process_noise(scn: Scenario, seed: int, episode: int, slots: int, factor: np.ndarray) -> np.ndarray:
+    """(slots, n_x) v_t ~ N(0, W), with `factor` = `noise_factor(scn)` (computed once for all episodes)."""
+    n = stream(seed, "plant/process", episode).standard_normal((slots, scn.n_x))
+    return n * factor if factor.ndim == 1 else n @ factor.T
 
 
 def noise_states(scn: Scenario, seed: int, episode: int, slots: int) -> np.ndarray:
@@ -110,9 +115,10 @@ class Tapes:
 
 def draw_tapes(scn: Scenario, seed: int, episodes: int, slots: int, first_episode: int = 0) -> Tapes:
     eps = range(first_episode, first_episode + episodes)
+    factor = noise_factor(scn)
     return Tapes(
         x0=np.stack([initial_state(scn, seed, e) for e in eps]),
-        v=np.stack([process_noise(scn, seed, e, slots) for e in eps]),
+        v=np.stack([process_noise(scn, seed, e, slots, factor) for e in eps]),
         n=[
             np.stack([stream(seed, f"sensor/{s}/noise", e).standard_normal((slots, sen.n_y)) for e in eps])
             for s, sen in enumerate(scn.sensors)

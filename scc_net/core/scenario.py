@@ -99,8 +99,13 @@ class Scenario:
     def n_x(self) -> int:
         return sum(o.n for o in self.objects)
 
+    @functools.cached_property
+    def _joint(self) -> Plant:  # in the instance's __dict__, not a field: not compared, hashed or fingerprinted
+        return Plant(self.objects, self.dt)
+
     def plant(self) -> Plant:
-        return _plant(self.objects, self.dt)
+        """The objects joined (`core.plant.Plant`), built once per scenario."""
+        return self._joint
 
     def schedule(self, slots: int) -> np.ndarray:
         """(slots, S) bool: bad state per slot for the schedule model, cycled past its end."""
@@ -230,7 +235,7 @@ def parse(doc: dict) -> Scenario:
         objects = scene.parse_objects(doc["objects"], dt)
     else:
         objects = scene.paper_objects(doc, dt)
-    plant = _plant(objects, dt)
+    plant = Plant(objects, dt)
 
     raw_sensors = take(doc, "sensors", "", list)
     if not raw_sensors:
@@ -244,32 +249,10 @@ def parse(doc: dict) -> Scenario:
     if downlink and delayed:
         raise ScenarioError(f"downlink: needs links without delay (the fusion's prior is each slot's), but "
                             f"sensors[{delayed[0]}].link.delay = {sensors[delayed[0]].link.delay}")
-    return Scenario(name=name, slots=slots, dt=dt, sigma0=sigma0, objects=objects, noise=noise, sensors=sensors,
-                    source=doc, downlink=downlink)
-
-
-class _Key:
-    """Objects hashed by content, so that equal scenes share one Plant (its DARE runs once)."""
-
-    def __init__(self, objects: tuple[Object, ...], dt: float):
-        self.objects, self.dt = objects, dt
-        self.h = hash((dt, *(o.name for o in objects), *(o.A.tobytes() + o.Q.tobytes() for o in objects)))
-
-    def __hash__(self) -> int:
-        return self.h
-
-    def __eq__(self, other: object) -> bool:
-        return (isinstance(other, _Key) and self.dt == other.dt and len(self.objects) == len(other.objects)
-                and all(a.same(b) for a, b in zip(self.objects, other.objects)))
-
-
-@functools.lru_cache(maxsize=64)
-def _plant_of(key: _Key) -> Plant:
-    return Plant(key.objects, key.dt)
-
-
-def _plant(objects: tuple[Object, ...], dt: float) -> Plant:
-    return _plant_of(_Key(objects, dt))
+    scn = Scenario(name=name, slots=slots, dt=dt, sigma0=sigma0, objects=objects, noise=noise, sensors=sensors,
+                   source=doc, downlink=downlink)
+    scn.__dict__["_joint"] = plant  # the one the checks above built
+    return scn
 
 
 def preset_text(name: str) -> str:

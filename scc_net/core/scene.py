@@ -12,7 +12,6 @@ from typing import Any, Callable
 import numpy as np
 
 from scc_net.core import plant as P
-from scc_net.core.layout import STATE_NAMES
 from scc_net.core.plant import Object
 from scc_net.core.schema import ScenarioError, matrix, no_extra, pair, positive, take, vector, weight
 
@@ -86,8 +85,7 @@ def _parse_object(d: Any, i: int, dt: float) -> Object:
             raise ScenarioError(f'{where}speed: only for dynamics = "double-integrator" (a random heading)')
         speed = positive(take(d, "speed", where, float), "speed", where, strict=False)
     o = Object(name=name, controlled=controlled, A=A, B=B, Q=Q, R=R, W=W, x0=x0, x0_cov=x0_cov, policy=policy,
-               reference=reference, dynamics=dynamics, speed=speed,
-               state_names=STATE_NAMES.get(dynamics, tuple(f"x{k}" for k in range(n))))
+               reference=reference, dynamics=dynamics, speed=speed)
     if policy == "lqr":
         _check_stabilisable(o, where)
     return o
@@ -205,12 +203,5 @@ def paper_objects(doc: dict, dt: float) -> tuple[Object, ...]:
         v = None
     else:
         raise ScenarioError(f'initial.velocity: expected "random-unit" or "fixed", got {velocity!r}')
-    A, B = P.double_integrator(dt)
-
-    def vehicle(name: str, controlled: bool) -> Object:
-        x0 = np.array([0.0, 0.0, *v["v_ctl" if controlled else "v_unctl"]]) if v else np.zeros(4)
-        return Object(name=name, controlled=controlled, A=A, B=B, Q=q_goal * np.eye(4), R=r_goal * np.eye(2),
-                      W=q * np.eye(4), x0=x0, x0_cov=np.zeros((4, 4)), reference="free",
-                      dynamics="double-integrator", speed=None if v else 1.0, state_names=STATE_NAMES["double-integrator"])
-
-    return vehicle("vehicle", True), vehicle("autonomous", False)
+    x0 = tuple(np.array([0.0, 0.0, *v[k]]) for k in ("v_ctl", "v_unctl")) if v else None
+    return P.paper_objects(dt, q, q_goal, r_goal, x0=x0, speed=None if v else 1.0)

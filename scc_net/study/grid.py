@@ -11,23 +11,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 from typing import Sequence
-
-import numpy as np
 
 from scc_net.core.scenario import load
 from scc_net.core.sim import evaluate
 from scc_net.rate.assemble import build
 from scc_net.study.executor import Executor, add_executor_args, executor_from_args
 from scc_net.study.points import EVALUATION, run_points
-
-
-def _sem(a: np.ndarray) -> float:
-    return float(a.std(ddof=1) / math.sqrt(len(a)))
+from scc_net.study.reproduce import sem
 
 
 def grid_point(p: tuple[str, int], scn, episodes: int, seed: int, models: Path | None, slots: int | None) -> dict:
@@ -36,7 +30,7 @@ def grid_point(p: tuple[str, int], scn, episodes: int, seed: int, models: Path |
     ro = evaluate(*build(scn, scheme, None, rate=r, models=models), episodes, seed, slots)
     cost = ro.cost.numpy()
     return {"scheme": scheme, "rate": r, "bits_per_slot": float(ro.bits.sum(-1).mean()),
-            "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost), "est_mse": float(ro.est.mean()),
+            "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost), "est_mse": float(ro.est.mean()),
             "rec_mse": float(ro.rec.mean()), "_cost": cost}
 
 
@@ -61,7 +55,7 @@ def grid(out: Path, scenario: str = "paper-single", schemes: Sequence[str] = ("d
     uc = rows[0]["_cost"]
     for row in rows:
         ex = row.pop("_cost") - uc
-        row |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": _sem(ex)}
+        row |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": sem(ex)}
     res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": slots or scn.slots,
            "models": str(models) if models else "models/", "rows": rows}
     out.mkdir(parents=True, exist_ok=True)
