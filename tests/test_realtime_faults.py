@@ -51,19 +51,22 @@ def runs(tmp_path_factory) -> dict:
 
 @pytest.mark.parametrize("name", ["fusion", "link", "sensor-0"])
 def test_after_a_4_s_stall_the_loop_comes_back_to_its_fault_free_level(runs, name):
-    """Over slots 120..199, or from 20 slots after the fusion has caught up if that is later (a loaded
-    machine decodes the backlog slower; a desynchronised decoder never comes back however long it is given)."""
+    """Over slots 120..199, or from 40 slots after the fusion has caught up if that is later: the plant, driven
+    far off while the controller was blind, needs about 35 slots after the catch-up to settle (bench/stall.py:
+    the estimation error over 20-slot windows is 250 then 115 against 40 to 70), and a loaded machine decodes
+    the backlog slower. A desynchronised decoder never comes back however long it is given."""
     (_, base, _), (m, path, at) = runs[None], runs[name]
     assert 38 <= at <= 44, at
-    start = max(TAIL.start, at + m["estimates_late"] + 20)
-    assert start <= 160, f"the fusion caught up only at slot {start - 20}"
+    start = max(TAIL.start, at + m["estimates_late"] + 40)
+    assert start <= 160, f"the fusion caught up only at slot {start - 40}"
     tail = slice(start, TAIL.stop)
     base_cost, base_err = slot_series(base)
     cost, err = slot_series(path)
     err_ratio = np.nanmean(err[tail]) / np.nanmean(base_err[tail])
     cost_ratio = np.nanmean(cost[tail]) / np.nanmean(base_cost[tail])
     print(f"{name}: estimation error {err_ratio:.2f}x, cost {cost_ratio:.2f}x fault-free over slots {start}..199")
-    assert err_ratio < 1.5 and cost_ratio < 3.0, (err_ratio, cost_ratio)
+    counters = {k: m[k] for k in ("estimates_late", "controller_missed", "control_misses", "stalls")}
+    assert err_ratio < 1.5 and cost_ratio < 3.0, (err_ratio, cost_ratio, start, counters)
 
 
 @pytest.mark.parametrize("name", STALLED)
