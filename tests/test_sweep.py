@@ -12,6 +12,7 @@ import json
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -211,7 +212,16 @@ def test_a_deterministic_failure_names_its_point_and_keeps_the_finished_ones(whe
 # ---------------------------------------------------------------- resuming
 
 
-def test_an_interrupted_sweep_resumes_running_only_the_missing_points(reference, tmp_path, capfd):
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT raises KeyboardInterrupt here, as at a terminal: a suite started in the background by a
+    non-interactive shell (`pytest &`) inherits it ignored."""
+    prev = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, prev)
+
+
+def test_an_interrupted_sweep_resumes_running_only_the_missing_points(reference, tmp_path, capfd, ctrl_c_raises):
     triggers = tmp_path / "triggers"
     triggers.mkdir()
     trigger(triggers, "interrupt", ("kgru-l3", 1)).touch()  # Ctrl-C while the fourth point runs
