@@ -1,16 +1,23 @@
-"""Shared fixtures: one recorded emulation serves the recording, plot and viewer tests.
+"""Shared fixtures: one recorded emulation serves the recording, plot and viewer tests. A run spawns 8 + S
+processes, most of its time is start-up, so the suite makes it once (per worker).
 
-A run spawns 8 + S processes, most of its time is start-up, so the suite makes it once.
+The suite runs on pytest-xdist (`-n auto`, at least 4 workers: pyproject.toml). Tests whose outcome depends
+on time kept, realtime emulations above all, are marked `realtime`: they run one after another on one worker
+(the `xdist_group` "realtime") and each alone, while no other test runs: a realtime test holds a lock file
+exclusively, every other test holds it shared. Measured on 2 cores: a realtime run beside three CPU-bound
+tests, even at a lower priority (nice 10), misses tens of deadlines and works off a stall's backlog slowly.
 """
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import io
 import json
 import os
 import re
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -20,6 +27,39 @@ from mcap.writer import Writer
 from scc_net.cli.main import main
 
 RECORDED_SLOTS = 40
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "realtime: the outcome depends on time kept; runs alone (tests/conftest.py)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items) -> None:
+    """Every realtime test in one xdist group (before xdist reads the groups)."""
+    for item in items:
+        if item.get_closest_marker("realtime"):
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto`: 4 workers at least: the emulations and the browser tests spend much of their time waiting."""
+    return max(4, os.cpu_count() or 1)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """A realtime test runs alone: it takes the run's lock file exclusively, any other test shared (setup,
+    the test and teardown: a module's realtime runs are made in its first test's setup)."""
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run is None:  # -n 0: one test at a time anyway
+        yield
+        return
+    with open(Path(tempfile.gettempdir()) / f"scc-net-tests-{run}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX if item.get_closest_marker("realtime") else fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 @pytest.fixture(scope="session")

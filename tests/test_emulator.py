@@ -102,6 +102,7 @@ def test_bad_sensors_are_dropped_and_counted(capsys, tmp_path):
     assert m["slots"] == n and m["lqr_cost"] > 0
 
 
+@pytest.mark.realtime
 def test_realtime_counts_deadline_misses(capsys, tmp_path):
     m = _cli(capsys, "run", "--scenario", "paper-multi", "--scheme", "dpcm", "--budget", "4", "--slots", "20",
              "--mode", "realtime", "--time-scale", "1.0", "--fault", "2=slow:0.08", "--out", str(tmp_path))
@@ -113,6 +114,7 @@ def test_realtime_counts_deadline_misses(capsys, tmp_path):
     assert m["wall_s"] >= 20 * 0.1
 
 
+@pytest.mark.realtime
 def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
     """A dpcm codeword that misses its deadline would put encoder and decoder out of step for the rest of the
     run (LQR cost 3124 against 77 here without the acknowledgement). The link's acknowledgement keeps them in
@@ -126,6 +128,7 @@ def test_late_codewords_leave_the_codec_in_step(capsys, tmp_path):
     assert m["lqr_cost"] < 3 * ref["lqr_cost"] and m["est_mse"] < 3 * ref["est_mse"]
 
 
+@pytest.mark.realtime
 def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--out", str(tmp_path),
@@ -142,6 +145,7 @@ def test_ctrl_c_during_start_up_shuts_everything_down(tmp_path):
         kill_run(proc, run_id)
 
 
+@pytest.mark.realtime
 def test_ctrl_c_shuts_everything_down(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "scc_net", "run", "--slots", "100000", "--budget", "4", "--mode", "realtime",

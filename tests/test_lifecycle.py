@@ -32,6 +32,8 @@ from services import link
 
 from .conftest import FakeNode
 
+pytestmark = pytest.mark.realtime
+
 SINGLE = ["--scenario", "paper-single", "--scheme", "dpcm", "--rate", "2"]  # 7 services
 N_SERVICES = 7
 

@@ -25,6 +25,8 @@ from scc_net.cli.main import main
 
 from .conftest import cli_json
 
+pytestmark = pytest.mark.realtime
+
 REPO = Path(__file__).parents[1]
 PORT = 7447  # free in namespaces of our own
 

@@ -34,6 +34,8 @@ from scc_net.emulator.shim import Once
 
 from .conftest import FakeNode
 
+pytestmark = pytest.mark.realtime
+
 STALLED = ("fusion", "link", "sensor-0", "controller")
 
 

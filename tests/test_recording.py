@@ -100,6 +100,7 @@ def _rewrite(src: Path, dst: Path, topic: str, slot: int) -> None:
             write(ch.id, msg, data)
 
 
+@pytest.mark.realtime
 def test_killed_run_is_readable_up_to_the_kill(tmp_path):
     # 100 ms slots (time scale 1): the services' chain fits a slot with room to spare on 2 cores (at 20 ms it
     # does not, and a realtime service skips what it hears too late, so no slot would be complete).

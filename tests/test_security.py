@@ -19,7 +19,6 @@ import torch
 import zenoh
 
 from scc_net.emulator import security
-from scc_net.emulator import transport
 from scc_net.emulator import wire
 from scc_net.cli.main import main
 from scc_net.emulator.launcher import free_port
@@ -29,6 +28,8 @@ from scc_net.emulator.transport import Node, TransportError, write_router_config
 
 from .conftest import cli_json
 
+pytestmark = pytest.mark.realtime
+
 RUN = "20990101-000000-test-s0-0000"
 SERVICES = node_names(2, record=True)
 # One key each service publishes on, and the launcher's.
@@ -37,9 +38,11 @@ KEYS = {"plant": "plant/truth", "sensor-0": "sensor/0/tx", "sensor-1": "sensor/1
         "launcher": "ctl"}
 
 
-def _plain(mode: str, endpoint: str) -> zenoh.Config:
+def _plain(mode: str, endpoint: str, timeout_ms: int | None = None) -> zenoh.Config:
     """A Zenoh session as anyone on this machine can open one, knowing only the endpoint (spec.json has it)."""
     cfg = zenoh.Config()
+    if timeout_ms is not None:
+        cfg.insert_json5("connect/timeout_ms", str(timeout_ms))
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -50,8 +53,7 @@ async def _settle(seconds: float = 0.5) -> None:
     await asyncio.sleep(seconds)
 
 
-def test_a_session_without_the_runs_credentials_connects_to_nothing(tmp_path, monkeypatch):
-    monkeypatch.setattr(transport, "CONNECT_TIMEOUT_MS", 1000)  # how long a refused client keeps trying
+def test_a_session_without_the_runs_credentials_connects_to_nothing(tmp_path):
 
     async def go() -> tuple[list, list]:
         ep = f"tcp/127.0.0.1:{free_port()}"
@@ -59,9 +61,9 @@ def test_a_session_without_the_runs_credentials_connects_to_nothing(tmp_path, mo
         got = router.inbox("**")
         wrong = security.Credentials(RUN, "sensor-0", "not-the-password")
         with pytest.raises(TransportError, match=f"sensor-0: cannot open a Zenoh session \\(connect {ep}\\)"):
-            Node(RUN, "sensor-0", wrong, connect=[ep])
+            Node(RUN, "sensor-0", wrong, connect=[ep], connect_timeout_ms=1000)  # how long a refused client tries
         with pytest.raises(zenoh.ZError):
-            zenoh.open(_plain("client", ep))
+            zenoh.open(_plain("client", ep, timeout_ms=1000))
         peer = zenoh.open(_plain("peer", ep))  # a peer opens anyway, and keeps trying in the background
         heard = []
         sub = peer.declare_subscriber(f"scc/{RUN}/**", lambda s: heard.append(s.payload.to_bytes()))

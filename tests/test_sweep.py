@@ -27,6 +27,8 @@ from scc_net.study.points import decode, encode
 
 from .sweep_tasks import trigger
 
+pytestmark = pytest.mark.xdist_group("sweep")  # one local Ray instance at a time
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL = {"schemes": ("dpcm", "kgru-l3"), "rates": (1, 2), "episodes": 4, "slots": 100}
 POINTS = [("uc", 0), ("dpcm", 1), ("dpcm", 2), ("kgru-l3", 1), ("kgru-l3", 2)]

@@ -32,6 +32,8 @@ from scc_net.record import rerun_convert as conv
 from scc_net.record.recording import SAMPLES
 from scc_net.record.rerun_server import free_port, port_free, rerun_executable
 
+pytestmark = pytest.mark.xdist_group("browser")  # one chromium at a time
+
 CHROMIUM = Path("/usr/bin/chromium")
 SAMPLE = SAMPLES / "paper-multi-dpcm-b6.mcap"
 PAPER = (("vehicle", "controlled"), ("autonomous", "autonomous"))  # the sample's planar objects
