@@ -1,8 +1,8 @@
 """The executors side by side: `python bench/sweep.py [--episodes E]`.
 
-Runs the same 16-point sweep (`scc_net.study.grid`: uc, and dpcm, kgru-l3 and gru-l3 at r = 1..5 on
-paper-single, every point on the same noise) with `--jobs 1`, `--jobs 2` and a local `--ray` (2 CPUs), and
-prints each wall time, whether the three grid.json files are the same bytes, and Ray's overhead per task:
+Runs the same 16-point `compare` (uc, and dpcm, kgru-l3 and gru-l3 at r = 1..5 on paper-single, every point
+on the same noise) with `--jobs 1`, `--jobs 2` and a local `--ray` (2 CPUs), and prints each wall time,
+whether the three compare.json files are the same bytes, and Ray's overhead per task:
 64 empty tasks through the same executor loop, and the sweep's Ray wall time against the pool's. The whole
 bench runs in a network namespace with only loopback up (`unshare -rn`), as the tests do.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from scc_net.study.executor import LocalPool, RayExecutor, loopback_namespace  # noqa: E402
-from scc_net.study.grid import grid  # noqa: E402
+from scc_net.study.compare import CompareConfig, compare  # noqa: E402
 
 SCHEMES = ("dpcm", "kgru-l3", "gru-l3")
 RATES = (1, 2, 3, 4, 5)
@@ -61,11 +61,13 @@ def main() -> None:
                 start = time.perf_counter() - t0
             out = Path(tmp) / name.strip("-").replace(" ", "")
             t0 = time.perf_counter()
-            grid(out, "paper-single", SCHEMES, RATES, a.episodes, executor=ex, progress=False)
+            compare(CompareConfig(scenario="paper-single", schemes=SCHEMES, rates=RATES, episodes=a.episodes, out=out),
+                    ex, progress=False)
             walls[name] = time.perf_counter() - t0
-            outs[name] = (out / "grid.json").read_bytes()
-            secs = [json.loads(p.read_text())["seconds"] for p in (out / "points" / "grid").glob("*.json")]
-            rss = max(json.loads(p.read_text())["max_rss_mb"] for p in (out / "points" / "grid").glob("*.json"))
+            outs[name] = (out / "compare.json").read_bytes()
+            recs = [json.loads(p.read_text()) for p in (out / "points" / "compare").glob("*.json")]
+            secs = [r["seconds"] for r in recs]
+            rss = max(r["max_rss_mb"] for r in recs)
             extra = f"   + {start:.1f} s to start the local instance" if start else ""
             print(f"{name:<9} wall {walls[name]:6.1f} s   points {statistics.mean(secs):.2f} s mean, "
                   f"{max(secs):.2f} s max; worker peak RSS {rss:.0f} MiB{extra}", flush=True)
@@ -73,7 +75,7 @@ def main() -> None:
                 ray_task = empty_tasks(ex)
         pool_task = empty_tasks(LocalPool(2))
     same = len(set(outs.values())) == 1
-    print(f"the three grid.json files are the same bytes: {'yes' if same else 'NO'}")
+    print(f"the three compare.json files are the same bytes: {'yes' if same else 'NO'}")
     print(f"overhead per task ({EMPTY} empty tasks, 2 workers): pool {pool_task * 1e3:.2f} ms, "
           f"ray {ray_task * 1e3:.2f} ms")
     print(f"the sweep on Ray against the pool of 2: {walls['--ray'] - walls['--jobs 2']:+.2f} s over {npts} points "

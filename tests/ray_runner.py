@@ -3,7 +3,7 @@
 The test starts it inside a network namespace with only loopback up and sends it one JSON request a line on
 stdin; it answers each on a stdout line that starts with `@@ ` (Ray's workers print there too):
 
-    {"call": "grid", "kwargs": {...}}   scc_net.study.grid.grid(..., executor=<the Ray executor>)
+    {"call": "compare", "kwargs": {...}}   scc_net.study.compare.compare(CompareConfig(...), <the Ray executor>)
     {"call": "sockets"}                 every listening socket of the namespace, and those off loopback
 
 `--check-sockets`: start, run a tiny sweep, print the sockets, exit (in a namespace with an outside interface).
@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from scc_net.study.executor import RayExecutor, listening_sockets, off_loopback
-from scc_net.study.grid import grid
+from scc_net.study.compare import CompareConfig, compare
 
 
 def handle(ex: RayExecutor, req: dict) -> dict:
@@ -25,8 +25,10 @@ def handle(ex: RayExecutor, req: dict) -> dict:
         s = listening_sockets()
         return {"ok": True, "sockets": s, "off_loopback": off_loopback(s)}
     kw = dict(req["kwargs"])
-    mod, _, name = kw.pop("fn", "scc_net.study.grid:grid_point").partition(":")
-    res = grid(Path(kw.pop("out")), executor=ex, fn=getattr(importlib.import_module(mod), name), progress=False, **kw)
+    mod, _, name = kw.pop("fn", "scc_net.study.compare:compare_point").partition(":")
+    extra = kw.pop("extra", None)
+    res = compare(CompareConfig(out=Path(kw.pop("out")), **kw), ex, progress=False,
+                  fn=getattr(importlib.import_module(mod), name), extra=extra)
     return {"ok": True, "stats": ex.stats, "rows": len(res["rows"])}
 
 
@@ -37,7 +39,8 @@ def main() -> None:
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            grid(Path(tmp), schemes=("dpcm",), rates=(1,), episodes=2, slots=20, executor=ex, progress=False)
+            compare(CompareConfig(scenario="paper-single", schemes=("dpcm",), rates=(1,), episodes=2, slots=20,
+                                  out=Path(tmp)), ex, progress=False)
         s = listening_sockets()
         canary = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the check sees a socket off loopback
         canary.bind(("0.0.0.0", 0))

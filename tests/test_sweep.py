@@ -1,7 +1,6 @@
 """Sweeps: one executor for every study, resumable, faults handled, nothing off loopback.
 
-The sweep is `scc_net.study.grid` (uc, dpcm and kgru-l3 at r = 1, 2 on paper-single, 4 episodes of 100 slots):
-the shape of a `compare`. Ray runs in one local instance per module (tests/ray_runner.py: scc-net's own start,
+The sweep is a small `compare` (uc, dpcm and kgru-l3 at r = 1, 2 on paper-single, 4 episodes of 100 slots). Ray runs in one local instance per module (tests/ray_runner.py: scc-net's own start,
 2 CPUs, no dashboard) inside a network namespace with only loopback up (`unshare -rn`); without Ray or
 without a namespace its tests are skipped, saying which.
 """
@@ -22,7 +21,7 @@ import pytest
 
 from scc_net.codecs.models import DEFAULT_MODELS
 from scc_net.study.executor import LocalPool, SweepFailed, loopback_namespace
-from scc_net.study.grid import grid
+from scc_net.study.compare import CompareConfig, compare
 from scc_net.study.points import decode, encode
 
 from .sweep_tasks import trigger
@@ -30,22 +29,28 @@ from .sweep_tasks import trigger
 pytestmark = pytest.mark.xdist_group("sweep")  # one local Ray instance at a time
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = {"schemes": ("dpcm", "kgru-l3"), "rates": (1, 2), "episodes": 4, "slots": 100}
+SMALL = {"scenario": "paper-single", "schemes": ("dpcm", "kgru-l3"), "rates": (1, 2), "episodes": 4, "slots": 100}
 POINTS = [("uc", 0), ("dpcm", 1), ("dpcm", 2), ("kgru-l3", 1), ("kgru-l3", 2)]
 TRIGGERED = "tests.sweep_tasks:triggered"
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
 
 def _records(out: Path) -> list[str]:
-    return sorted(p.name for p in (out / "points" / "grid").glob("*.json"))
+    return sorted(p.name for p in (out / "points" / "compare").glob("*.json"))
+
+
+def small_compare(out: Path, executor, progress: bool = False, resume: bool = False, fn=None, extra=None, **kw) -> dict:
+    """The small compare (SMALL, with kw's changes) into out."""
+    cfg = CompareConfig(out=out, **{**SMALL, **kw})
+    return compare(cfg, executor, resume, progress, **({"fn": fn} if fn else {}), extra=extra)
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> bytes:
-    """The sweep on the local pool, uninterrupted: grid.json's bytes."""
+    """The sweep on the local pool, uninterrupted: compare.json's bytes."""
     out = tmp_path_factory.mktemp("reference")
-    grid(out, executor=LocalPool(2), progress=False, **SMALL)
-    return (out / "grid.json").read_bytes()
+    small_compare(out, executor=LocalPool(2))
+    return (out / "compare.json").read_bytes()
 
 
 class Runner:
@@ -72,8 +77,8 @@ class Runner:
         self.proc.stdin.flush()
         return self.reply(timeout)
 
-    def grid(self, out: Path, **kw) -> dict:
-        return self.call({"call": "grid", "kwargs": {"out": str(out), **SMALL, **kw}})
+    def compare(self, out: Path, **kw) -> dict:
+        return self.call({"call": "compare", "kwargs": {"out": str(out), **SMALL, **kw}})
 
 
 def _env() -> dict:
@@ -109,15 +114,15 @@ def ray_runner(tmp_path_factory):
 
 
 def test_ray_gives_the_process_pool_s_json_byte_for_byte(reference, ray_runner, tmp_path):
-    r = ray_runner.grid(tmp_path)
+    r = ray_runner.compare(tmp_path)
     assert r["ok"], r
     assert r["stats"]["tasks"] == len(POINTS) and r["stats"]["retried"] == 0
-    assert (tmp_path / "grid.json").read_bytes() == reference
+    assert (tmp_path / "compare.json").read_bytes() == reference
     assert len(_records(tmp_path)) == len(POINTS)  # every finished point on disk
 
 
 def test_no_socket_the_sweep_opened_listens_off_loopback(ray_runner, tmp_path):
-    assert ray_runner.grid(tmp_path, schemes=("dpcm",), rates=(1,), episodes=2, slots=20)["ok"]
+    assert ray_runner.compare(tmp_path, schemes=("dpcm",), rates=(1,), episodes=2, slots=20)["ok"]
     r = ray_runner.call({"call": "sockets"})
     assert r["sockets"], "Ray listens somewhere: the check must see it"
     assert r["off_loopback"] == [], r["sockets"]
@@ -170,17 +175,17 @@ def test_a_worker_killed_mid_task_is_retried_and_the_sweep_completes(where, refe
     out = tmp_path / "out"
     if where == "pool":
         ex = LocalPool(2)
-        grid(out, executor=ex, progress=False, fn=_triggered(), extra={"triggers": str(triggers)}, **SMALL)
+        small_compare(out, executor=ex, progress=False, fn=_triggered(), extra={"triggers": str(triggers)})
         stats = ex.stats
     else:
-        r = request.getfixturevalue("ray_runner").grid(out, fn=TRIGGERED, extra={"triggers": str(triggers)})
+        r = request.getfixturevalue("ray_runner").compare(out, fn=TRIGGERED, extra={"triggers": str(triggers)})
         assert r["ok"], r
         stats = r["stats"]
     assert not trigger(triggers, "kill", ("kgru-l3", 1)).exists()  # it did die once
     assert (stats["retried"], stats["failed"]) == (1, 1)
-    assert (out / "grid.json").read_bytes() == reference  # the right numbers
+    assert (out / "compare.json").read_bytes() == reference  # the right numbers
     why = "killed by SIGKILL (killed, or out of memory)" if where == "pool" else "WorkerCrashedError"
-    assert f"kgru-l3/1: worker died ({why}" in (out / "points" / "grid" / "sweep.log").read_text()
+    assert f"kgru-l3/1: worker died ({why}" in (out / "points" / "compare" / "sweep.log").read_text()
 
 
 @pytest.mark.parametrize("where", ["pool", "ray"])
@@ -192,23 +197,23 @@ def test_a_deterministic_failure_names_its_point_and_keeps_the_finished_ones(whe
     extra = {"triggers": str(triggers)}
     if where == "pool":  # one worker: uc, dpcm/1 and dpcm/2 finish before kgru-l3/1 fails
         with pytest.raises(SweepFailed) as e:
-            grid(out, executor=LocalPool(1), progress=False, fn=_triggered(), extra=extra, **SMALL)
+            small_compare(out, executor=LocalPool(1), progress=False, fn=_triggered(), extra=extra)
         msg = str(e.value)
         assert len(_records(out)) == 3
     else:
-        r = request.getfixturevalue("ray_runner").grid(out, fn=TRIGGERED, extra=extra)
+        r = request.getfixturevalue("ray_runner").compare(out, fn=TRIGGERED, extra=extra)
         assert not r["ok"] and r["type"] == "SweepFailed", r
         msg = r["error"]
         assert all(not n.startswith("kgru-l3_1-") for n in _records(out))
-    log = out / "points" / "grid" / "sweep.log"
+    log = out / "points" / "compare" / "sweep.log"
     assert msg.startswith("kgru-l3/1 failed: ValueError: no codec for kgru-l3 at r = 1"), msg
     assert f"traceback in {log}" in msg and "finish with --resume" in msg
     assert "Traceback (most recent call last)" in log.read_text() and "triggered" in log.read_text()
     if where == "pool":  # the cause gone, --resume runs what is missing and gives the uninterrupted table
         ex = LocalPool(1)
-        grid(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True, **SMALL)
+        small_compare(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True)
         assert ex.stats["tasks"] == 2
-        assert (out / "grid.json").read_bytes() == reference
+        assert (out / "compare.json").read_bytes() == reference
 
 
 # ---------------------------------------------------------------- resuming
@@ -229,33 +234,33 @@ def test_an_interrupted_sweep_resumes_running_only_the_missing_points(reference,
     trigger(triggers, "interrupt", ("kgru-l3", 1)).touch()  # Ctrl-C while the fourth point runs
     out, extra = tmp_path / "out", {"triggers": str(triggers)}
     with pytest.raises(KeyboardInterrupt):
-        grid(out, executor=LocalPool(1), progress=False, fn=_triggered(), extra=extra, **SMALL)
+        small_compare(out, executor=LocalPool(1), progress=False, fn=_triggered(), extra=extra)
     err = capfd.readouterr().err
-    assert f"stopped: 3 of 5 points finished, kept in {out / 'points' / 'grid'}; to finish the others:" in err
+    assert f"stopped: 3 of 5 points finished, kept in {out / 'points' / 'compare'}; to finish the others:" in err
     assert err.rstrip().endswith("--resume"), err
-    assert len(_records(out)) == 3 and not (out / "grid.json").exists()
+    assert len(_records(out)) == 3 and not (out / "compare.json").exists()
     ex = LocalPool(1)
-    grid(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True, **SMALL)
+    small_compare(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True)
     assert ex.stats["tasks"] == 2  # only kgru-l3 at 1 and 2
     assert "--resume: 3 of 5 points already in" in capfd.readouterr().err
-    assert (out / "grid.json").read_bytes() == reference
+    assert (out / "compare.json").read_bytes() == reference
     ex = LocalPool(1)  # again: nothing left to run
-    grid(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True, **SMALL)
-    assert ex.stats["tasks"] == 0 and (out / "grid.json").read_bytes() == reference
+    small_compare(out, executor=ex, progress=False, fn=_triggered(), extra=extra, resume=True)
+    assert ex.stats["tasks"] == 0 and (out / "compare.json").read_bytes() == reference
 
 
 def test_a_changed_model_invalidates_only_the_points_that_read_it(tmp_path, capfd):
     models = tmp_path / "models"
     shutil.copytree(DEFAULT_MODELS / "paper-single" / "kgru-l3", models / "paper-single" / "kgru-l3")
     out = tmp_path / "out"
-    kw = {**SMALL, "rates": (1,), "models": models}
-    first = grid(out, executor=LocalPool(1), progress=False, **kw)
-    recs = {json.loads(p.read_text())["label"]: json.loads(p.read_text()) for p in (out / "points" / "grid").glob("*.json")}
+    kw = {"rates": (1,), "models": models}
+    first = small_compare(out, executor=LocalPool(1), progress=False, **kw)
+    recs = {json.loads(p.read_text())["label"]: json.loads(p.read_text()) for p in (out / "points" / "compare").glob("*.json")}
     assert [d[1] for d in recs["kgru-l3/1"]["deps"]] == ["paper-single/kgru-l3/s0.pt"]  # what it read
     assert recs["uc/0"]["deps"] == recs["dpcm/1"]["deps"] == []
     shutil.copy(DEFAULT_MODELS / "paper-single" / "kgru-l2" / "s0.pt", models / "paper-single" / "kgru-l3" / "s0.pt")
     ex = LocalPool(1)
-    second = grid(out, executor=ex, progress=False, resume=True, **kw)
+    second = small_compare(out, executor=ex, progress=False, resume=True, **kw)
     assert ex.stats["tasks"] == 1  # kgru-l3/1 alone
     assert "--resume: 2 of 3 points already in" in capfd.readouterr().err
     assert second["rows"][:2] == first["rows"][:2] and second["rows"][2] != first["rows"][2]

@@ -58,15 +58,33 @@ def _sem(a: np.ndarray) -> float:
 
 
 def compare_point(p: tuple[str, str, str, float], scn, episodes: int, seed: int, models: Path | None,
-                  slots: int | None) -> dict:
-    """One point (scheme, policy, "rate" | "budget", value): its metrics and per-episode costs."""
+                  slots: int | None, allocation: bool = False) -> dict:
+    """One point (scheme, policy, "rate" | "budget", value): its metrics and per-episode costs (`_cost`, `_est`,
+    for pairing with uc). `allocation`: also each episode's bits per slot, and the bits per sensor in each
+    noise segment (`reproduce rate`'s Table II)."""
     scheme, policy, kind, v = p
     rate, budget = (int(v), None) if kind == "rate" else (None, float(v))
-    ro = evaluate(*build(scn, scheme, policy, rate=rate, budget=budget, models=models), episodes, seed, slots)
+    ro = evaluate(*build(scn, scheme, policy, rate=rate, budget=budget, models=models), episodes, seed, slots,
+                  record=allocation)
     cost, est = ro.cost.numpy(), ro.est.numpy()
-    return {"scheme": scheme, "policy": policy, kind: v, "bits_per_slot": float(ro.bits.sum(-1).mean()),
-            "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost), "est_mse": float(est.mean()),
-            "est_mse_sem": _sem(est), "rec_mse": float(ro.rec.mean()), "_cost": cost, "_est": est}
+    row = {"scheme": scheme, "policy": policy, kind: v, "bits_per_slot": float(ro.bits.sum(-1).mean()),
+           "lqr_cost": float(cost.mean()), "lqr_cost_sem": _sem(cost), "est_mse": float(est.mean()),
+           "est_mse_sem": _sem(est), "rec_mse": float(ro.rec.mean()), "_cost": cost, "_est": est,
+           "_rec": ro.rec.mean(-1).numpy()}
+    if allocation:
+        bits = ro.traj["bits"].astype(float)  # (E, T, S)
+        segs = scn.noise.segments
+        edges = np.cumsum([0] + [n for n, _ in segs]) if segs else [0, slots or scn.slots]
+        row["alloc"] = [bits[:, a:b].mean((0, 1)).tolist() for a, b in zip(edges[:-1], edges[1:])]
+        row["_episode_bits"] = bits.sum(-1).mean(-1)  # (E,) average bits per slot of each episode
+    return row
+
+
+def point_label(p: tuple[str, str, str, float]) -> str:
+    """A point's name in the progress bar, the log and its record's file: scheme/r under the fixed policy
+    (uc/0, dpcm/2), scheme/policy/R under the others (dpcm/greedy-l3/4)."""
+    scheme, policy, _, v = p
+    return f"{scheme}/{v:g}" if policy == "fixed" else f"{scheme}/{policy}/{v:g}"
 
 
 def points_of(cfg: CompareConfig) -> list[tuple[str, str, str, float]]:
@@ -97,19 +115,24 @@ def _bound(scn, top: float) -> dict | None:
     return {"R": [r for r, _ in got], "J_lb": [j for _, j in got], "J_uc": float(ss["J_uc"])}
 
 
-def compare(cfg: CompareConfig, executor: Executor | int = 2, resume: bool = False, progress: bool = True) -> dict:
-    """Run the points, write the table, the CSV, the JSON and the figure under cfg.out; return the result."""
+def compare(cfg: CompareConfig, executor: Executor | int = 2, resume: bool = False, progress: bool = True,
+            fn=compare_point, extra: dict | None = None) -> dict:
+    """Run the points, write the table, the CSV, the JSON and the figure under cfg.out; return the result
+    (with `wall_s`, which the files leave out: the same config gives the same JSON bytes on any executor).
+    `fn`: the point function, compare_point or one that wraps it and takes `extra`'s arguments too."""
     if cfg.episodes < 2:
         raise ValueError("--episodes: expected at least 2 (standard errors need two)")
     scn = load(cfg.scenario)
     t0 = time.perf_counter()
-    rows = run_points("compare", points_of(cfg), compare_point,
-                      {"scn": scn, "episodes": cfg.episodes, "seed": cfg.seed, "models": cfg.models, "slots": cfg.slots},
+    rows = run_points("compare", points_of(cfg), fn,
+                      {"scn": scn, "episodes": cfg.episodes, "seed": cfg.seed, "models": cfg.models, "slots": cfg.slots,
+                       **(extra or {})},
                       cfg.out, executor, resume=resume, progress=progress, watch=(cfg.models,), needs=EVALUATION,
-                      desc="compare")
+                      desc="compare", label=point_label)
     uc_cost, uc_est = rows[0]["_cost"], rows[0]["_est"]
     bnd = _bound(scn, max(r["bits_per_slot"] for r in rows[1:]) if len(rows) > 1 else 8.0)
     for row in rows:
+        row.pop("_rec")
         ex, ee = row.pop("_cost") - uc_cost, row.pop("_est") - uc_est
         row |= {"lqr_cost_excess": float(ex.mean()), "lqr_cost_excess_sem": _sem(ex),
                 "est_mse_excess": float(ee.mean()), "est_mse_excess_sem": _sem(ee)}

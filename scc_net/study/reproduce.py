@@ -25,8 +25,7 @@ from scc_net.core.bound import (bits_to_bound, estimation_bound, format_bits_to_
 from scc_net.codecs.models import skip_scheme
 from scc_net.codecs.registry import CODES, LEARNED
 from scc_net.core.scenario import MAX_BITS, Scenario, load
-from scc_net.rate.assemble import build
-from scc_net.core.sim import evaluate
+from scc_net.study.compare import compare_point
 from scc_net.study.executor import add_executor_args, executor_from_args
 
 SCENARIO = "paper-single"
@@ -104,16 +103,15 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
 
 
 def _point(p: tuple, scns: dict[str, Scenario], episodes: int, seed: int, models: Path | None) -> tuple:
-    """One point (r bits per element, or `equal` at a budget): means, SEMs and the per-episode cost (`_cost`,
-    for pairing with uc)."""
+    """One point (r bits per element, or `equal` at a budget), `compare`'s: means, SEMs and the per-episode
+    cost (`_cost`, for pairing with uc)."""
     torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
     name, scheme, r, budget = p
-    policy = "equal" if budget is not None else None
-    ro = evaluate(*build(scns[name], scheme, policy, rate=r, budget=budget, models=models), episodes, seed)
-    cost = ro.cost.numpy()
-    return p, {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": float(ro.bits.sum(-1).mean()),
-               "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
-               "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()), "_cost": cost}
+    q = (scheme, "fixed", "rate", r) if budget is None else (scheme, "equal", "budget", budget)
+    row = compare_point(q, scns[name], episodes, seed, models, None)
+    return p, {"scheme": scheme, "r": r, "budget": budget, "bits_per_slot": row["bits_per_slot"],
+               "lqr_cost": row["lqr_cost"], "lqr_cost_sem": sem(row["_cost"]), "est_mse": row["est_mse"],
+               "rec_mse": row["rec_mse"], "_cost": row["_cost"]}
 
 
 def _at(res: dict, scheme: str, bits: float) -> dict:

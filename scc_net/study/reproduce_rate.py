@@ -31,10 +31,10 @@ from scc_net.codecs.registry import ALLOC_SCHEME
 from scc_net.core.bound import bits_to_bound, format_bits_to_bound, lower_bound, steady_state
 from scc_net.core.levels import LEVELS
 from scc_net.core.scenario import Scenario, load
-from scc_net.core.sim import evaluate
 from scc_net.rate.assemble import build
 from scc_net.rate.ppo import BUDGETS  # the agents' training budgets
 from scc_net.rate.registry import level_scheme
+from scc_net.study.compare import compare_point
 from scc_net.study.reproduce import sem
 
 SCENARIO = "paper-multi"
@@ -76,26 +76,19 @@ def points(extra: tuple[str, ...] = ()) -> list[tuple[str, str, float | None]]:
 
 
 def _point(p: tuple[str, str, float | None], scn: Scenario, episodes: int, seed: int, models: Path | None) -> dict:
-    """One point: means, SEMs, bits per sensor in each noise segment, the per-episode metrics for pairing."""
+    """One point, `compare`'s with the allocation: means, SEMs, bits per sensor in each noise segment, the
+    per-episode metrics for pairing."""
     torch.set_num_threads(1)  # a pool worker: the points run in parallel processes
     policy, scheme, R = p
-    if policy == "uc":
-        sys_, pol = build(scn, "uc", rate=0)
-    else:
-        sys_, pol = build(scn, scheme, policy, budget=R, models=models)
-    ro = evaluate(sys_, pol, episodes, seed, record=True)
-    cost = ro.cost.numpy()
-    bits = ro.traj["bits"].astype(float)  # (E, T, S)
-    edges = np.cumsum([0] + [n for n, _ in scn.noise.segments]) if scn.noise.segments else [0, scn.slots]
-    alloc = [bits[:, a:b].mean((0, 1)).tolist() for a, b in zip(edges[:-1], edges[1:])]
-    per_ep = bits.sum(-1).mean(-1)  # (E,) average bits per slot of each episode
-    row = {"policy": policy, "scheme": scheme, "budget": R, "bits_per_slot": float(per_ep.mean()),
-           "max_episode_bits_per_slot": float(per_ep.max()),
-           "budget_met": None if R is None else bool(per_ep.max() <= R * 1.01 + 1e-9),
-           "lqr_cost": float(cost.mean()), "lqr_cost_sem": sem(cost),
-           "est_mse": float(ro.est.mean()), "rec_mse": float(ro.rec.mean()),
-           "alloc": alloc, "_per": {"lqr_cost": cost, "est_mse": ro.est.numpy(), "rec_mse": ro.rec.mean(-1).numpy()}}
-    return row
+    q = ("uc", "fixed", "rate", 0) if policy == "uc" else (scheme, policy, "budget", R)
+    row = compare_point(q, scn, episodes, seed, models, None, allocation=True)
+    per_ep = row["_episode_bits"]
+    return {"policy": policy, "scheme": scheme, "budget": R, "bits_per_slot": float(per_ep.mean()),
+            "max_episode_bits_per_slot": float(per_ep.max()),
+            "budget_met": None if R is None else bool(per_ep.max() <= R * 1.01 + 1e-9),
+            "lqr_cost": row["lqr_cost"], "lqr_cost_sem": sem(row["_cost"]),
+            "est_mse": row["est_mse"], "rec_mse": row["rec_mse"],
+            "alloc": row["alloc"], "_per": {"lqr_cost": row["_cost"], "est_mse": row["_est"], "rec_mse": row["_rec"]}}
 
 
 def _aided(policy: str) -> bool:
