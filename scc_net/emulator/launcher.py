@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from scc_net.core.ports import free_port
-from scc_net.emulator import dataflow, messages, security
+from scc_net.emulator import capacity, dataflow, messages, security
 from scc_net.emulator import wire
 from scc_net.core.scenario import Scenario
 from scc_net.emulator.service import RunSpec
@@ -323,6 +323,7 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     names = dataflow.node_names(scn.S, spec.record is not None)
     if unknown := sorted(set(external) - set(names)):
         raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
+    capacity.check(len(set(names) - set(external)), f"{scn.name} ({scn.S} sensors)")  # before anything starts
     creds = security.issue(spec.run_id, names, keys)
     if zenohd is None:
         node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
