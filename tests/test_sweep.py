@@ -301,3 +301,24 @@ def _triggered():
     from .sweep_tasks import triggered
 
     return triggered
+
+
+# ---------------------------------------------------------------- training chains
+
+
+def test_a_training_chain_is_a_task_of_the_executor_and_is_not_run_again(tmp_path, monkeypatch):
+    """`reproduce --retrain`'s chains go through the studies' executor; a step whose card holds exactly its
+    command is skipped, so a stopped retraining continues where it was."""
+    from scc_net.study import shipped
+
+    cmd = ["train", "codec", "--scenario", "paper-single", "--sensor", "0", "--arch", "gru", "--level", "L1",
+           "--steps", "2", "--batch", "8", "--slots", "30", "--seed", "1"]
+    monkeypatch.setattr(shipped, "chains", lambda which="all": [[cmd]])
+    ex = LocalPool(1)
+    shipped.run_chains(tmp_path, "all", ex, progress=False)
+    assert ex.stats["tasks"] == 1
+    card = tmp_path / "paper-single" / "gru-l1" / "s0.json"
+    assert json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " ")
+    weights = (tmp_path / "paper-single" / "gru-l1" / "s0.pt").stat().st_mtime_ns
+    shipped.run_chains(tmp_path, "all", LocalPool(1), progress=False)
+    assert (tmp_path / "paper-single" / "gru-l1" / "s0.pt").stat().st_mtime_ns == weights

@@ -1,7 +1,9 @@
-"""SIGTERM and SIGHUP unwind as Ctrl-C does, for the commands that must clean up or say how to go on."""
+"""SIGTERM and SIGHUP unwind as Ctrl-C does, for the commands that must clean up or say how to go on; a
+child process that dies with its parent."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import signal
 import threading
 from typing import Iterator
@@ -24,3 +26,12 @@ def signals_interrupt() -> Iterator[None]:
     finally:
         for s, h in prev.items():
             signal.signal(s, h)
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """A `preexec_fn`, in the child before exec: the kernel sends it SIGTERM when the process that started it
+    dies (Linux), so a killed parent leaves no child behind."""
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

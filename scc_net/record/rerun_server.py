@@ -16,7 +16,6 @@ The server dies with us: SIGTERM and SIGHUP end the commands that serve as Ctrl-
 """
 from __future__ import annotations
 
-import ctypes
 import http.client
 import http.server
 import os
@@ -30,11 +29,11 @@ import threading
 import time
 from pathlib import Path
 
+from scc_net.core.interrupt import die_with_parent
 from scc_net.core.ports import free_port
 
 NO_ANALYTICS = {"CI": "1"}
 NATIVE_GRPC_PORT = 9876  # where the native viewer and the SDK meet by default
-_PR_SET_PDEATHSIG = 1
 
 
 def rerun_executable() -> str:
@@ -104,16 +103,11 @@ def web_url(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy&hide_welcome_screen"
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: the kernel sends it SIGTERM when the process that started it dies."""
-    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 def _popen(cmd: list[str], tied: bool = True) -> subprocess.Popen:
     """Start a Rerun process in its own session; `tied`: it dies with us (Linux)."""
     return subprocess.Popen(cmd, env=_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True,
-                            preexec_fn=_die_with_parent if tied and sys.platform.startswith("linux") else None)
+                            preexec_fn=die_with_parent if tied and sys.platform.startswith("linux") else None)
 
 
 def stop(proc: subprocess.Popen | None, grace: float = 5.0) -> None:

@@ -263,8 +263,8 @@ def add_reproduce_parser(subparsers) -> argparse.ArgumentParser:
         "their clones of greedy before PPO (bc-*) and the paper's recipe (ppo-scratch-*) on paper-multi at "
         "budgets 2..16 bits per slot, and write the table (with each point's distance to the bound in bits), "
         "the allocation table at R = 4, the claims check and the figure with the bound. "
-        "--retrain first retrains every shipped model of that result (the commands in scc_net/shipped.py) "
-        "into <out>/models."))
+        "--retrain first retrains every shipped model of that result (the commands in scc_net/study/shipped.py) "
+        "into <out>/models, each chain a task of the same executor (--jobs or --ray)."))
     p.add_argument("what", choices=("compression", "rate"))
     p.add_argument("--out", type=Path, default=Path("recordings/reproduce"), metavar="DIR",
                    help="output folder (default: %(default)s)")
@@ -294,8 +294,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.retrain:
         from scc_net.study.shipped import run_chains, run_rate
         models = args.out / "models"
-        wall = run_chains(models, "all", jobs=args.jobs) if args.what == "compression" else \
-            run_rate(models, jobs=args.jobs, scratch=True)
+        wall = run_chains(models, "all", executor, progress=not args.no_progress) if args.what == "compression" \
+            else run_rate(models, executor, scratch=True, progress=not args.no_progress)
         print(f"reproduce: retrained the {args.what} models into {models} in {wall:.0f} s", file=sys.stderr)
     if args.what == "rate":
         from scc_net.study.reproduce_rate import claims_md as rate_claims_md

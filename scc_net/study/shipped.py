@@ -1,8 +1,11 @@
 """The training commands behind every checkpoint in models/, and a runner that replays them.
 
 `scc-net reproduce compression --retrain` and `scc-net reproduce rate --retrain` run exactly these,
-so a shipped model's card and this list say the same thing. Chains run in order within a
-job (L2 starts from L1's weights, L3 from L2's); independent chains run in parallel.
+so a shipped model's card and this list say the same thing. A chain runs in order within one task (L2
+starts from L1's weights, L3 from L2's); independent chains are the tasks of one executor (`--jobs N` or
+`--ray`, as the studies' points), each pinned to one thread. On Ray the output folder must be one that every
+node sees at the same path (docs/sweeps.md). A step whose card already holds exactly its command is not
+run again, so a stopped retraining continues where it was.
 """
 from __future__ import annotations
 
@@ -10,8 +13,10 @@ import json
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from scc_net.core.interrupt import die_with_parent
+from scc_net.study.executor import Executor, LocalPool, Needs
 
 SINGLE_STEPS = {"L1": 300, "L2": 200, "L3": 300}
 MULTI_STEPS = {"L1": 150, "L2": 100, "L3": 200}
@@ -70,31 +75,67 @@ def chains(which: str = "all") -> list[list[list[str]]]:
             "paper-multi": multi + ka_multi, "kalman-aided": ka_multi + ka_single}[which]
 
 
+# A training task: one thread (torch and BLAS), a CPU, and the memory of a training process beside its worker.
+TRAINING = Needs(cpus=1, memory_mb=2048, threads=1)
+
+
 def _run_logged(cmd: list[str], out: Path, log_path: Path) -> None:
     """`scc-net <cmd> --out <out> --no-progress` in a subprocess, its output in `log_path`."""
     with open(log_path, "w") as log:
         full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
         print(" ".join(full[2:]), file=sys.stderr, flush=True)
-        subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True)
+        # Tied to its task's worker: a worker stopped (Ctrl-C, a failed task) or killed takes its training along.
+        subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True,
+                       preexec_fn=die_with_parent if sys.platform.startswith("linux") else None)
 
 
-def run_chains(out: Path, which: str = "all", jobs: int = 2, log_dir: Path | None = None) -> float:
-    """Run the chains with `jobs` workers, writing into `out`; returns the wall time in seconds."""
+def _trained(card: Path, cmd: list[str]) -> bool:
+    """The card exists and was written by exactly this command."""
+    return card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " ")
+
+
+def codec_card(out: Path, cmd: list[str]) -> Path:
+    scn, k, arch, level = cmd[3:10:2]
+    return Path(out) / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
+
+
+def train_chain(chain_: list[list[str]], out: str, log_dir: str) -> list[dict]:
+    """One task: the chain's commands in order (each skipped when its card holds exactly its command); the cards."""
+    cards = []
+    for cmd in chain_:
+        card = codec_card(Path(out), cmd)
+        if not _trained(card, cmd):
+            scn, k, arch, level = cmd[3:10:2]
+            _run_logged(cmd, Path(out), Path(log_dir) / f"{scn}-{k}-{arch}-{level}.log")
+        cards.append(json.loads(card.read_text()))
+    return cards
+
+
+def _label(chain_: list[list[str]]) -> str:
+    scn, k, arch, _ = chain_[0][3:10:2]
+    return f"{scn}/s{k}/{arch}/" + "+".join(c[9] for c in chain_)
+
+
+def _run_tasks(fn, items: list, labels: list[str], out: Path, log_dir: Path, executor: Executor | int,
+               desc: str, progress: bool) -> float:
+    ex = executor if isinstance(executor, Executor) else LocalPool(int(executor))
+    got: dict[int, object] = {}
+    t0 = time.perf_counter()
+    ex.run(fn, items, {"out": str(out), "log_dir": str(log_dir)}, TRAINING, labels=labels, desc=desc,
+           progress=progress, log=log_dir / "sweep.log", on_result=got.__setitem__)
+    if len(got) != len(items):
+        raise RuntimeError(f"{desc}: {len(items) - len(got)} of {len(items)} tasks gave no result")
+    return time.perf_counter() - t0
+
+
+def run_chains(out: Path, which: str = "all", executor: Executor | int = 2, log_dir: Path | None = None,
+               progress: bool = True) -> float:
+    """Run the chains as tasks of `executor` (or that many local processes), writing into `out`; returns the
+    wall time in seconds."""
     log_dir = log_dir or out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-
-    def run(ch: list[list[str]]) -> None:
-        for cmd in ch:
-            scn, k, arch, level = cmd[3:10:2]
-            card = out / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
-            if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
-                continue  # already trained with exactly this command
-            _run_logged(cmd, out, log_dir / f"{scn}-{k}-{arch}-{level}.log")
-
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(jobs) as ex:
-        list(ex.map(run, chains(which)))
-    return time.perf_counter() - t0
+    todo = chains(which)
+    return _run_tasks(train_chain, todo, [_label(c) for c in todo], out, log_dir, executor, "retrain codecs", progress)
 
 
 # The rate agents: each level cloned from its best classical allocator (equal for L1's reconstruction
@@ -121,10 +162,11 @@ def rate_commands(scratch: bool = False) -> list[list[str]]:
     return cmds
 
 
-def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None, scratch: bool = False) -> float:
-    """Train the rate agents into `out` (skipping any whose card has the same command); wall time in s."""
+def run_rate(out: Path, executor: Executor | int = 2, log_dir: Path | None = None, scratch: bool = False,
+             progress: bool = True) -> float:
+    """Train the rate agents into `out` as tasks of `executor` (skipping any whose card has the same command);
+    wall time in s."""
     from scc_net.codecs.models import DEFAULT_MODELS
-    from scc_net.rate.registry import agent_name
 
     log_dir = log_dir or out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -135,14 +177,21 @@ def run_rate(out: Path, jobs: int = 2, log_dir: Path | None = None, scratch: boo
             link.parent.mkdir(parents=True, exist_ok=True)
             link.symlink_to(codec.resolve(), target_is_directory=True)
 
-    def run(cmd: list[str]) -> None:
-        name = agent_name(cmd[5], cmd[cmd.index("--codecs") + 1], cmd[cmd.index("--init") + 1])
-        card = out / "paper-multi" / name / "agent.json"
-        if card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " "):
-            return
-        _run_logged(cmd, out, log_dir / f"paper-multi-{name}.log")
+    cmds = rate_commands(scratch)
+    return _run_tasks(train_agent, cmds, [_agent(c) for c in cmds], out, log_dir, executor, "retrain agents",
+                      progress)
 
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(jobs) as ex:
-        list(ex.map(run, rate_commands(scratch)))
-    return time.perf_counter() - t0
+
+def _agent(cmd: list[str]) -> str:
+    from scc_net.rate.registry import agent_name
+
+    return agent_name(cmd[5], cmd[cmd.index("--codecs") + 1], cmd[cmd.index("--init") + 1])
+
+
+def train_agent(cmd: list[str], out: str, log_dir: str) -> dict:
+    """One task: a rate agent's training (skipped when its card holds exactly its command); its card."""
+    name = _agent(cmd)
+    card = Path(out) / "paper-multi" / name / "agent.json"
+    if not _trained(card, cmd):
+        _run_logged(cmd, Path(out), Path(log_dir) / f"paper-multi-{name}.log")
+    return json.loads(card.read_text())
