@@ -322,3 +322,16 @@ def test_a_training_chain_is_a_task_of_the_executor_and_is_not_run_again(tmp_pat
     weights = (tmp_path / "paper-single" / "gru-l1" / "s0.pt").stat().st_mtime_ns
     shipped.run_chains(tmp_path, "all", LocalPool(1), progress=False)
     assert (tmp_path / "paper-single" / "gru-l1" / "s0.pt").stat().st_mtime_ns == weights
+
+
+def test_ray_before_the_study_s_name_is_refused_naming_what_it_took(capsys):
+    from scc_net.cli.main import main
+    from scc_net.study.executor import ray_address
+
+    with pytest.raises(SystemExit) as e:
+        main(["reproduce", "--ray", "compression"])
+    assert e.value.code == 2
+    assert ("error: argument --ray: 'compression' is not a cluster address (auto, ray://host:port, host:port); for a "
+            "local instance put --ray after the study's name, or write --ray=local") in capsys.readouterr().err
+    assert [ray_address(a) for a in ("auto", "local", "ray://10.0.0.1:10001", "10.0.0.1:6379")] == [
+        "auto", "local", "ray://10.0.0.1:10001", "10.0.0.1:6379"]

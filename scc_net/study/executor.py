@@ -439,11 +439,22 @@ class RayExecutor(Executor):
 # ---------------------------------------------------------------- the command line
 
 
+def ray_address(text: str) -> str:
+    """--ray's ADDRESS: auto, ray://host:port, host:port, or local (the local instance, as --ray alone). Anything
+    else is refused: an optional value takes the next word, so `reproduce --ray compression` would read the
+    study's name as the address."""
+    host, _, port = text.rpartition(":")
+    if text in ("auto", "local") or text.startswith("ray://") or (host and port.isdigit()):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r} is not a cluster address (auto, ray://host:port, host:port); for a "
+                                     "local instance put --ray after the study's name, or write --ray=local")
+
+
 def add_executor_args(p: argparse.ArgumentParser) -> None:
     """--ray [ADDRESS], --ray-code, --ray-dashboard and --resume (a study's parser has --jobs already)."""
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS", type=ray_address,
                    help="run the points as Ray tasks on the cluster at ADDRESS (auto, ray://host:port, host:port), "
-                        "or with no ADDRESS on a local Ray instance of --jobs CPUs started for this command "
+                        "or with no ADDRESS (or local) on a local Ray instance of --jobs CPUs started for this command "
                         "(loopback only); needs " + RAY_INSTALL.split(" (")[0].removeprefix("pip install "))
     p.add_argument("--ray-code", choices=("auto", "ship", "installed"), default="auto",
                    help="how Ray workers get scc_net: ship this checkout as Ray's working_dir, or the scc_net "

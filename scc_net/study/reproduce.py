@@ -89,8 +89,8 @@ def compression(out: Path, models: Path | None = None, episodes: int = 200, seed
                     row[m], uc[m], grid, np.array(bd["lb"]) - bd["at_inf"], R)
     res = {"scenario": scn.name, "episodes": episodes, "seed": seed, "slots": scn.slots,
            "models": str(models) if models else "models/", "rows": rows, "bound": bound, "level_bounds": levels,
-           "multi": {"scenario": MULTI, "policy": "equal", "rows": multi_rows}, "wall_s": time.perf_counter() - t0}
-    res["claims"] = claims(res)
+           "multi": {"scenario": MULTI, "policy": "equal", "rows": multi_rows}}
+    res["claims"] = claims(res)  # the files hold no timing: the same arguments give the same bytes on any executor
     out.mkdir(parents=True, exist_ok=True)
     (out / "compression.json").write_text(json.dumps(res, indent=1) + "\n")
     (out / "compression.md").write_text(table_md(res))
