@@ -3,6 +3,7 @@ fusion is exactly a centralized Kalman filter fed the sensors' quantized project
 from __future__ import annotations
 
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -120,3 +121,51 @@ def test_emulator_equals_simulator_with_the_downlink(capsys, tmp_path, scheme):
     assert emu["lqr_cost"] == pytest.approx(ref["lqr_cost"], rel=1e-12)
     assert emu["downlink_bits_per_slot"] == ref["downlink_bits_per_slot"] > 132
     assert replay.verify(recording.read(tmp_path / "run.mcap"))["ok"]
+
+
+# ---------------------------------------------------------------- the fusion's zoom
+
+ZOOM = Path(__file__).parents[1] / "docs" / "scenes" / "cartpole-zoom.toml"
+
+
+def test_zoom_is_refused_below_one_and_without_the_downlink():
+    doc = tomllib.loads(ZOOM.read_text())
+    doc["zoom"] = 0.5
+    with pytest.raises(ScenarioError, match=r"^zoom: expected a number of at least 1 \(1: off\), got 0.5$"):
+        scenario.parse(doc)
+    doc["zoom"], doc["downlink"] = 2.0, False
+    with pytest.raises(ScenarioError, match=r"^zoom: needs downlink = true"):
+        scenario.parse(doc)
+
+
+def _lost(scn: scenario.Scenario, scheme: str, budget: float, episodes: int = 8) -> tuple[int, float]:
+    ro = sim.evaluate(*assemble.build(scn, scheme, "equal", budget=budget), episodes, 0)
+    cost = ro.cost.numpy()
+    return int((~(cost < 100)).sum()), float(np.median(cost))
+
+
+@pytest.mark.parametrize("scheme", ["dpcm", "dpcm-alloc"])
+def test_the_zoom_holds_the_cart_pole_where_fixed_cells_lose_it(scheme):
+    """At 4 bits per slot (6 times the data-rate minimum) with the downlink: fixed cells lose the pole in most
+    episodes (an overload the filter does not know of grows by the unstable mode); zooming out holds it in all,
+    near uc's cost (0.099). Below the minimum nothing holds it."""
+    zoom = scenario.load(str(ZOOM))
+    fixed = scenario.parse({**tomllib.loads(ZOOM.read_text()), "zoom": 1.0})
+    assert _lost(fixed, scheme, 4.0)[0] >= 3
+    lost, median = _lost(zoom, scheme, 4.0)
+    assert lost == 0 and median < 0.2
+    assert _lost(zoom, scheme, 0.335)[0] == 8
+
+
+def test_emulator_equals_simulator_with_the_zoom(capsys, tmp_path):
+    """Each sensor's fusion replica zooms where the fusion does: the codewords are the simulator's, and the zoom
+    acted in these slots (without it the codewords differ)."""
+    args = ["--scenario", str(ZOOM), "--scheme", "dpcm", "--budget", "4", "--slots", "60"]
+    emu = cli_json(capsys, "run", *args, "--out", str(tmp_path), "--record", str(tmp_path / "run.mcap"))
+    ref = cli_json(capsys, "sim", *args, "--episodes", "1", "--no-paired")
+    assert emu["codewords_sha256"] == ref["codewords_sha256"]
+    assert replay.verify(recording.read(tmp_path / "run.mcap"))["ok"]
+    fixed = tmp_path / "fixed.toml"
+    fixed.write_text(ZOOM.read_text().replace("zoom = 2.0\n", ""))
+    assert cli_json(capsys, "sim", *args[:1], str(fixed), *args[2:], "--episodes", "1", "--no-paired")[
+        "codewords_sha256"] != ref["codewords_sha256"]

@@ -27,7 +27,7 @@ def _examples(sz: Sizes, slot: int = 7) -> list[messages.Message]:
         messages.Sent(cw),
         messages.Rx(slot + 2, cw, wire.RxStatus.TRUNCATED),
         messages.Ack(slot, sz.S - 1, 4),
-        messages.Downlink(slot, g.random(sz.S) > 0.5, g.integers(0, 7, sz.S), g.normal(size=2),
+        messages.Downlink(slot, g.random(sz.S) > 0.5, g.integers(0, 7, sz.S), g.normal(size=sz.n_u),
                           [(wire.Codeword(slot, s, 8, bytes([s])), wire.RxStatus.ADMITTED) for s in range(sz.S)]),
         messages.Json(slot, {"grant": False}),
     ]

@@ -37,7 +37,7 @@ hostile = st.one_of(st.binary(max_size=64), st.builds(bytes.__add__, _header, st
 
 DECODERS = [
     wire.parse_header, wire.decode_codeword, wire.decode_rx, wire.decode_obs, wire.decode_json, wire.decode_ack,
-    lambda d: wire.decode_downlink(d, S),
+    lambda d: wire.decode_downlink(d, S, 2),
     lambda d: wire.decode_grant(d, S),
     lambda d: wire.decode_flags(d, wire.T.NOISE),
     lambda d: wire.decode_floats(d, wire.T.TRUTH),

@@ -9,7 +9,7 @@ import torch
 from scc_net.core.codec import Codec, State
 from scc_net.core.kalman import Decoded, cholesky, kf_info, kf_predict_cov, kf_predict_mean, kf_update_mean
 from scc_net.core.plant import Plant, lqr_control, mv
-from scc_net.core.quantize import (allocate_bits, from_bit_row, gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_bit_rows, to_bit_row, unpack_bit_row)
+from scc_net.core.quantize import (allocate_bits, from_bit_row, outer_cell, gauss_dequantize, gauss_quantize, gauss_tables, midrise_quantize, midrise_reconstruct, pack_bit_rows, to_bit_row, unpack_bit_row)
 from scc_net.core.rows import per_distinct_row
 from scc_net.core.scenario import MAX_BITS
 
@@ -359,7 +359,8 @@ class DPCM(PredictiveCodec):
     def interpret(self, c_hat, w, r, state, slot):
         x, _, x_des = state
         p = slot.model
-        out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec)
+        out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec, overload=outer_cell(c_hat, p.bits,
+                                                                                                    self.steps))
         x_post = kf_update_mean(x, p.P_post, [self.C], [out], [r > 0], p.gains)
         u = lqr_control(x_post, x_des, self.m)
         return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None

@@ -30,6 +30,9 @@ class Decoded(NamedTuple):
     # estimate rather than reconstruct y (sdp-dpcm): the update adds M to Σ⁻¹ and b − M x̂_t|t-1 to the
     # information vector; y_hat and precision are then not used by the filter.
     state_info: tuple[torch.Tensor, torch.Tensor] | None = None
+    # (B,) bool: a coefficient fell in an outer cell of its quantizer, so the value may lie far beyond what was
+    # reconstructed (the scenario's `zoom` acts on it); None: the codec does not say.
+    overload: torch.Tensor | None = None
 
 
 def kf_predict_cov(P: torch.Tensor, m: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -88,6 +88,14 @@ def midrise_reconstruct(q: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor
     return torch.where(bits > 0, (q - half + 0.5) * steps[bits], torch.zeros_like(q))
 
 
+def outer_cell(c_hat: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """(B,) whether any reconstructed element of a row is the midpoint of an outer cell (|ĉ| = (2^(b−1) − ½)
+    step_b): the quantizer may have overloaded there. From b = 2 on: at one bit both cells are outer ones and
+    say nothing of an overload."""
+    half = torch.pow(2.0, bits.to(c_hat.dtype) - 1.0)
+    return ((c_hat.abs() >= (half - 0.5) * steps[bits] * (1 - 1e-12)) & (bits > 1)).any(-1)
+
+
 def ste_index(c: torch.Tensor, bits: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
     """The zero-valued straight-through carrier of `midrise_quantize`: d index / d c = 1 / step (0 where b = 0).
     Adding it to the hard index changes no bit and lets gradients reach the encoder."""

@@ -5,6 +5,8 @@ prints it without a traceback. `dumps(load(x))` is TOML that `load` accepts back
 """
 from __future__ import annotations
 
+import math
+
 import functools
 import tomllib
 from dataclasses import dataclass, field
@@ -90,6 +92,10 @@ class Scenario:
     # The fusion tells the sensors each slot what it decoded, so predictive codes code against its own prior
     # and the multi-sensor fusion is exact (`codecs.Codec.downlink`); off in the paper.
     downlink: bool = False
+    # The fusion's zoom out (with the downlink): after a slot in which a sensor's coefficient fell in an outer
+    # cell of its quantizer, Σ_t|t is multiplied by `zoom`, so every encoder's cells widen with the prior it
+    # codes against; 1: off (the paper).
+    zoom: float = 1.0
 
     @property
     def S(self) -> int:
@@ -217,7 +223,7 @@ def _parse_noise(d: dict, n_sensors: int) -> Noise:
 
 def parse(doc: dict) -> Scenario:
     """Validate a parsed TOML document into a Scenario."""
-    no_extra(doc, {"name", "description", "slots", "dt", "sigma0", "objects", "noise", "sensors", "downlink",
+    no_extra(doc, {"name", "description", "slots", "dt", "sigma0", "objects", "noise", "sensors", "downlink", "zoom",
                    *scene.LEGACY_KEYS}, "")
     name = take(doc, "name", "", str, "custom")
     take(doc, "description", "", str, "")
@@ -249,8 +255,14 @@ def parse(doc: dict) -> Scenario:
     if downlink and delayed:
         raise ScenarioError(f"downlink: needs links without delay (the fusion's prior is each slot's), but "
                             f"sensors[{delayed[0]}].link.delay = {sensors[delayed[0]].link.delay}")
+    zoom = take(doc, "zoom", "", float, 1.0)
+    if not (math.isfinite(zoom) and zoom >= 1.0):
+        raise ScenarioError(f"zoom: expected a number of at least 1 (1: off), got {zoom!r}")
+    if zoom > 1.0 and not downlink:
+        raise ScenarioError("zoom: needs downlink = true (the encoders widen their cells with the fusion's prior, "
+                            "which only the downlink brings them)")
     scn = Scenario(name=name, slots=slots, dt=dt, sigma0=sigma0, objects=objects, noise=noise, sensors=sensors,
-                   source=doc, downlink=downlink)
+                   source=doc, downlink=downlink, zoom=zoom)
     scn.__dict__["_joint"] = plant  # the one the checks above built
     return scn
 

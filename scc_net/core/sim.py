@@ -145,11 +145,24 @@ def fuse_window(sys_: System, x_prior, P_prior, window: tuple, current: Pending)
         age = len(slots) - 1 - i
         avail = [m if age >= d else torch.zeros_like(m) for m, d in zip(rec.sent, sys_.delays)]
         x, P = kf_update(x, P, sys_.C, rec.meas, avail)
+        if sys_.scn.zoom > 1.0:
+            P = zoom_out(P, rec.meas, avail, sys_.scn.zoom)
         if i == 0:
             oldest = (x, P)
         if rec.u is not None:
             x, P = kf_predict(x, P, rec.u, rec.x_des, sys_.m)
     return x, P, oldest
+
+
+def zoom_out(P: torch.Tensor, meas: list[Decoded], avail: list[torch.Tensor], zoom: float) -> torch.Tensor:
+    """Σ_t|t × zoom in the rows where a codeword that counted came from an overloaded quantizer: the error
+    there may be far larger than the filter's Gaussian model of the quantizer says. With the downlink every
+    encoder codes against this prior, so its cells widen by √zoom at once (a "zooming" quantizer)."""
+    hit = [d.overload & m for d, m in zip(meas, avail) if d.overload is not None]
+    if not hit:
+        return P
+    over = torch.stack(hit, -1).any(-1)
+    return torch.where(over[:, None, None], zoom * P, P)
 
 
 def advance_window(sys_: System, x_prior, P_prior, window: tuple, current: Pending, oldest_post):

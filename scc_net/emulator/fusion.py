@@ -97,7 +97,7 @@ class FusionCentre:
 
     def replay(self, downlink: bytes) -> None:
         """Run one slot from the fusion's `fusion/downlink` message: a sensor's replica, one slot behind it."""
-        t, bad, r, u, rx = wire.decode_downlink(downlink, self.S)
+        t, bad, r, u, rx = wire.decode_downlink(downlink, self.S, self.sys.m["G"].shape[1])
         self.begin(t, bad, r)
         for s, (cw, status) in enumerate(rx):
             self.receive(s, cw, status)

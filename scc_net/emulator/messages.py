@@ -309,7 +309,7 @@ class Downlink(Message):
 
     @classmethod
     def decode(cls, data: bytes, sizes: Sizes) -> "Downlink":
-        return cls(*wire.decode_downlink(data, sizes.S))
+        return cls(*wire.decode_downlink(data, sizes.S, sizes.n_u))
 
     def to_json(self) -> dict[str, Any]:
         return {"slot": self.slot, "bad": self.bad.tolist(), "r": self.r.tolist(), "u": self.u.tolist(),

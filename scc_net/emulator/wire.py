@@ -170,15 +170,16 @@ def encode_downlink(slot: int, bad: np.ndarray, r: np.ndarray, u: np.ndarray,
     return header(T.DOWNLINK, slot) + b"".join(body)
 
 
-def decode_downlink(data: bytes, n_sensors: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
-                                                          list[tuple[Codeword, RxStatus]]]:
+def decode_downlink(data: bytes, n_sensors: int, n_u: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
+                                                                     list[tuple[Codeword, RxStatus]]]:
+    """The fusion's slot for S = n_sensors and a control of n_u float64s (the scene's)."""
     slot, body = _expect(data, T.DOWNLINK)
-    head = 2 * n_sensors + 16
+    head = 2 * n_sensors + 8 * n_u
     if len(body) < head:
         raise WireError(f"downlink body of {len(body)} bytes is shorter than its {head}-byte head")
     bad = np.frombuffer(body[:n_sensors], dtype=np.uint8).astype(bool)
     r = np.frombuffer(body[n_sensors:2 * n_sensors], dtype=np.uint8).astype(np.int64)
-    u, at, rx = floats(body[2 * n_sensors:head], 2), head, []
+    u, at, rx = floats(body[2 * n_sensors:head], n_u), head, []
     for _ in range(n_sensors):
         if len(body) < at + _DL.size:
             raise WireError("downlink truncated in its link messages")
