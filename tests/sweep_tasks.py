@@ -20,7 +20,13 @@ def triggered(p: tuple, triggers: str, **kw) -> dict:
         os.kill(os.getpid(), signal.SIGKILL)  # the worker dies mid-task, as if killed or out of memory
     if _take(trigger(triggers, "fail", p)):
         raise ValueError(f"no codec for {p[0]} at r = {p[-1]} (a deterministic failure)")
-    if _take(trigger(triggers, "interrupt", p)):
+    f = trigger(triggers, "interrupt", p)
+    if f.exists():
+        after = f.read_text().split("\n")  # "<folder>\n<n>": once the driver has kept n records there
+        f.unlink()
+        deadline = time.time() + 60
+        while len(after) == 2 and len(list(Path(after[0]).glob("*.json"))) < int(after[1]) and time.time() < deadline:
+            time.sleep(0.05)
         os.kill(os.getppid(), signal.SIGINT)  # Ctrl-C reaches the driver (the pool's workers ignore it)
         time.sleep(60)  # still running when the driver stops
     return compare_point(p, **kw)

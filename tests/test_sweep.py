@@ -231,8 +231,10 @@ def ctrl_c_raises():
 def test_an_interrupted_sweep_resumes_running_only_the_missing_points(reference, tmp_path, capfd, ctrl_c_raises):
     triggers = tmp_path / "triggers"
     triggers.mkdir()
-    trigger(triggers, "interrupt", ("kgru-l3", 1)).touch()  # Ctrl-C while the fourth point runs
     out, extra = tmp_path / "out", {"triggers": str(triggers)}
+    # Ctrl-C while the fourth point runs, once the driver has kept the three before it (it gets each result
+    # a moment after the worker sent it)
+    trigger(triggers, "interrupt", ("kgru-l3", 1)).write_text(f"{out / 'points' / 'compare'}\n3")
     with pytest.raises(KeyboardInterrupt):
         small_compare(out, executor=LocalPool(1), progress=False, fn=_triggered(), extra=extra)
     err = capfd.readouterr().err
