@@ -17,10 +17,11 @@ def make_codec(scheme: str, scn: Scenario, s: int, **kw: Any) -> Codec:
         return Uncompressed(sen.n_y)
     if scheme == "none":
         return Silent(sen.n_y)
-    if scheme == "dpcm":
-        return DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0)
-    if scheme in ALLOC_LEVEL:
-        return DPCMAlloc(sen.C, sen.n_z, scn.plant(), scn.sigma0, level=ALLOC_LEVEL[scheme])
+    if scheme == "dpcm" or scheme in ALLOC_LEVEL:
+        codec = DPCM(sen.C, sen.n_z, scn.plant(), scn.sigma0) if scheme == "dpcm" else \
+            DPCMAlloc(sen.C, sen.n_z, scn.plant(), scn.sigma0, level=ALLOC_LEVEL[scheme])
+        codec.flags_overload = scn.zoom > 1.0
+        return codec
     if scheme == "pca":
         return PCA(kw["fit_data"][s], sen.n_z)
     if scheme in SDP_LEVEL:

@@ -287,6 +287,9 @@ class DPCM(PredictiveCodec):
         self.weight = torch.as_tensor(theta + mse_weight * np.eye(n) / n if level == "L3" else np.eye(n) / n)
 
     downlink = "prior"  # with a downlink its local filter is the fusion's own: the multi-sensor fusion is exact
+    # Say in `Decoded.overload` which rows hit an outer cell: only the scenario's zoom reads it, and the test costs
+    # about 40 µs a sensor and slot at B = 1, so `make_codec` turns it on where zoom > 1.
+    flags_overload = False
 
     def init_state(self, x0):
         n = self.plant.n_x
@@ -359,8 +362,8 @@ class DPCM(PredictiveCodec):
     def interpret(self, c_hat, w, r, state, slot):
         x, _, x_des = state
         p = slot.model
-        out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec, overload=outer_cell(c_hat, p.bits,
-                                                                                                    self.steps))
+        over = outer_cell(c_hat, p.bits, self.steps) if self.flags_overload else None
+        out = Decoded(mv(self.C, x) + mv(p.L, mv(p.D, c_hat)), p.w_hat, p.prec, overload=over)
         x_post = kf_update_mean(x, p.P_post, [self.C], [out], [r > 0], p.gains)
         u = lqr_control(x_post, x_des, self.m)
         return out, (kf_predict_mean(x_post, u, x_des, self.m), p.P_next, mv(self.m["A"], x_des)), None

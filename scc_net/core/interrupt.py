@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import signal
+import sys
 import threading
 from typing import Iterator
 
@@ -33,5 +34,6 @@ _PR_SET_PDEATHSIG = 1
 
 def die_with_parent() -> None:
     """A `preexec_fn`, in the child before exec: the kernel sends it SIGTERM when the process that started it
-    dies (Linux), so a killed parent leaves no child behind."""
-    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    dies, so a killed parent leaves no child behind (Linux; elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

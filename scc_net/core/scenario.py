@@ -5,9 +5,8 @@ prints it without a traceback. `dumps(load(x))` is TOML that `load` accepts back
 """
 from __future__ import annotations
 
-import math
-
 import functools
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources

@@ -107,7 +107,7 @@ def _popen(cmd: list[str], tied: bool = True) -> subprocess.Popen:
     """Start a Rerun process in its own session; `tied`: it dies with us (Linux)."""
     return subprocess.Popen(cmd, env=_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True,
-                            preexec_fn=die_with_parent if tied and sys.platform.startswith("linux") else None)
+                            preexec_fn=die_with_parent if tied else None)
 
 
 def stop(proc: subprocess.Popen | None, grace: float = 5.0) -> None:

@@ -85,8 +85,7 @@ def _run_logged(cmd: list[str], out: Path, log_path: Path) -> None:
         full = [sys.executable, "-m", "scc_net", *cmd, "--out", str(out), "--no-progress"]
         print(" ".join(full[2:]), file=sys.stderr, flush=True)
         # Tied to its task's worker: a worker stopped (Ctrl-C, a failed task) or killed takes its training along.
-        subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True,
-                       preexec_fn=die_with_parent if sys.platform.startswith("linux") else None)
+        subprocess.run(full, stdout=log, stderr=subprocess.STDOUT, check=True, preexec_fn=die_with_parent)
 
 
 def _trained(card: Path, cmd: list[str]) -> bool:
@@ -94,26 +93,27 @@ def _trained(card: Path, cmd: list[str]) -> bool:
     return card.is_file() and json.loads(card.read_text())["command"].startswith("scc-net " + " ".join(cmd) + " ")
 
 
-def codec_card(out: Path, cmd: list[str]) -> Path:
+def _codec_id(cmd: list[str]) -> tuple[str, str, str, str]:
+    """(scenario, sensor, arch, level) of a `chain` command (its fixed argument order)."""
     scn, k, arch, level = cmd[3:10:2]
-    return Path(out) / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
+    return scn, k, arch, level
 
 
 def train_chain(chain_: list[list[str]], out: str, log_dir: str) -> list[dict]:
     """One task: the chain's commands in order (each skipped when its card holds exactly its command); the cards."""
     cards = []
     for cmd in chain_:
-        card = codec_card(Path(out), cmd)
+        scn, k, arch, level = _codec_id(cmd)
+        card = Path(out) / scn / f"{arch}-{level.lower()}" / f"s{k}.json"
         if not _trained(card, cmd):
-            scn, k, arch, level = cmd[3:10:2]
             _run_logged(cmd, Path(out), Path(log_dir) / f"{scn}-{k}-{arch}-{level}.log")
         cards.append(json.loads(card.read_text()))
     return cards
 
 
 def _label(chain_: list[list[str]]) -> str:
-    scn, k, arch, _ = chain_[0][3:10:2]
-    return f"{scn}/s{k}/{arch}/" + "+".join(c[9] for c in chain_)
+    scn, k, arch, _ = _codec_id(chain_[0])
+    return f"{scn}/s{k}/{arch}/" + "+".join(_codec_id(c)[3] for c in chain_)
 
 
 def _run_tasks(fn, items: list, labels: list[str], out: Path, log_dir: Path, executor: Executor | int,
