@@ -197,6 +197,27 @@ def test_kf_information_form_equals_gain_form(seed):
     np.testing.assert_allclose(Pk[0].numpy(), P_ref, rtol=1e-9, atol=1e-9)
 
 
+def test_kf_update_of_a_singular_prior_equals_gain_form_and_spares_the_other_rows():
+    """A prior LAPACK cannot invert (here exactly singular: x0 − x1 known; in a lost loop, an unstable mode's
+    variance past float64's precision, which fails on some BLAS kernels only) is updated without Σ⁻¹, equal to
+    the gain form, and leaves the batch's other rows bit for bit as they are alone."""
+    g = np.random.default_rng(5)
+    P_sing = np.array([[1.0, 1, 0, 0], [1, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 3]])
+    A = g.standard_normal((4, 4))
+    P_ok = A @ A.T + np.eye(4)
+    C, w = g.standard_normal((2, 4)), np.array([0.5, 0.7])
+    P = torch.as_tensor(np.stack([P_ok, P_sing]))
+    sent = [torch.tensor([True, True])]
+    Pk, _ = kalman.kf_info(P, [torch.as_tensor(C)], [torch.as_tensor(np.stack([w, w]))], ["diag"], sent)
+    for row, P_ref in ((0, P_ok), (1, P_sing)):
+        np.testing.assert_allclose(Pk[row].numpy(), _gain_form(np.zeros(4), P_ref, C, np.diag(w), np.zeros(2))[1],
+                                   rtol=1e-9, atol=1e-12)
+    alone, _ = kalman.kf_info(P[:1], [torch.as_tensor(C)], [torch.as_tensor(w[None])], ["diag"], [sent[0][:1]])
+    assert torch.equal(Pk[:1], alone)
+    inv = kalman.inverse(P)
+    assert torch.equal(inv[0], torch.linalg.inv(P[0])) and torch.isfinite(inv[1]).all()
+
+
 def test_kf_full_precision_equals_gain_form_with_full_W():
     """Decoded.precision (a full Λ) equals the gain form with W = Λ⁻¹ (correlated noise)."""
     g = np.random.default_rng(11)

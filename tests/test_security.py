@@ -249,7 +249,7 @@ def test_a_run_through_a_zenohd_is_the_simulators(capsys, tmp_path):
     done, box = threading.Event(), {}
 
     def start_router() -> None:
-        while not done.is_set() and not Path(f"{config}.users").exists():
+        while not done.is_set() and not config.exists():  # written last, whole (security.write_private)
             time.sleep(0.05)
         if not done.is_set():
             box["router"] = zenohd_stand_in(config)
@@ -304,3 +304,17 @@ def test_a_service_with_a_bad_credentials_file_exits_naming_it(tmp_path, monkeyp
     finally:
         torch.set_num_threads(threads)  # serve sets a service's 1
     assert e.value.code == f"fusion: {tmp_path / 'fusion.json'}: credentials readable by others (mode 640); chmod 600 it"
+
+
+def test_a_private_file_is_written_whole_or_not_at_all(tmp_path):
+    """A reader that sees the file (a `zenohd -c FILE` started the moment it appears) never finds it empty or
+    half-written: a write that fails leaves the former file as it was, and nothing beside it."""
+    path = tmp_path / "zenohd.json5"
+    security.write_private(path, "{old: 1}")
+    with pytest.raises(UnicodeEncodeError):
+        security.write_private(path, "{new: 1} \ud800")  # a lone surrogate: the text cannot be written
+    assert path.read_text() == "{old: 1}" and path.stat().st_mode & 0o777 == 0o600
+    assert [p.name for p in tmp_path.iterdir()] == ["zenohd.json5"]
+    with pytest.raises(UnicodeEncodeError):
+        security.write_private(tmp_path / "new.json5", "\ud800")
+    assert not (tmp_path / "new.json5").exists()

@@ -37,7 +37,7 @@ import torch
 
 from scc_net.codecs.linear import BitRowWire, PredictiveCodec, Slot
 from scc_net.core.diskcache import cached_arrays
-from scc_net.core.kalman import Decoded
+from scc_net.core.kalman import Decoded, inverse
 from scc_net.core.plant import Plant, lqr_control, mv
 from scc_net.core.quantize import gauss_tables
 from scc_net.core.rows import per_distinct_row
@@ -261,8 +261,8 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         Pc = Ppx - Kz @ H @ Ppx
         Pc = 0.5 * (Pc + Pc.transpose(-1, -2))
         # What this codeword tells the fusion about x, in information form (see the module docstring).
-        info_post = torch.linalg.inv(Pc + Pf_post)
-        info_prior = torch.linalg.inv(Ppx + Pf_post)
+        info_post = inverse(Pc + Pf_post)
+        info_prior = inverse(Ppx + Pf_post)
         M = info_post - info_prior
         M = 0.5 * (M + M.transpose(-1, -2))
         w_hat = ((C @ (Pc + Pf_post)) * C).sum(-1)  # diag C Σ̌ Cᵀ, for the record

@@ -65,19 +65,48 @@ def kf_info(P_pred: torch.Tensor, C: Sequence[torch.Tensor], covs: Sequence[torc
           sent: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Σ_t|t and each sensor's gain term (Cᵀ Λ, or M): the data-free half of the update, row by row.
     kinds[s]: "state" (covs[s] is M), "full" (Λ) or "diag" (diag Ŵ)."""
-    info = torch.linalg.inv(P_pred)
-    gains = []
+    info, failed = torch.linalg.inv_ex(P_pred)
+    lost = (failed != 0) | _inexact_inverse(P_pred, info)
+    gains, terms = [], []
     for C_s, cov, kind, m_s in zip(C, covs, kinds, sent):
         w = m_s.to(P_pred.dtype)
-        if kind == "state":
-            info = info + w[:, None, None] * cov
-            gains.append(cov)
-            continue
-        CtL = C_s.T * (1.0 / cov).unsqueeze(-2) if kind == "diag" else C_s.T @ cov  # (B, 8, n_y)
-        info = info + w[:, None, None] * (CtL @ C_s)
-        gains.append(CtL)
-    P = torch.linalg.inv(info)
+        term = cov if kind == "state" else None
+        if term is None:
+            CtL = C_s.T * (1.0 / cov).unsqueeze(-2) if kind == "diag" else C_s.T @ cov  # (B, 8, n_y)
+            term = CtL @ C_s
+        info = info + w[:, None, None] * term
+        gains.append(cov if kind == "state" else CtL)
+        terms.append(w[:, None, None] * term)
+    P, failed = torch.linalg.inv_ex(info)
+    lost = lost | (failed != 0)
+    if bool(lost.any()):
+        P = torch.where(lost[:, None, None], _posterior_without_inverse(P_pred, terms), P)
     return 0.5 * (P + P.transpose(-1, -2)), gains
+
+
+def inverse(P: torch.Tensor) -> torch.Tensor:
+    """P⁻¹ row by row, with the pseudo-inverse for the rows LAPACK finds singular, so that one lost loop in a batch
+    (an unobserved unstable mode whose covariance has outgrown float64's precision) does not stop the others;
+    on every other row this is `torch.linalg.inv`, bit for bit."""
+    P_inv, failed = torch.linalg.inv_ex(P)
+    if bool((failed != 0).any()):
+        P_inv = torch.where((failed != 0)[..., None, None], torch.linalg.pinv(P, hermitian=True), P_inv)
+    return P_inv
+
+
+def _inexact_inverse(P: torch.Tensor, P_inv: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
+    """(B,) rows whose inverse is numerically lost: an unstable mode left unobserved for long (a lost loop) makes
+    Σ_t|t-1 so ill-conditioned that Σ⁻¹ is noise, and the information form then fails on some BLAS kernels and
+    not on others. A well-posed filter's residual is near 1e-15, so these rows are only the lost ones."""
+    eye = torch.eye(P.shape[-1], dtype=P.dtype)
+    return ~((P @ P_inv - eye).abs().amax((-1, -2)) <= tol)  # NaN counts as lost
+
+
+def _posterior_without_inverse(P_pred: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:
+    """(Σ⁻¹ + J)⁻¹ = (I + Σ J)⁻¹ Σ, J = Σ_s m_s C_sᵀ Λ_s C_s: the update without inverting Σ_t|t-1."""
+    J = sum(terms, torch.zeros_like(P_pred))
+    eye = torch.eye(P_pred.shape[-1], dtype=P_pred.dtype)
+    return torch.linalg.solve(eye + P_pred @ J, P_pred)
 
 
 def kf_update_cov(

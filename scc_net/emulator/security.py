@@ -87,10 +87,18 @@ def access_control(prefix: str, users: Iterable[str]) -> dict:
 
 
 def write_private(path: Path, text: str) -> None:
-    """Create `path` readable and writable by the user only (never briefly wider)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
+    """Create `path` readable and writable by the user only (never briefly wider), whole or not at all: it is
+    written beside and renamed into place, so a reader that sees the file (a `zenohd -c` started the moment the
+    launcher names it, a service reading its credentials) never reads it half-written."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def issue(run_id: str, services: Iterable[str], folder: Path) -> Credentials:

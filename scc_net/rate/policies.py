@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from scc_net.core.kalman import cholesky, kf_predict
+from scc_net.core.kalman import cholesky, inverse, kf_predict
 from scc_net.core.plant import lqr_control, mv
 from scc_net.core.policy import Fixed, PolicyObs, RatePolicy
 from scc_net.core.scenario import MAX_BITS, Scenario
@@ -143,13 +143,13 @@ class Greedy(RatePolicy):
                    for s, (_, _, silent, tr_S, lam) in enumerate(models)]
             return torch.stack(rec, -1).mean(-1)
         J = sum(J[r[:, s], torch.arange(r.shape[0])] for s, J in enumerate(models))
-        P = torch.linalg.inv(info0 + J)
+        P = inverse(info0 + J)
         loss = (self.omega * P).sum((-1, -2))
         if not self.lookahead:
             return loss
         # One slot ahead, the same grants again: what these bits are worth to the next slot's update too
         # (information about a vehicle that sensors mix with the controlled one pays off there).
-        P_next = torch.linalg.inv(torch.linalg.inv(self.m["F"] @ P @ self.m["F"].T + self.m["Q"]) + J)
+        P_next = inverse(inverse(self.m["F"] @ P @ self.m["F"].T + self.m["Q"]) + J)
         return 0.5 * (loss + (self.omega * P_next).sum((-1, -2)))
 
     def _information(self, H: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
@@ -169,7 +169,7 @@ class Greedy(RatePolicy):
         w = torch.where(obs.bad, torch.tensor(self.bad, dtype=torch.float64), torch.tensor(self.good, dtype=torch.float64))
         model = self._sensor_model if self.level == "L1" else self._code_information
         models = [model(s, w[:, s], x, P) for s in range(len(self.C))]
-        info0 = torch.linalg.inv(P)
+        info0 = inverse(P)
         B, S = obs.V.shape[0], len(self.C)
         r = torch.zeros(B, S, dtype=torch.int64)
         allowed = BudgetGuard.allowed(obs.V, self.budget, self.T)
