@@ -319,82 +319,23 @@ def summarize(c: Collected, seed: int, slots: int | None = None) -> dict:
 
 async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: bool, live, keys: Path,
                   external: list[str], zenohd: Path | None = None) -> dict:
+    """One run: the services checked, the router opened, the services started and in, the start command, the
+    slots collected, every service stopped, the metrics."""
     scn = spec.scn()
-    names = dataflow.node_names(scn.S, spec.record is not None)
-    if unknown := sorted(set(external) - set(names)):
-        raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
-    capacity.check(len(set(names) - set(external)), f"{scn.name} ({scn.S} sensors)")  # before anything starts
-    creds = security.issue(spec.run_id, names, keys)
-    if zenohd is None:
-        node = Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
-    else:  # the user's router enforces the run's rules; the launcher is one more of its clients
-        router, client = security.hand_over(creds, Path(f"{zenohd}.users"))
-        write_router_config(router, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
-        print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
-              f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
-        node = Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
+    names = _services(scn, spec.record is not None, external)
+    node = _open(spec, security.issue(spec.run_id, names, keys), listen, zenohd)
     col = collector(scn, spec.slots, spec.mode == "realtime", spec.record is not None)
     inbox = node.inbox("**")
     procs: dict[str, Service] = {}
     try:
-        log_dir = run_dir / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        spec_path = run_dir / "spec.json"
-        spec.save(spec_path)
-        env = {"PYTHONUNBUFFERED": "1"}
-        for name, cmd in commands(spec_path, scn.S, spec.record is not None, keys).items():
-            if name in external:  # started by the user, e.g. on another host (README: Several hosts)
-                print(f"scc-net: start {name}: {shlex.join(cmd)}", file=sys.stderr, flush=True)
-            else:
-                procs[name] = Service(cmd, log_dir / f"{name}.log", env)
-
-        async def watch_children() -> None:
-            """Every service stays until stop: one that exits before, with any code (0 too), fails the run."""
-            while True:
-                for name, p in procs.items():
-                    if p.poll() is not None:
-                        tail = (log_dir / f"{name}.log").read_text().strip().splitlines()[-5:]
-                        raise RuntimeError(f"service {name} exited with code {p.returncode} before the end of "
-                                           "the run:\n  " + "\n  ".join(tail))
-                await asyncio.sleep(0.2)
-
-        watcher = asyncio.create_task(watch_children())
-
-        async def ready() -> None:
-            await node.announce(names, timeout=READY_TIMEOUT)
-            await node.wait_ready(names, timeout=READY_TIMEOUT)
-
-        await _first(ready(), watcher)
+        logs = _start_services(spec, run_dir, scn.S, keys, external, procs)
+        watcher = asyncio.create_task(_watch(procs, logs))
+        await _first(_ready(node, names), watcher)
         shutil.rmtree(keys)  # every session is open: the credentials need not outlive start-up on disk
         t0 = time.time() + START_MARGIN
         node.put("ctl", wire.encode_json(0, {"cmd": "start", "t0": t0}))
         end = t0 + (spec.slots + 2) * spec.period + REALTIME_GRACE  # realtime: every service is done by then
-        bar = tqdm(total=spec.slots, desc=f"run {spec.run_id}", unit="slot", file=sys.stderr, leave=False,
-                   disable=not progress)
-
-        async def collect() -> None:
-            last = time.time()
-            newest: dict[str, int] = {}
-            while not col.complete():
-                if col.realtime and time.time() > end:
-                    return  # what is missing is from a late or absent service: silent, as the shim counts it
-                if not col.realtime and time.time() - last > STALL_TIMEOUT:
-                    raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no new message for "
-                                       f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}")
-                try:
-                    key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
-                except asyncio.TimeoutError:
-                    continue
-                if _news(newest, key, data):  # a reader asking again, and the copies it gets, are no progress
-                    last = time.time()
-                n = col.folded
-                _ingest(col, key, data)
-                if live is not None:
-                    live.on_message(key, data)
-                bar.update(col.folded - n)
-
-        await _first(collect(), watcher)
-        bar.close()
+        await _first(_collect(spec, col, inbox, live, end, progress), watcher)
         watcher.cancel()
     finally:
         for t in asyncio.all_tasks() - {asyncio.current_task()}:
@@ -402,6 +343,96 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
         node.put("ctl", wire.encode_json(0, {"cmd": "stop"}))
         _reap(procs)
         node.close()
+    return _report(spec, col, t0)
+
+
+def _services(scn: Scenario, record: bool, external: list[str]) -> list[str]:
+    """The run's services, once the machine is known to hold them: before anything starts."""
+    names = dataflow.node_names(scn.S, record)
+    if unknown := sorted(set(external) - set(names)):
+        raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
+    capacity.check(len(set(names) - set(external)), f"{scn.name} ({scn.S} sensors)")
+    return names
+
+
+def _open(spec: RunSpec, creds: security.Credentials, listen: list[str], zenohd: Path | None) -> Node:
+    """The launcher's session: the run's router, or, with `zenohd`, a client of the user's router, which then
+    enforces the run's rules from the configuration written for it."""
+    if zenohd is None:
+        return Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
+    router, client = security.hand_over(creds, Path(f"{zenohd}.users"))
+    write_router_config(router, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
+    print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
+          f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
+    return Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
+
+
+def _start_services(spec: RunSpec, run_dir: Path, n_sensors: int, keys: Path, external: list[str],
+                    procs: dict[str, Service]) -> Path:
+    """The run folder and spec, and every service the launcher starts, into `procs` as each starts (so that a
+    failure part-way stops those already running); the external ones' command lines printed. Returns the
+    services' log folder."""
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    spec_path = run_dir / "spec.json"
+    spec.save(spec_path)
+    for name, cmd in commands(spec_path, n_sensors, spec.record is not None, keys).items():
+        if name in external:  # started by the user, e.g. on another host (docs: several hosts)
+            print(f"scc-net: start {name}: {shlex.join(cmd)}", file=sys.stderr, flush=True)
+        else:
+            procs[name] = Service(cmd, logs / f"{name}.log", {"PYTHONUNBUFFERED": "1"})
+    return logs
+
+
+async def _watch(procs: dict[str, Service], logs: Path) -> None:
+    """Every service stays until stop: one that exits before, with any code (0 too), fails the run."""
+    while True:
+        for name, p in procs.items():
+            if p.poll() is not None:
+                tail = (logs / f"{name}.log").read_text().strip().splitlines()[-5:]
+                raise RuntimeError(f"service {name} exited with code {p.returncode} before the end of "
+                                   "the run:\n  " + "\n  ".join(tail))
+        await asyncio.sleep(0.2)
+
+
+async def _ready(node: Node, names: list[str]) -> None:
+    await node.announce(names, timeout=READY_TIMEOUT)
+    await node.wait_ready(names, timeout=READY_TIMEOUT)
+
+
+async def _collect(spec: RunSpec, col: Collected, inbox, live, end: float, progress: bool) -> None:
+    """Every message of the run into `col` (and the live view) until every slot is complete; realtime: until
+    `end`, after which what is missing counts as silent; lockstep: a run with no news for STALL_TIMEOUT is
+    stalled, and the error names what it waits on."""
+    bar = tqdm(total=spec.slots, desc=f"run {spec.run_id}", unit="slot", file=sys.stderr, leave=False,
+               disable=not progress)
+    last = time.time()
+    newest: dict[str, int] = {}
+    try:
+        while not col.complete():
+            if col.realtime and time.time() > end:
+                return  # what is missing is from a late or absent service: silent, as the shim counts it
+            if not col.realtime and time.time() - last > STALL_TIMEOUT:
+                raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no new message for "
+                                   f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}")
+            try:
+                key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
+            except asyncio.TimeoutError:
+                continue
+            if _news(newest, key, data):  # a reader asking again, and the copies it gets, are no progress
+                last = time.time()
+            n = col.folded
+            _ingest(col, key, data)
+            if live is not None:
+                live.on_message(key, data)
+            bar.update(col.folded - n)
+    finally:
+        bar.close()
+
+
+def _report(spec: RunSpec, col: Collected, t0: float) -> dict:
+    """The run's metrics: the simulator's (`summarize`), then what only a run of processes has: who stayed
+    silent or stalled, each service's counters, the slot rate and the slot-start jitter."""
     out = summarize(col, spec.seed)
     if silent := sorted((REPORTERS - set(col.stats)) | (col.services - set(col.health))):
         out["silent"] = silent  # realtime: still running at the end (hung); their counters are missing
