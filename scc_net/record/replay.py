@@ -177,131 +177,154 @@ def verify(rec: Source, exact: bool = False, rtol: float = RTOL) -> dict:
     missing), so only the slots in flight are held. Damage before the end of the file fails; a clean cut of
     its tail checks the complete slots before it.
     """
-    spec = _spec(rec)
-    scn = spec.scn()
-    S = scn.S
-    x0 = torch.as_tensor(initial_state(scn, spec.seed, 0)).unsqueeze(0)
-    fc = FusionCentre(scn, spec.scheme, x0, spec.models)
-    ctl = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
-    checks = _Checks(exact, rtol)
-    shim = _Shim(spec, scn, fc.sys.codecs, checks)
-    held: dict[int, dict[str, bytes]] = {}  # slot -> topic (link/rx/<s> by delivery slot) -> wire bytes
-    decoded: dict[tuple[int, int], Decoded] = {}  # (origin slot, sensor) -> what the fusion published
-    link_stats = None
-    checked = 0
-    x_des = scn.plant().x_des0(x0)
-    x_des_prev = x_des.clone()
-    ctl_x, ctl_u = x0.clone(), None  # what the controller controlled the last slot on, and with
-
-    applied = int(rec.metadata["run"].get("format", 1)) >= 2  # the plant says what it applied
-    base = {"plant/noise", "fusion/estimate", *(f"link/rx/{s}" for s in range(S)),
-            *(("plant/applied", "plant/truth") if applied else ("rate/grant", "controller/u"))}
-
-    sizes = Sizes.of(scn)
-    realtime = spec.mode == "realtime"
-    lag = VERIFY_LAG + (math.ceil(REPUBLISHED_WITHIN_S / spec.period) if realtime else 0)
-
-    def dec(by: dict[str, bytes], topic: str):
-        """The typed message of `topic` in a slot's record."""
-        return dataflow.message_type(topic).decode(by[topic], sizes)
-
-    def coasted(by: dict[str, bytes]) -> bool:
-        return applied and dec(by, "plant/truth").control_missed
-
-    def no_grant(by: dict[str, bytes]) -> bool:
-        return "fusion/inputs" in by and not dec(by, "fusion/inputs").body.get("grant", True)
-
-    def ready(by: dict[str, bytes]) -> bool:
-        """All of a slot's messages are in: a grant unless the fusion went without, and the control. A slot the
-        plant coasted waits for it too: the controller may still send it late, and what it did then (used an
-        estimate or predicted) is the next slots' starting point; one that never comes is checked VERIFY_LAG
-        slots on."""
-        return base <= by.keys() and ("rate/grant" in by or no_grant(by)) and "controller/u" in by
-
-    def check_slot(t: int, by: dict[str, bytes]) -> None:
-        nonlocal x_des, x_des_prev, ctl_x, ctl_u
-        missing = sorted(k for k in base if k not in by)
-        if missing:
-            checks.fail(f"slot {t}: no {', '.join(missing)} in the record")
-            return
-        if "rate/grant" in by:
-            r = dec(by, "rate/grant").r
-        elif no_grant(by):  # the fusion waited for it to the end of the next slot, then took r = 0
-            r = np.zeros(S, dtype=np.int64)
-        else:
-            checks.fail(f"slot {t}: no rate/grant in the record")
-            return
-        fc.begin(t, dec(by, "plant/noise").bad, r)
-        for s in range(S):
-            rx = dec(by, f"link/rx/{s}")
-            cw, status = rx.codeword, rx.status
-            if cw.slot != wire.NO_SLOT:
-                shim.check(s, cw, status)
-            got = fc.receive(s, cw, status)
-            if got is not None:
-                k, ok, y_hat = got
-                want = decoded.pop((k, s), None)
-                checks.same(f"slot {k}: sensor {s} decoded", (s, ok), None if want is None else (want.sensor, want.sent))
-                checks.close(f"slot {k}: ŷ of sensor {s}", y_hat, None if want is None else want.y_hat)
-        x_hat, P, flags = fc.estimate()
-        est = dec(by, "fusion/estimate")
-        checks.close(f"slot {t}: x̂", x_hat, est.x_hat)
-        checks.close(f"slot {t}: Σ", P.reshape(-1), est.Sigma.reshape(-1))
-        checks.same(f"slot {t}: sensors counted", flags.tolist(), est.counted.tolist())
-        u_ctl = None
-        if "controller/inputs" in by:  # no estimate in time: the controller predicted from what it had
-            ctl_x = kf_predict_mean(ctl_x, ctl_u, x_des_prev, ctl.m)
-        else:
-            ctl_x = torch.as_tensor(x_hat).unsqueeze(0)
-        if "controller/u" in by:
-            u_ctl = dec(by, "controller/u").u
-            checks.close(f"slot {t}: u", control_law(ctl, ctl_x, x_des)[0].numpy(), u_ctl)
-            ctl_u = torch.as_tensor(u_ctl).unsqueeze(0)
-        elif not coasted(by):
-            checks.fail(f"slot {t}: no controller/u in the record, and the plant did not coast")
-        u_act = u_ctl
-        if applied:  # the control as sent, or nothing where it missed the slot: copied, so exact
-            u_act = dec(by, "plant/applied").u
-            want = np.zeros(fc.n_u) if coasted(by) else u_ctl
-            checks.same(f"slot {t}: control the plant applied", u_act.tolist(), want.tolist())
-        fc.end(u_act)
-        x_des_prev, x_des = x_des, mv(ctl.m["A"], x_des)
-        shim.forget(t - fc.sys.D - 1)
-
-    topics = {*base, "rate/grant", "controller/u", "controller/inputs", "fusion/inputs", "plant/truth"}
-    newest = -1
+    v = _Verifier(rec, _Checks(exact, rtol))
     for r in rec:
-        slot = r.body.get("slot", -1)
-        if r.topic.startswith("link/rx/"):
-            shim.tally(r.raw)
-        elif r.topic == "link/stats":
-            link_stats = r.body.get("body", {}).get("sensors")
-        if not checked <= slot < spec.slots:
-            continue
-        if r.topic == "fusion/decoded":
-            decoded[(slot, r.body["sensor"])] = Decoded.decode(r.raw, sizes)
-        elif r.topic in ("rate/grant", "link/inputs") or r.topic.startswith(("sensor/", "link/ack/")):
-            shim.take(r.topic, slot, r.raw)
-        if r.topic in topics:
-            held.setdefault(slot, {})[r.topic] = r.raw
-            newest = max(newest, slot)
-        # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
-        # In realtime a slot waits the whole lag: a service back from a stop publishes again what its lapsed
-        # session lost, so a slot's `controller/inputs` (the controller predicted) can come after its control.
-        while checked in held and ((not realtime and ready(held[checked])) or newest - checked > lag):
-            check_slot(checked, held.pop(checked))
-            checked += 1
-    while checked < rec.complete_slots:  # the last slots, as far as the file is complete
-        check_slot(checked, held.pop(checked, {}))
-        checked += 1
-    if link_stats is not None and not rec.truncated:  # the shim's counters cover the whole run
-        shim.check_counters(link_stats)
-    return {"ok": not checks.n and checked > 0 and not rec.damaged, "slots_checked": checked,
+        v.take(r)
+    v.finish()
+    checks = v.checks
+    return {"ok": not checks.n and v.checked > 0 and not rec.damaged, "slots_checked": v.checked,
             "mismatches": checks.n, "first_mismatches": checks.first,
             "max_abs_diff": checks.max_abs, "max_rel_diff": checks.max_rel,
             "tolerance": "exact" if exact else f"|Δ| <= {rtol:g} (1 + |x|)",
             "damaged": rec.truncated if rec.damaged else None,
             "truncated": None if rec.damaged else rec.truncated}
+
+
+class _Verifier:
+    """`verify`'s replica of the run: the shim, the fusion centre and the controller, fed the record slot by slot."""
+
+    def __init__(self, rec: Source, checks: _Checks):
+        self.rec, self.checks = rec, checks
+        self.spec = spec = _spec(rec)
+        self.scn = scn = spec.scn()
+        x0 = torch.as_tensor(initial_state(scn, spec.seed, 0)).unsqueeze(0)
+        self.fc = FusionCentre(scn, spec.scheme, x0, spec.models)
+        self.ctl = System(scn, codecs=[], budget=0.0, control=spec.scheme != "no-control")
+        self.shim = _Shim(spec, scn, self.fc.sys.codecs, checks)
+        self.held: dict[int, dict[str, bytes]] = {}  # slot -> topic (link/rx/<s> by delivery slot) -> wire bytes
+        self.decoded: dict[tuple[int, int], Decoded] = {}  # (origin slot, sensor) -> what the fusion published
+        self.link_stats = None
+        self.checked, self.newest = 0, -1
+        self.x_des = scn.plant().x_des0(x0)
+        self.x_des_prev = self.x_des.clone()
+        self.ctl_x, self.ctl_u = x0.clone(), None  # what the controller controlled the last slot on, and with
+        self.applied = int(rec.metadata["run"].get("format", 1)) >= 2  # the plant says what it applied
+        self.base = {"plant/noise", "fusion/estimate", *(f"link/rx/{s}" for s in range(scn.S)),
+                     *(("plant/applied", "plant/truth") if self.applied else ("rate/grant", "controller/u"))}
+        self.topics = {*self.base, "rate/grant", "controller/u", "controller/inputs", "fusion/inputs", "plant/truth"}
+        self.sizes = Sizes.of(scn)
+        self.realtime = spec.mode == "realtime"
+        self.lag = VERIFY_LAG + (math.ceil(REPUBLISHED_WITHIN_S / spec.period) if self.realtime else 0)
+
+    def take(self, r) -> None:
+        """One record message; then every slot that is ready (or VERIFY_LAG behind the newest) is checked."""
+        slot = r.body.get("slot", -1)
+        if r.topic.startswith("link/rx/"):
+            self.shim.tally(r.raw)
+        elif r.topic == "link/stats":
+            self.link_stats = r.body.get("body", {}).get("sensors")
+        if not self.checked <= slot < self.spec.slots:
+            return
+        if r.topic == "fusion/decoded":
+            self.decoded[(slot, r.body["sensor"])] = Decoded.decode(r.raw, self.sizes)
+        elif r.topic in ("rate/grant", "link/inputs") or r.topic.startswith(("sensor/", "link/ack/")):
+            self.shim.take(r.topic, slot, r.raw)
+        if r.topic in self.topics:
+            self.held.setdefault(slot, {})[r.topic] = r.raw
+            self.newest = max(self.newest, slot)
+        # A slot's messages come from several publishers, in any order, but fusion's ŷ before its estimate.
+        # In realtime a slot waits the whole lag: a service back from a stop publishes again what its lapsed
+        # session lost, so a slot's `controller/inputs` (the controller predicted) can come after its control.
+        held = self.held
+        while self.checked in held and ((not self.realtime and self.ready(held[self.checked]))
+                                        or self.newest - self.checked > self.lag):
+            self.check_slot(self.checked, held.pop(self.checked))
+            self.checked += 1
+
+    def finish(self) -> None:
+        """The last slots, as far as the file is complete, and the shim's counters if they cover the whole run."""
+        while self.checked < self.rec.complete_slots:
+            self.check_slot(self.checked, self.held.pop(self.checked, {}))
+            self.checked += 1
+        if self.link_stats is not None and not self.rec.truncated:
+            self.shim.check_counters(self.link_stats)
+
+    def dec(self, by: dict[str, bytes], topic: str):
+        """The typed message of `topic` in a slot's record."""
+        return dataflow.message_type(topic).decode(by[topic], self.sizes)
+
+    def coasted(self, by: dict[str, bytes]) -> bool:
+        return self.applied and self.dec(by, "plant/truth").control_missed
+
+    def no_grant(self, by: dict[str, bytes]) -> bool:
+        return "fusion/inputs" in by and not self.dec(by, "fusion/inputs").body.get("grant", True)
+
+    def ready(self, by: dict[str, bytes]) -> bool:
+        """All of a slot's messages are in: a grant unless the fusion went without, and the control. A slot the
+        plant coasted waits for it too: the controller may still send it late, and what it did then (used an
+        estimate or predicted) is the next slots' starting point; one that never comes is checked VERIFY_LAG
+        slots on."""
+        return self.base <= by.keys() and ("rate/grant" in by or self.no_grant(by)) and "controller/u" in by
+
+    def check_slot(self, t: int, by: dict[str, bytes]) -> None:
+        if missing := sorted(k for k in self.base if k not in by):
+            self.checks.fail(f"slot {t}: no {', '.join(missing)} in the record")
+            return
+        if "rate/grant" in by:
+            r = self.dec(by, "rate/grant").r
+        elif self.no_grant(by):  # the fusion waited for it to the end of the next slot, then took r = 0
+            r = np.zeros(self.scn.S, dtype=np.int64)
+        else:
+            self.checks.fail(f"slot {t}: no rate/grant in the record")
+            return
+        x_hat = self._fuse(t, by, r)
+        self.fc.end(self._control(t, by, x_hat))
+        self.x_des_prev, self.x_des = self.x_des, mv(self.ctl.m["A"], self.x_des)
+        self.shim.forget(t - self.fc.sys.D - 1)
+
+    def _fuse(self, t: int, by: dict[str, bytes], r: np.ndarray) -> np.ndarray:
+        """The slot's deliveries through the shim's check and the fusion; its decodes and estimate compared."""
+        fc, checks = self.fc, self.checks
+        fc.begin(t, self.dec(by, "plant/noise").bad, r)
+        for s in range(self.scn.S):
+            rx = self.dec(by, f"link/rx/{s}")
+            cw, status = rx.codeword, rx.status
+            if cw.slot != wire.NO_SLOT:
+                self.shim.check(s, cw, status)
+            got = fc.receive(s, cw, status)
+            if got is not None:
+                k, ok, y_hat = got
+                want = self.decoded.pop((k, s), None)
+                checks.same(f"slot {k}: sensor {s} decoded", (s, ok), None if want is None else (want.sensor, want.sent))
+                checks.close(f"slot {k}: ŷ of sensor {s}", y_hat, None if want is None else want.y_hat)
+        x_hat, P, flags = fc.estimate()
+        est = self.dec(by, "fusion/estimate")
+        checks.close(f"slot {t}: x̂", x_hat, est.x_hat)
+        checks.close(f"slot {t}: Σ", P.reshape(-1), est.Sigma.reshape(-1))
+        checks.same(f"slot {t}: sensors counted", flags.tolist(), est.counted.tolist())
+        return x_hat
+
+    def _control(self, t: int, by: dict[str, bytes], x_hat: np.ndarray):
+        """The controller's control on what it had (the estimate, or its prediction when none came in time),
+        compared; returns the control the plant applied."""
+        checks = self.checks
+        if "controller/inputs" in by:  # no estimate in time: the controller predicted from what it had
+            self.ctl_x = kf_predict_mean(self.ctl_x, self.ctl_u, self.x_des_prev, self.ctl.m)
+        else:
+            self.ctl_x = torch.as_tensor(x_hat).unsqueeze(0)
+        u_ctl = None
+        if "controller/u" in by:
+            u_ctl = self.dec(by, "controller/u").u
+            checks.close(f"slot {t}: u", control_law(self.ctl, self.ctl_x, self.x_des)[0].numpy(), u_ctl)
+            self.ctl_u = torch.as_tensor(u_ctl).unsqueeze(0)
+        elif not self.coasted(by):
+            checks.fail(f"slot {t}: no controller/u in the record, and the plant did not coast")
+        if not self.applied:
+            return u_ctl
+        u_act = self.dec(by, "plant/applied").u  # the control as sent, or nothing where it missed the slot: exact
+        want = np.zeros(self.fc.n_u) if self.coasted(by) else u_ctl
+        checks.same(f"slot {t}: control the plant applied", u_act.tolist(), want.tolist())
+        return u_act
 
 
 def info(rec: Source) -> dict:

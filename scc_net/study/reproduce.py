@@ -122,92 +122,121 @@ def claims(res: dict) -> list[dict]:
     """Each paper claim and project target, checked against the measured rows: once for the paper's codecs
     (gru/ae) and once for the Kalman-aided ones (kgru/kae)."""
     bits = [r["bits_per_slot"] for r in res["rows"] if r["scheme"] == "gru-l1"]
+    out = [c for fam in FAMILIES for c in _family_claims(res, bits, fam)]
+    out += _classical_claims(res, bits) + _target_claims(res) + _bound_claims(res, bits)
+    return out + (_multi_claims(res["multi"]) if res.get("multi") else [])
+
+
+def _claim(claim: str, per_bits: list[bool], detail: str) -> dict:
+    return {"claim": claim, "holds": all(per_bits), "holds_at": f"{sum(per_bits)}/{len(per_bits)} rates",
+            "detail": detail}
+
+
+def _family_claims(res: dict, bits: list[float], fam: str) -> list[dict]:
+    """One family's recurrent codec against its feed-forward one, against every other code, and against uc."""
+    rec, ff, REC, FF = FAMILIES[fam]
     uc = next(r for r in res["rows"] if r["scheme"] == "uc")["lqr_cost"]
     out = []
+    for lv, m in LEVEL_METRIC.items():
+        ok = [_at(res, f"{rec}-{lv}", b)[m] < _at(res, f"{ff}-{lv}", b)[m] for b in bits]
+        out.append(_claim(f"[{fam}] {REC} beats {FF} at {lv.upper()} ({m})", ok, ", ".join(
+            f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)[m]:.4g} vs {_at(res, f'{ff}-{lv}', b)[m]:.4g}" for b in bits)))
+    for lv, m in LEVEL_METRIC.items():
+        ok, det = [], []
+        for b in bits:  # strictly: a tie with its own skip path is no gain
+            others = [s for s in RATED if s != f"{rec}-{lv}"]
+            best = min(others, key=lambda s: _at(res, s, b)[m])
+            mine = _at(res, f"{rec}-{lv}", b)[m]
+            ok.append(mine < _at(res, best, b)[m])
+            det.append(f"{b:.0f}b: best other {best} {_at(res, best, b)[m]:.5g}, {rec}-{lv} {mine:.5g}")
+        out.append(_claim(f"[{fam}] L{lv[1]} {REC} has the lowest {m} among compressed schemes", ok, "; ".join(det)))
+    gap = [(_at(res, f"{rec}-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
+    out.append(_claim(f"[{fam}] L3 {REC} LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
+                      f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
+                      ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap))))
+    for lv in ("l1", "l2"):
+        ok = [_at(res, f"{rec}-{lv}", b)["lqr_cost"] <= 2 * uc for b in bits]
+        out.append(_claim(f"[{fam}] {REC}-{lv.upper()} stable: LQR cost within 2x of uncompressed at every rate", ok,
+                          ", ".join(f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)['lqr_cost']:.4g}" for b in bits)))
+    return out
 
-    def add(claim: str, per_bits: list[bool], detail: str) -> None:
-        out.append({"claim": claim, "holds": all(per_bits), "holds_at": f"{sum(per_bits)}/{len(per_bits)} rates",
-                    "detail": detail})
 
-    for fam, (rec, ff, REC, FF) in FAMILIES.items():
-        for lv, m in LEVEL_METRIC.items():
-            ok = [_at(res, f"{rec}-{lv}", b)[m] < _at(res, f"{ff}-{lv}", b)[m] for b in bits]
-            add(f"[{fam}] {REC} beats {FF} at {lv.upper()} ({m})", ok, ", ".join(
-                f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)[m]:.4g} vs {_at(res, f'{ff}-{lv}', b)[m]:.4g}" for b in bits))
-        for lv, m in LEVEL_METRIC.items():
-            ok, det = [], []
-            for b in bits:  # strictly: a tie with its own skip path is no gain
-                others = [s for s in RATED if s != f"{rec}-{lv}"]
-                best = min(others, key=lambda s: _at(res, s, b)[m])
-                mine = _at(res, f"{rec}-{lv}", b)[m]
-                ok.append(mine < _at(res, best, b)[m])
-                det.append(f"{b:.0f}b: best other {best} {_at(res, best, b)[m]:.5g}, {rec}-{lv} {mine:.5g}")
-            add(f"[{fam}] L{lv[1]} {REC} has the lowest {m} among compressed schemes", ok, "; ".join(det))
-        gap = [(_at(res, f"{rec}-l3", b)["lqr_cost"] / uc - 1) * 100 for b in bits]
-        add(f"[{fam}] L3 {REC} LQR cost within 4.8% of uncompressed (paper)", [min(gap) <= 4.8],
-            f"best {min(gap):.1f}% (at {bits[int(np.argmin(gap))]:.0f} bits/slot); by rate " +
-            ", ".join(f"{b:.0f}b {g:.1f}%" for b, g in zip(bits, gap)))
-        for lv in ("l1", "l2"):
-            ok = [_at(res, f"{rec}-{lv}", b)["lqr_cost"] <= 2 * uc for b in bits]
-            add(f"[{fam}] {REC}-{lv.upper()} stable: LQR cost within 2x of uncompressed at every rate", ok,
-                ", ".join(f"{b:.0f}b: {_at(res, f'{rec}-{lv}', b)['lqr_cost']:.4g}" for b in bits))
-    single = load(SCENARIO)
+def _classical_claims(res: dict, bits: list[float]) -> list[dict]:
+    """Each level's own classical code is the best classical code there, and the Kalman-aided codecs never lose
+    to it (their floor)."""
+    single, out = load(SCENARIO), []
     for lv, m in LEVEL_METRIC.items():
         skip = skip_scheme(single, lv.upper())  # the level's own classical code
         best = [min(CODES, key=lambda s: _at(res, s, b)[m]) for b in bits]
-        add(f"[classical] the paper's levels as classical codes: {skip} has the lowest {m} of the classical codes",
-            [x == skip for x in best], ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best)))
+        out.append(_claim(f"[classical] the paper's levels as classical codes: {skip} has the lowest {m} of the "
+                          "classical codes", [x == skip for x in best],
+                          ", ".join(f"{b:.0f}b: {x} {_at(res, x, b)[m]:.5g}" for b, x in zip(bits, best))))
         for arch in ("kgru", "kae"):
             mine = [_at(res, f"{arch}-{lv}", b)[m] for b in bits]
-            add(f"Floor: {arch}-{lv} at or below its skip path {skip} on {m} at every rate",
-                [x <= _at(res, skip, b)[m] for x, b in zip(mine, bits)],
-                ", ".join(f"{b:.0f}b: {x:.5g} vs {_at(res, skip, b)[m]:.5g}" for x, b in zip(mine, bits)))
+            out.append(_claim(f"Floor: {arch}-{lv} at or below its skip path {skip} on {m} at every rate",
+                              [x <= _at(res, skip, b)[m] for x, b in zip(mine, bits)],
+                              ", ".join(f"{b:.0f}b: {x:.5g} vs {_at(res, skip, b)[m]:.5g}" for x, b in zip(mine, bits))))
+    return out
+
+
+def _target_claims(res: dict) -> list[dict]:
+    """kgru-l3 against the strongest classical code (sdp-dpcm) and against the bound."""
     ok, det = [], []
     for b in (3.0, 6.0, 18.0):
         k, sdp = _at(res, "kgru-l3", b), _at(res, "sdp-dpcm", b)
         ok.append(k["lqr_cost_excess"] <= sdp["lqr_cost_excess"])
         det.append(f"{b:.0f}b: {_pm(k['lqr_cost_excess'], k['lqr_cost_excess_sem'])} vs "
                    f"{_pm(sdp['lqr_cost_excess'], sdp['lqr_cost_excess_sem'])}")
-    add("Target: kgru-l3 paired excess at or below sdp-dpcm's at 3, 6, 18 bits/slot (the floor)", ok, ", ".join(det))
+    out = [_claim("Target: kgru-l3 paired excess at or below sdp-dpcm's at 3, 6, 18 bits/slot (the floor)", ok,
+                  ", ".join(det))]
     ok, det = [], []
     for b in (3.0, 6.0):
         btb = _at(res, "kgru-l3", b).get("bits_to_bound")
         ok.append(btb is not None and btb <= 0.5)
         det.append(f"{b:.0f}b: {'-' if btb is None else f'{btb:.1f}'} bits beyond the bound")
-    add("Target: kgru-l3 within 0.5 bit/slot of the bound at 3 and 6 bits/slot (the goal)", ok, ", ".join(det))
+    return out + [_claim("Target: kgru-l3 within 0.5 bit/slot of the bound at 3 and 6 bits/slot (the goal)", ok,
+                         ", ".join(det))]
+
+
+def _bound_claims(res: dict, bits: list[float]) -> list[dict]:
+    """The L3, L1 and L2 bounds lie below every codec: a check of the bounds as much as of the codecs."""
     good = res["bound"][0]
     lb = [float(np.interp(b, good["rates"], good["J_lb"])) for b in bits]
     worst = [min(_at(res, s, b)["lqr_cost"] for s in RATED) for b in bits]
-    add("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
-        ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))
+    out = [_claim("The bound (good regime) lies below every codec's cost at every rate", [w > j for w, j in zip(worst, lb)],
+                  ", ".join(f"{b:.0f}b: J_lb {j:.2f} < best {w:.2f}" for b, j, w in zip(bits, lb, worst)))]
     for lv, m, what in (("L1", "rec_mse", "The L1 bound"), ("L2", "est_mse", "The L2 bound (good regime)")):
         bd = res["level_bounds"][lv]
         lb = [float(np.interp(b, bd["rates"], bd["lb"])) for b in bits]
         best = [min(RATED, key=lambda s: _at(res, s, b)[m]) for b in bits]
-        add(f"{what} lies below every codec's {m} at every rate",
-            [_at(res, x, b)[m] > j for x, b, j in zip(best, bits, lb)],
-            ", ".join(f"{b:.0f}b: {j:.3f} < {x} {_at(res, x, b)[m]:.3f}" for b, j, x in zip(bits, lb, best)))
-    if res.get("multi"):
-        mrows = res["multi"]["rows"]
-        m_uc = next(r for r in mrows if r["scheme"] == "uc")["lqr_cost"]
-        at = lambda s, R: next(r for r in mrows if r["scheme"] == s and r["budget"] == R)  # noqa: E731
-        for lv in ("l1", "l2", "l3"):
-            ok = [at(f"kgru-{lv}", float(R))["lqr_cost"] <= 2 * m_uc for R in MULTI_BUDGETS]
-            add(f"[paper-multi] kgru-{lv} stable under equal: LQR cost within 2x of uncompressed at budgets "
-                f"{', '.join(map(str, MULTI_BUDGETS))}", ok,
-                ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))['lqr_cost']:.4g}" for R in MULTI_BUDGETS))
-        for lv in ("l1", "l2"):  # L3's floor is the target below
-            m = LEVEL_METRIC[lv]
-            ok = [at(f"kgru-{lv}", float(R))[m] <= at("dpcm", float(R))[m] for R in MULTI_BUDGETS]
-            add(f"[paper-multi] Floor: kgru-{lv} at or below its skip path dpcm on {m} at every budget "
-                "(each sensor's gate judges it alone, this the four together)", ok,
-                ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))[m]:.5g} vs {at('dpcm', float(R))[m]:.5g}"
-                          for R in MULTI_BUDGETS))
-        ok = [at("kgru-l3", float(R))["lqr_cost_excess"] <= at("dpcm", float(R))["lqr_cost_excess"]
-              for R in MULTI_BUDGETS]
-        add("[paper-multi] Target: kgru-l3 paired excess at or below dpcm's (its skip path)", ok, ", ".join(
-            f"R={R}: {at('kgru-l3', float(R))['lqr_cost_excess']:.3f} vs {at('dpcm', float(R))['lqr_cost_excess']:.3f}"
-            for R in MULTI_BUDGETS))
+        out.append(_claim(f"{what} lies below every codec's {m} at every rate",
+                          [_at(res, x, b)[m] > j for x, b, j in zip(best, bits, lb)],
+                          ", ".join(f"{b:.0f}b: {j:.3f} < {x} {_at(res, x, b)[m]:.3f}" for b, j, x in zip(bits, lb, best))))
+    return out
+
+
+def _multi_claims(multi: dict) -> list[dict]:
+    """paper-multi under equal: the Kalman-aided codecs stay stable and never lose to dpcm, their skip path."""
+    mrows = multi["rows"]
+    m_uc = next(r for r in mrows if r["scheme"] == "uc")["lqr_cost"]
+    at = lambda s, R: next(r for r in mrows if r["scheme"] == s and r["budget"] == R)  # noqa: E731
+    out = []
+    for lv in ("l1", "l2", "l3"):
+        ok = [at(f"kgru-{lv}", float(R))["lqr_cost"] <= 2 * m_uc for R in MULTI_BUDGETS]
+        out.append(_claim(f"[paper-multi] kgru-{lv} stable under equal: LQR cost within 2x of uncompressed at budgets "
+                          f"{', '.join(map(str, MULTI_BUDGETS))}", ok,
+                          ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))['lqr_cost']:.4g}" for R in MULTI_BUDGETS)))
+    for lv in ("l1", "l2"):  # L3's floor is the target below
+        m = LEVEL_METRIC[lv]
+        ok = [at(f"kgru-{lv}", float(R))[m] <= at("dpcm", float(R))[m] for R in MULTI_BUDGETS]
+        out.append(_claim(f"[paper-multi] Floor: kgru-{lv} at or below its skip path dpcm on {m} at every budget "
+                          "(each sensor's gate judges it alone, this the four together)", ok,
+                          ", ".join(f"R={R}: {at(f'kgru-{lv}', float(R))[m]:.5g} vs {at('dpcm', float(R))[m]:.5g}"
+                                    for R in MULTI_BUDGETS)))
+    ok = [at("kgru-l3", float(R))["lqr_cost_excess"] <= at("dpcm", float(R))["lqr_cost_excess"] for R in MULTI_BUDGETS]
+    out.append(_claim("[paper-multi] Target: kgru-l3 paired excess at or below dpcm's (its skip path)", ok, ", ".join(
+        f"R={R}: {at('kgru-l3', float(R))['lqr_cost_excess']:.3f} vs {at('dpcm', float(R))['lqr_cost_excess']:.3f}"
+        for R in MULTI_BUDGETS)))
     return out
 
 

@@ -153,72 +153,86 @@ def _paired(per: dict, a: tuple, b: tuple, metric: str) -> tuple[float, float]:
 def claims(res: dict, per: dict) -> list[dict]:
     """The paper's claims at R = 4 and the project's own targets, each held or not, with the numbers."""
     uc = _at(res, "uc", "uc", None)["lqr_cost"]
-    out = []
+    out = [c for tag in FAMILIES for c in _family_claims(res, per, uc, tag)]
+    return out + _budget_claims(res, uc)
 
-    def add(claim: str, holds: bool, detail: str) -> None:
-        out.append({"claim": claim, "holds": bool(holds), "detail": detail})
 
-    bad = _bad(res)
-    for tag, fam in FAMILIES.items():
-        sch = {lv: scheme for lv, (_, scheme) in fam.items()}
-        name = {lv: f"ppo-{lv.lower()}{suffix}" for lv, (suffix, _) in fam.items()}
-        ppo = {lv: _at(res, name[lv], sch[lv]) for lv in LEVELS}
-        J = {lv: ppo[lv]["lqr_cost"] for lv in LEVELS}
-        gap = (J["L3"] / uc - 1) * 100
-        add(f"[{tag}] R = 4: L3's LQR cost within 33% of uncompressed (paper 33.0%)", gap <= 33.0,
-            f"{name['L3']} {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%" + _diverged(J["L3"], uc))
-        for lv, paper in (("L1", 71.5), ("L2", 14.1)):
-            red = (1 - J["L3"] / J[lv]) * 100
-            stable = max(J["L3"], J[lv]) <= DIVERGED * uc  # comparing two diverged loops says nothing
-            add(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)",
-                stable and red >= paper, f"{name['L3']} {J['L3']:.4g} vs {name[lv]} {J[lv]:.4g}: "
-                f"{red:.1f}% below" + _diverged(max(J["L3"], J[lv]), uc))
-        share = {lv: np.array(ppo[lv]["alloc"]) for lv in LEVELS}  # (segments, S)
-        ctl = share["L3"][:, :2].sum() / max(share["L3"].sum(), 1e-12) * 100
-        add(f"[{tag}] L3 gives nearly all bits (>= 90%) to sensors 1-2 (paper 97%)", ctl >= 90,
-            f"{ctl:.1f}% of {name['L3']}'s bits go to sensors 1-2")
-        good = share["L2"][~bad].sum() / max(share["L2"].sum(), 1e-12) * 100
-        add(f"[{tag}] L2 favours sensors in the good state (> 50% of bits; paper 76%)", good > 50,
-            f"{good:.1f}% of {name['L2']}'s bits go to good-state sensors")
-        spread = {lv: float(share[lv].mean(0).std()) for lv in LEVELS}
-        add(f"[{tag}] L1 spreads bits most evenly across sensors (least std of the average per sensor)",
-            spread["L1"] < min(spread["L2"], spread["L3"]),
-            ", ".join(f"{lv} {v:.2f}" for lv, v in spread.items()) + " bits")
-        for lv, rival, metric in (("L3", "greedy-l3", "lqr_cost"), ("L2", "greedy-l2", "est_mse"),
-                                  ("L1", "equal", "rec_mse")):
-            clone = "bc" + name[lv][3:]
-            diffs = {R: _paired(per, (name[lv], sch[lv], R), (rival, sch[lv], R), metric) for R in res["budgets"]}
-            add(f"[{tag}] Target: {name[lv]} at or below {rival} on {metric} at every budget "
-                "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()),
-                "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
-            add(f"[{tag}] The deployed agent beats its teacher ({name[lv]} below {rival} on {metric} by more than "
-                "2 SEM at some budget: what PPO and the gate add to the classical allocator)",
-                any(m < -2 * e for m, e in diffs.values()),
-                "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in diffs.items()))
-            gain = {R: _paired(per, (name[lv], sch[lv], R), (clone, sch[lv], R), metric) for R in res["budgets"]}
-            add(f"[{tag}] The deployed agent beats its clone ({name[lv]}, PPO gated to its teacher where no gain "
-                f"was shown, below {clone} on {metric} by more than 2 SEM at some budget)",
-                any(m < -2 * e for m, e in gain.values()),
-                "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in gain.items()))
+def _claim(claim: str, holds: bool, detail: str) -> dict:
+    return {"claim": claim, "holds": bool(holds), "detail": detail}
+
+
+def _family_claims(res: dict, per: dict, uc: float, tag: str) -> list[dict]:
+    """One family of agents: the paper's cost claims at R = 4, its allocation claims, and each agent against
+    its teacher and its clone."""
+    fam, bad = FAMILIES[tag], _bad(res)
+    sch = {lv: scheme for lv, (_, scheme) in fam.items()}
+    name = {lv: f"ppo-{lv.lower()}{suffix}" for lv, (suffix, _) in fam.items()}
+    ppo = {lv: _at(res, name[lv], sch[lv]) for lv in LEVELS}
+    J = {lv: ppo[lv]["lqr_cost"] for lv in LEVELS}
+    gap = (J["L3"] / uc - 1) * 100
+    out = [_claim(f"[{tag}] R = 4: L3's LQR cost within 33% of uncompressed (paper 33.0%)", gap <= 33.0,
+                  f"{name['L3']} {J['L3']:.4g} vs uc {uc:.4g}: {gap:+.1f}%" + _diverged(J["L3"], uc))]
+    for lv, paper in (("L1", 71.5), ("L2", 14.1)):
+        red = (1 - J["L3"] / J[lv]) * 100
+        stable = max(J["L3"], J[lv]) <= DIVERGED * uc  # comparing two diverged loops says nothing
+        out.append(_claim(f"[{tag}] R = 4: L3's LQR cost at least {paper}% below {lv}'s (paper {paper}%)",
+                          stable and red >= paper, f"{name['L3']} {J['L3']:.4g} vs {name[lv]} {J[lv]:.4g}: "
+                          f"{red:.1f}% below" + _diverged(max(J["L3"], J[lv]), uc)))
+    share = {lv: np.array(ppo[lv]["alloc"]) for lv in LEVELS}  # (segments, S)
+    ctl = share["L3"][:, :2].sum() / max(share["L3"].sum(), 1e-12) * 100
+    out.append(_claim(f"[{tag}] L3 gives nearly all bits (>= 90%) to sensors 1-2 (paper 97%)", ctl >= 90,
+                      f"{ctl:.1f}% of {name['L3']}'s bits go to sensors 1-2"))
+    good = share["L2"][~bad].sum() / max(share["L2"].sum(), 1e-12) * 100
+    out.append(_claim(f"[{tag}] L2 favours sensors in the good state (> 50% of bits; paper 76%)", good > 50,
+                      f"{good:.1f}% of {name['L2']}'s bits go to good-state sensors"))
+    spread = {lv: float(share[lv].mean(0).std()) for lv in LEVELS}
+    out.append(_claim(f"[{tag}] L1 spreads bits most evenly across sensors (least std of the average per sensor)",
+                      spread["L1"] < min(spread["L2"], spread["L3"]),
+                      ", ".join(f"{lv} {v:.2f}" for lv, v in spread.items()) + " bits"))
+    for lv, rival, metric in (("L3", "greedy-l3", "lqr_cost"), ("L2", "greedy-l2", "est_mse"), ("L1", "equal", "rec_mse")):
+        out += _agent_claims(res, per, tag, name[lv], sch[lv], rival, metric)
+    return out
+
+
+def _agent_claims(res: dict, per: dict, tag: str, agent: str, scheme: str, rival: str, metric: str) -> list[dict]:
+    """A deployed agent never above its teacher, and (what PPO and the gate add) below teacher and clone somewhere."""
+    clone = "bc" + agent[3:]
+    diffs = {R: _paired(per, (agent, scheme, R), (rival, scheme, R), metric) for R in res["budgets"]}
+    gain = {R: _paired(per, (agent, scheme, R), (clone, scheme, R), metric) for R in res["budgets"]}
+    said = lambda d: "; ".join(f"R={R:g}: {m:+.3g} ± {e:.2g}" for R, (m, e) in d.items())  # noqa: E731
+    return [_claim(f"[{tag}] Target: {agent} at or below {rival} on {metric} at every budget "
+                   "(paired difference <= 2 SEM)", all(m <= 2 * e for m, e in diffs.values()), said(diffs)),
+            _claim(f"[{tag}] The deployed agent beats its teacher ({agent} below {rival} on {metric} by more than "
+                   "2 SEM at some budget: what PPO and the gate add to the classical allocator)",
+                   any(m < -2 * e for m, e in diffs.values()), said(diffs)),
+            _claim(f"[{tag}] The deployed agent beats its clone ({agent}, PPO gated to its teacher where no gain "
+                   f"was shown, below {clone} on {metric} by more than 2 SEM at some budget)",
+                   any(m < -2 * e for m, e in gain.values()), said(gain))]
+
+
+def _budget_claims(res: dict, uc: float) -> list[dict]:
+    """The project's targets over every policy: near uc at R = 4, nothing diverges at the lowest budget, every
+    budget met."""
     at4 = [r for r in res["rows"] if r["budget"] == TABLE_BUDGET]
     best = min(at4, key=lambda r: r["lqr_cost"])
     gap = (best["lqr_cost"] / uc - 1) * 100
-    add("Target: R = 4, the best policy with the best codec within 10% of uncompressed LQR cost", gap <= 10,
-        f"{best['policy']} + {best['scheme']}: {best['lqr_cost']:.4g} vs uc {uc:.4g}, {gap:+.1f}%"
-        + (f"; {best['bits_to_bound']:.1f} bits per slot from the bound" if best.get("bits_to_bound") else ""))
+    out = [_claim("Target: R = 4, the best policy with the best codec within 10% of uncompressed LQR cost", gap <= 10,
+                  f"{best['policy']} + {best['scheme']}: {best['lqr_cost']:.4g} vs uc {uc:.4g}, {gap:+.1f}%"
+                  + (f"; {best['bits_to_bound']:.1f} bits per slot from the bound" if best.get("bits_to_bound") else ""))]
     low = min(res["budgets"])
     for who, pick in (("shipped agent", lambda p: p.startswith(("ppo-", "bc-"))),
                       ("agent of today's recipe (ppo-*, bc-*, not the paper's ppo-scratch-*)",
                        lambda p: p.startswith(("ppo-", "bc-")) and "scratch" not in p)):
         rows = [r for r in res["rows"] if r["budget"] == low and pick(r["policy"])]
         worst = max(rows, key=lambda r: r["lqr_cost"])
-        add(f"Target: no {who} diverges at R = {low:g} (LQR cost under {DIVERGED}x uc)",
-            worst["lqr_cost"] <= DIVERGED * uc, f"worst: {worst['policy']} + {worst['scheme']} {worst['lqr_cost']:.4g}")
+        out.append(_claim(f"Target: no {who} diverges at R = {low:g} (LQR cost under {DIVERGED}x uc)",
+                          worst["lqr_cost"] <= DIVERGED * uc,
+                          f"worst: {worst['policy']} + {worst['scheme']} {worst['lqr_cost']:.4g}"))
     met = [r for r in res["rows"] if r["budget"] is not None]
-    add("Every policy meets its budget in every episode (bits per slot <= 1.01 R)",
-        all(r["budget_met"] for r in met),
-        f"{sum(r['budget_met'] for r in met)}/{len(met)} points; worst episode at "
-        f"{max(r['max_episode_bits_per_slot'] / r['budget'] for r in met):.4f} R")
+    out.append(_claim("Every policy meets its budget in every episode (bits per slot <= 1.01 R)",
+                      all(r["budget_met"] for r in met),
+                      f"{sum(r['budget_met'] for r in met)}/{len(met)} points; worst episode at "
+                      f"{max(r['max_episode_bits_per_slot'] / r['budget'] for r in met):.4f} R"))
     return out
 
 
