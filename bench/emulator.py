@@ -1,6 +1,7 @@
 """Emulator speed: lockstep slots per second against the Zenoh hop floor, and realtime jitter.
 
     python bench/emulator.py [--slots 300] [--rt-slots 100] [--json]
+    python bench/emulator.py --sensors 4,16,64,256 [--sensor-slots 40] [--json]
 
 1. Lockstep: `scc-net run` on paper-multi with dpcm (equal budget 4); slots per
    second of the plant's slot loop (process start-up excluded); the same with the
@@ -14,6 +15,14 @@
    Python cost on top of the transport.
 3. Realtime: `scc-net run --mode realtime` at dt = 0.1 s, slot-start lateness
    (median, p99) of the plant against its schedule.
+4. `--sensors`: the scale in sensors alone. For each S, the paper's two vehicles seen by S sensors
+   (n_y = 20, C drawn from c_seed, alternately on the controlled and the autonomous vehicle, N_z = 1), dpcm
+   under equal at one bit per sensor and slot, lockstep, no recorder: slots per second and milliseconds per
+   slot, start-up (command to slot 0), and the run's peak memory, the sum of its processes' PSS
+   (/proc/<pid>/smaps_rollup: pages the forked services share are split among them, not counted S times),
+   sampled every 0.2 s. Then the time per slot each sensor adds (least squares over the S given) and the
+   ratio of the largest S's slot time to the smallest's. A scene the machine cannot hold is refused by
+   `scc-net run` before start-up; its line is printed.
 Numbers, not assertions: nothing here fails on a slow machine.
 """
 from __future__ import annotations
@@ -115,16 +124,104 @@ def _run(args: list[str]) -> dict:
     return m
 
 
+def many_sensors(S: int, path: Path) -> Path:
+    """The paper's scene with S sensors, as a scenario file."""
+    sensors = "\n".join(f'    {{ c_seed = {s + 1}, n_y = 20, sees = "{("ctl", "unctl")[s % 2]}", n_z = 1 }},'
+                        for s in range(S))
+    path.write_text(f'name = "sensors-{S}"\ndescription = "the paper\'s vehicles, {S} sensors"\nslots = 500\n'
+                    f'dt = 0.1\nprocess_noise = 1.0\nsigma0 = 0.0001\nq_goal = 1.0\nr_goal = 1.0\n'
+                    f'sensors = [\n{sensors}\n]\n\n[initial]\nvelocity = "fixed"\nv_ctl = [1.0, 0.0]\n'
+                    f'v_unctl = [0.0, 1.0]\n\n[noise]\nmodel = "markov"\ngood = 1.0\nbad = 30.0\nstay = 0.9\n')
+    return path
+
+
+def _tree_pss_mib(root: int) -> float:
+    """Sum of PSS over `root` and its descendants, in MiB (processes gone meanwhile count 0)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d.name))
+    total, todo = 0.0, [root]
+    while todo:
+        pid = todo.pop()
+        todo += children.get(pid, [])
+        try:
+            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1]) / 1024
+        except OSError:
+            pass
+    return total
+
+
+def sensor_scale(counts: list[int], slots: int) -> list[dict]:
+    """One lockstep run per S (`many_sensors`), with its slot rate, start-up and peak PSS; or its refusal."""
+    rows = []
+    for S in counts:
+        with tempfile.TemporaryDirectory() as tmp:
+            scn = many_sensors(S, Path(tmp) / f"sensors-{S}.toml")
+            cmd = [sys.executable, "-m", "scc_net", "run", "--scenario", str(scn), "--scheme", "dpcm", "--budget",
+                   str(S), "--slots", str(slots), "--no-record", "--json", "--no-progress", "--out", tmp]
+            t0 = time.time()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            peak = 0.0
+            while proc.poll() is None:
+                peak = max(peak, _tree_pss_mib(proc.pid))
+                time.sleep(0.2)
+            out, err = proc.communicate()
+        if proc.returncode != 0:
+            line = next((ln for ln in err.strip().splitlines() if "error" in ln), "(no message)")
+            killed = " (a service killed: out of memory? see dmesg)" if "code -9" in line else ""
+            rows.append({"sensors": S, "refused": line + killed})
+            print(f"S = {S:4d}: {rows[-1]['refused']}", flush=True)
+            continue
+        m = json.loads(out)
+        rows.append({"sensors": S, "slots_per_s": m["slots_per_s"], "ms_per_slot": 1e3 / m["slots_per_s"],
+                     "startup_s": m["started_at"] - t0, "peak_pss_mib": peak})
+        r = rows[-1]
+        print(f"S = {S:4d}: {r['slots_per_s']:7.2f} slots/s, {r['ms_per_slot']:8.1f} ms per slot, start-up "
+              f"{r['startup_s']:5.1f} s, peak PSS {r['peak_pss_mib']:7.0f} MiB", flush=True)
+    return rows
+
+
+def _slope(rows: list[dict]) -> dict:
+    """Milliseconds per slot each sensor adds (least squares over the runs that ran), and largest S / smallest."""
+    ran = [r for r in rows if "ms_per_slot" in r]
+    if len(ran) < 2:
+        return {}
+    S = [r["sensors"] for r in ran]
+    ms = [r["ms_per_slot"] for r in ran]
+    mean_s, mean_ms = sum(S) / len(S), sum(ms) / len(ms)
+    slope = sum((a - mean_s) * (b - mean_ms) for a, b in zip(S, ms)) / sum((a - mean_s) ** 2 for a in S)
+    return {"ms_per_sensor_slot": slope, "ratio": ms[-1] / ms[0], "between": [S[0], S[-1]]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--slots", type=int, default=300, help="lockstep slots for the emulator and the floor")
     ap.add_argument("--rt-slots", type=int, default=100, help="realtime slots at dt = 0.1 s")
+    ap.add_argument("--sensors", metavar="S,S,...", help="only the scale in sensors (4 below), for these S")
+    ap.add_argument("--sensor-slots", type=int, default=40, help="lockstep slots of each --sensors run")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--role", nargs=6, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.role:
         role, run_id, endpoint, slots, S, keys = a.role
         asyncio.run(_role(role, run_id, endpoint, int(slots), int(S), keys))
+        return
+    if a.sensors:
+        rows = sensor_scale([int(x) for x in a.sensors.split(",")], a.sensor_slots)
+        fit = _slope(rows)
+        if a.json:
+            print(json.dumps({"rows": rows, **fit, "loadavg_1min": round(os.getloadavg()[0], 2)}))
+        elif fit:
+            print(f"each sensor adds {fit['ms_per_sensor_slot']:.2f} ms per slot; S = {fit['between'][1]} takes "
+                  f"{fit['ratio']:.1f}x the time per slot of S = {fit['between'][0]} "
+                  f"(1-minute load average {os.getloadavg()[0]:.2f})")
         return
     multi = ["--scenario", "paper-multi", "--budget", "4", "--slots", str(a.slots)]
     lock = _run([*multi, "--scheme", "dpcm"])
