@@ -203,3 +203,33 @@ def test_the_rate_env_takes_its_sizes_from_the_scene(name, n_x):
     obs, _ = env.reset(seed=0)
     obs, reward, *_ = env.step(np.ones((2, S), dtype=np.int64))
     assert obs.shape == (2, S + 3 + 3 * n_x) and np.isfinite(obs).all() and np.isfinite(reward).all()
+
+
+def test_many_sensors_are_checked_without_a_rows_by_rows_matrix():
+    """Every service parses the scene: the check that each unstable or marginal mode is seen must not build the
+    full U of the SVD of every sensor's stacked rows (4 000 x 4 000 here, 128 MB in each of 205 processes: the
+    machine's memory went at S = 192)."""
+    import tracemalloc
+
+    sensors = [{"c_seed": s + 1, "n_y": 20, "sees": ("ctl", "unctl")[s % 2], "n_z": 1} for s in range(200)]
+    doc = {"name": "many", "slots": 10, "sensors": sensors, "noise": {"model": "markov", "good": 1.0, "bad": 30.0}}
+    tracemalloc.start()
+    try:
+        scn = scenario.parse(doc)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert scn.S == 200 and peak < 20e6, peak
+
+
+@pytest.mark.parametrize("shape", [(40, 6), (3, 6), (6, 6)])
+def test_the_null_space_is_whole_for_tall_wide_and_square_matrices(shape):
+    from scc_net.core.scene import _null
+
+    g = np.random.default_rng(1)
+    rows, n = shape
+    M = g.standard_normal((rows, 3)) @ g.standard_normal((3, n))  # rank 3
+    V = _null(M)
+    assert V.shape == (n, n - 3)
+    np.testing.assert_allclose(M @ V, 0.0, atol=1e-9)
+    np.testing.assert_allclose(V.T @ V, np.eye(n - 3), atol=1e-9)

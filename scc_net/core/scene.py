@@ -130,8 +130,10 @@ def _unstable(A: np.ndarray) -> list[complex]:
 
 
 def _null(M: np.ndarray) -> np.ndarray:
-    """Columns spanning M's right null space (numerical rank, relative to M's size)."""
-    _, s, Vh = np.linalg.svd(M)
+    """Columns spanning M's right null space (numerical rank, relative to M's size). The full U of a tall M (every
+    sensor's rows stacked: 3 840 of them at S = 192) would be rows x rows, 118 MB in each service that parses the
+    scene; the thin SVD of a tall M has the whole V all the same."""
+    _, s, Vh = np.linalg.svd(M, full_matrices=M.shape[0] < M.shape[1])
     tol = 1e-9 * max(1.0, s[0] if s.size else 1.0)
     rank = int((s > tol).sum())
     return Vh[rank:].conj().T

@@ -36,7 +36,7 @@ from scc_net.emulator.service import RunSpec
 from scc_net.emulator.shim import Once
 from scc_net.core.sim import Rollout, metrics, slot_errors
 from scc_net.emulator.spawn import Service
-from scc_net.emulator.transport import ROOT, Node, write_router_config
+from scc_net.emulator.transport import LEASE_MS, ROOT, Node, write_router_config
 
 READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a while
 # Lockstep: seconds without any message before the run is declared stalled; below the services' own
@@ -358,13 +358,15 @@ def _services(scn: Scenario, record: bool, external: list[str]) -> list[str]:
 def _open(spec: RunSpec, creds: security.Credentials, listen: list[str], zenohd: Path | None) -> Node:
     """The launcher's session: the run's router, or, with `zenohd`, a client of the user's router, which then
     enforces the run's rules from the configuration written for it."""
-    if zenohd is None:
-        return Node(spec.run_id, "launcher", creds, listen=listen)  # first: a port in use leaves no run folder
+    lease = LEASE_MS[spec.mode]
+    if zenohd is None:  # first: a port in use leaves no run folder
+        return Node(spec.run_id, "launcher", creds, listen=listen, lease_ms=lease)
     router, client = security.hand_over(creds, Path(f"{zenohd}.users"))
-    write_router_config(router, f"{ROOT}/{spec.run_id}", spec.connect, zenohd)
+    write_router_config(router, f"{ROOT}/{spec.run_id}", spec.connect, zenohd, lease_ms=lease)
     print(f"scc-net: start the run's router within {ROUTER_WAIT_S} s: zenohd -c {zenohd} "
           f"(it reads {zenohd}.users)", file=sys.stderr, flush=True)
-    return Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000)
+    return Node(spec.run_id, "launcher", client, connect=spec.connect, connect_timeout_ms=ROUTER_WAIT_S * 1000,
+                lease_ms=lease)
 
 
 def _start_services(spec: RunSpec, run_dir: Path, n_sensors: int, keys: Path, external: list[str],

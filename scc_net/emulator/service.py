@@ -30,13 +30,13 @@ from scc_net.emulator.messages import Sizes
 from scc_net.core.rng import initial_state
 from scc_net.core.scenario import Scenario, parse
 from scc_net.emulator.security import Credentials, CredentialsError, load
-from scc_net.emulator.transport import Node
+from scc_net.emulator.transport import LEASE_MS, Node
 
 LOCKSTEP_TIMEOUT = 60.0  # seconds a lockstep service waits for one message before giving up
 # Seconds the launcher's token may be gone before we stop: a service resumed after a stop longer than the
 # lease loses its sessions, and Zenoh reconnects at once or after 1 s, 3 s (measured: 6 ms, 1.01 s).
 LAUNCHER_GRACE = 4.0
-# A message is lost only when a stopped process's session lapses (the 1 s lease) and is then gone for good: a
+# A message is lost only when a stopped process's session lapses (the 1 s realtime lease) and is then gone for good: a
 # reader that cannot go on without it asks its publisher again once it is this many seconds overdue.
 RESEND_AFTER = 1.0
 RESEND_EVERY = 0.25  # s between requests while it stays missing (the first may go out before a session is back)
@@ -44,7 +44,7 @@ NEED_POLL_S = 0.02  # how often a reader waiting for a needed message looks whet
 HISTORY_SLOTS = 36_000  # slots a publisher keeps to send again: an hour of the paper's 0.1 s slots
 MAX_RESEND = 4_096  # messages one request is answered with; a longer gap asks again from where it got to
 HEARTBEAT_S = 0.05  # a service's event loop ticks this often; a longer gap is time it was stopped or starved
-# A service stopped this long may come back to a lapsed session (the lease is 1 s): it publishes again what it
+# A service stopped this long may come back to a lapsed session (the realtime lease is 1 s): it publishes again what it
 # put since just before the stop, once its router is back and again after each of Zenoh's reconnect backoffs.
 LAPSE_S = 0.5
 PUT_AGAIN_AFTER = (0.1, 1.5, 3.5)  # s after its session is new: once its declarations are through, then past backoffs
@@ -373,7 +373,7 @@ async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, cred
                 log, standalone: bool = False) -> None:
     """announce -> wait for start -> body -> wait for stop; a stop (ctl or signal) ends any phase at once."""
     scn = spec.scn()
-    node = Node(spec.run_id, name, credentials, connect=connect)
+    node = Node(spec.run_id, name, credentials, connect=connect, lease_ms=LEASE_MS[spec.mode])
     ctx = Context(spec, scn, node, log, sensor)
     ctl = node.inbox("ctl")
     body = setup(ctx)

@@ -31,6 +31,11 @@ from scc_net.emulator.security import Credentials, write_private
 
 ROOT = "scc"
 CONNECT_TIMEOUT_MS = 30_000  # a client started before its router (replay's standalone services) keeps trying this long
+# How long a silent peer's session lives. Realtime: 1 s, so that a hung service's liveliness lapses in a second
+# (its slots count as missed, and a stopped one comes back to a rebuilt session). Lockstep waits for whoever is
+# slow anyway, and there a router starved of the CPU for over a second (S = 256 sensors on 2 cores, start-up)
+# would drop every session at once: Zenoh's own 10 s.
+LEASE_MS = {"realtime": 1_000, "lockstep": 10_000}
 # Seconds of its own publications a node can put again: a process stopped past the lease comes back to a
 # lapsed session, and what it publishes before Zenoh has reconnected (6 ms or 1 s later, measured) is lost.
 RECENT_S = 10.0
@@ -46,7 +51,8 @@ def _reason(e: Exception) -> str:
 
 
 def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
-                 multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
+                 multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
+                 lease_ms: int = LEASE_MS["realtime"]) -> zenoh.Config:
     """A router (the launcher's credentials) or a client session of the run under `prefix`."""
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"router"' if credentials.router else '"client"')
@@ -64,16 +70,16 @@ def zenoh_config(credentials: Credentials, prefix: str, listen: Iterable[str] = 
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    # A hung peer's liveliness token lapses after 1 s instead of 10 s.
-    cfg.insert_json5("transport/link/tx/lease", "1000")
+    cfg.insert_json5("transport/link/tx/lease", str(lease_ms))
     # Every sample carries its publisher's clock (HLC): the recorder's publish_time.
     cfg.insert_json5("timestamping/enabled", "true")
     return cfg
 
 
-def write_router_config(router: Credentials, prefix: str, listen: list[str], path: Path) -> None:
+def write_router_config(router: Credentials, prefix: str, listen: list[str], path: Path,
+                        lease_ms: int = LEASE_MS["realtime"]) -> None:
     """The very configuration the launcher would run the run's router with, for `zenohd -c path` (mode 0600)."""
-    write_private(path, str(zenoh_config(router, prefix, listen=listen)))
+    write_private(path, str(zenoh_config(router, prefix, listen=listen, lease_ms=lease_ms)))
 
 
 def _post(loop: asyncio.AbstractEventLoop, fn, *args) -> None:
@@ -90,13 +96,14 @@ class Node:
     """A service's session under scc/<run-id>/: publishers, asyncio inboxes, liveliness."""
 
     def __init__(self, run_id: str, name: str, credentials: Credentials, listen: Iterable[str] = (),
-                 connect: Iterable[str] = (), multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS):
+                 connect: Iterable[str] = (), multicast: bool = False, connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
+                 lease_ms: int = LEASE_MS["realtime"]):
         self.run_id, self.name = run_id, name
         self.prefix = f"{ROOT}/{run_id}"
         listen, connect = list(listen), list(connect)
         try:
             self.session = zenoh.open(zenoh_config(credentials, self.prefix, listen, connect, multicast,
-                                                   connect_timeout_ms))
+                                                   connect_timeout_ms, lease_ms))
         except zenoh.ZError as e:  # a port in use, a malformed endpoint: one line, not zenoh's traceback
             eps = ", ".join([f"listen {ep}" for ep in listen] + [f"connect {ep}" for ep in connect]) or "no endpoints"
             raise TransportError(f"{name}: cannot open a Zenoh session ({eps}): {_reason(e)}") from None
