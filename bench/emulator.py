@@ -20,7 +20,7 @@
    under equal at one bit per sensor and slot, lockstep, no recorder: slots per second and milliseconds per
    slot, start-up (command to slot 0), and the run's peak memory, the sum of its processes' PSS
    (/proc/<pid>/smaps_rollup: pages the forked services share are split among them, not counted S times),
-   sampled every 0.2 s. Then the time per slot each sensor adds (least squares over the S given) and the
+   sampled every second. Then the time per slot each sensor adds (least squares over the S given) and the
    ratio of the largest S's slot time to the smallest's. A scene the machine cannot hold is refused by
    `scc-net run` before start-up; its line is printed.
 Numbers, not assertions: nothing here fails on a slow machine.
@@ -169,9 +169,9 @@ def sensor_scale(counts: list[int], slots: int) -> list[dict]:
             t0 = time.time()
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             peak = 0.0
-            while proc.poll() is None:
+            while proc.poll() is None:  # once a second: reading 260 processes' smaps is itself a load
                 peak = max(peak, _tree_pss_mib(proc.pid))
-                time.sleep(0.2)
+                time.sleep(1.0)
             out, err = proc.communicate()
         if proc.returncode != 0:
             line = next((ln for ln in err.strip().splitlines() if "error" in ln), "(no message)")
