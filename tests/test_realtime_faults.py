@@ -2,8 +2,9 @@
 the recording verifies with the run's own metrics.
 
 The multi-process tests run bench/stall.py's run (paper-multi, dpcm, budget 8, 200 slots of 100 ms, seed 0)
-once fault-free and once per stopped service (SIGSTOP at slot 40 for 4 s, then SIGCONT): five realtime runs,
-staggered (`STAGGER_S`), about a minute.
+once fault-free and once per stopped service (SIGSTOP at slot 40 for 4 s, then SIGCONT): five realtime runs
+one after another, about 2.5 minutes. Not overlapped: on a slower CPU (an AMD EPYC of 2.45 GHz) a run's start-up
+takes longer than any stagger leaves it, and the fault-free run then counts tens of estimates late.
 
 What "comes back" means here, measured (bench/stall.py, bench/blackout.py): the estimation error over slots
 120..199 is within 1.2x of the fault-free run's (a fusion that skips the slots it missed desynchronises dpcm,
@@ -18,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -40,29 +40,14 @@ pytestmark = pytest.mark.realtime
 STALLED = ("fusion", "link", "sensor-0", "controller")
 
 
-# The five runs overlap, each started STAGGER_S after the one before: a run's start-up (about 3 s of CPU for
-# its services) and its fusion's catch-up after the stop (11 to 12 s after its launch) then never meet another
-# run's, and between those a realtime run needs about a tenth of the two cores. 51 s instead of 2 minutes.
-STAGGER_S = 7.0
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict:
     """name (None: fault-free) -> (the run's JSON, its recording, the slot the stop began at)."""
-    names = (None, *STALLED)
-    dirs = {name: tmp_path_factory.mktemp(name or "base") for name in names}
-
-    def one(k: int, name: str | None):
-        time.sleep(k * STAGGER_S)
-        return launch(dirs[name], name)
-
-    with ThreadPoolExecutor(len(names)) as pool:
-        done = {name: pool.submit(one, k, name) for k, name in enumerate(names)}
     out: dict = {}
-    for name, fut in done.items():
-        proc, at = fut.result()
-        assert proc.returncode == 0, (name, proc.stderr[-2000:])
-        m = json.loads(proc.stdout)
+    for name in (None, *STALLED):
+        done, at = launch(tmp_path_factory.mktemp(name or "base"), name)
+        assert done.returncode == 0, (name, done.stderr[-2000:])
+        m = json.loads(done.stdout)
         out[name] = (m, Path(m["recording"]), at)
     return out
 
