@@ -5,8 +5,9 @@ budgets and agents), each one's codewords_sha256 and LQR cost on 4 episodes of 6
 
 --save writes them as JSON; --against compares with such a file (from another commit, on the same
 machine: codewords of raw floats, uc's among them, differ in their last bits across BLAS kernels)
-and exits 1 on any difference. Before and after a change that must keep every codeword
-(issue 30: the scenes of objects), `--save` on the old tree and `--against` on the new.
+and exits 1 on any difference: the codewords compared exactly, the cost within a relative 1e-9. Before
+and after a change that must keep every codeword (issue 30: the scenes of objects), `--save` on the old
+tree and `--against` on the new.
 """
 from __future__ import annotations
 
@@ -40,6 +41,18 @@ def run(case: str) -> dict:
     return {"codewords_sha256": d["codewords_sha256"], "lqr_cost": d["lqr_cost"]}
 
 
+COST_RTOL = 1e-9  # the cost is a float: a change of the order of rounding leaves it within this
+
+
+def _compare(ref: dict | None, got: dict) -> str:
+    """'same  ' (the same codewords, the cost within COST_RTOL), or 'DIFF  ' with what differs."""
+    if ref is None or ref["codewords_sha256"] != got["codewords_sha256"]:
+        return "DIFF  "
+    if abs(ref["lqr_cost"] - got["lqr_cost"]) > COST_RTOL * abs(ref["lqr_cost"]):
+        return f"DIFF (cost was {ref['lqr_cost']:.6g})  "
+    return "same  "
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--save", type=Path, metavar="FILE")
@@ -49,8 +62,8 @@ def main() -> int:
     got, bad = {}, 0
     for case in CASES:
         got[case] = run(case)
-        same = "" if not ref else ("same  " if ref.get(case) == got[case] else "DIFF  ")
-        bad += same == "DIFF  "
+        same = "" if not ref else _compare(ref.get(case), got[case])
+        bad += same.startswith("DIFF")
         print(f"{same}{got[case]['codewords_sha256'][:16]}  {got[case]['lqr_cost']:10.4f}  {case}", flush=True)
     if a.save:
         a.save.write_text(json.dumps(got, indent=1) + "\n")

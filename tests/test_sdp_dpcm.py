@@ -3,6 +3,8 @@ estimate, batch invariance; sdp-dpcm at 6 bits per slot comes within 1 % of unco
 paper-single, sdp-dpcm-l2 codes directions over the whole state."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -48,7 +50,8 @@ def test_codeword_round_trip(single, r):
 
 
 def test_fusion_estimate_is_the_decoders_copy(single):
-    """One sensor: the fusion's Kalman update from (M, b) lands exactly on the decoder's x̌."""
+    """One sensor: the fusion's estimate is the decoder's x̌, bit for bit (so the plant gets the control both
+    ends of the code predict with)."""
     scn, codec = single
     sys_ = System(scn, [codec], budget=6.0)
     tapes = draw_tapes(scn, 3, 2, 30)
@@ -59,7 +62,16 @@ def test_fusion_estimate_is_the_decoders_copy(single):
         x_pred_dec = st.dec[0][0]  # the decoder's next prior: F x̌ + G u + H x_des
         fusion_pred = (sys_.m["F"] @ out.x_hat.unsqueeze(-1)).squeeze(-1) + (sys_.m["G"] @ out.u.unsqueeze(-1)).squeeze(
             -1) + (sys_.m["H"] @ out.x_des.unsqueeze(-1)).squeeze(-1)
-        assert torch.allclose(x_pred_dec, fusion_pred, atol=1e-8)
+        assert torch.equal(x_pred_dec, fusion_pred)
+
+
+def test_one_sensor_on_the_whole_cart_pole_holds_it_at_4_bits():
+    """With the fusion's own rounding of x̌, the two drifted apart on the unstable plant (1e-16 at slot 5, 0.4
+    at slot 350) and every one of these episodes was lost; uc's cost is 0.097."""
+    scn = load(Path(__file__).parents[1] / "docs" / "scenes" / "cartpole-one-sensor.toml")
+    sys_ = System(scn, [make_codec("sdp-dpcm", scn, 0)], budget=4.0)
+    ro = rollout(sys_, Fixed(4, 1), draw_tapes(scn, 0, 8, scn.slots), scn.slots, hash_codewords=False)
+    assert float(ro.cost.max()) < 0.2, ro.cost
 
 
 def test_within_one_percent_of_uncompressed_at_6_bits():

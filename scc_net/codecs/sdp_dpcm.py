@@ -17,8 +17,9 @@ sensor it *is* the applied control. The decoder hands the fusion the information
 carries about x in state space, (M, b) with M = Σ̌⁻¹ − Σ⁻⁻¹ and b = Σ̌⁻¹x̌ − Σ⁻⁻¹x̌_t|t-1
 (see `Decoded.state_info`), so that the fusion's update reproduces x̌ and its covariance
 (Σ = Cov(x̂ | codewords) + the sensor filter's own error). With several sensors each decoder
-reports its own increment and the fusion adds them: exact for one sensor, an approximation
-(correlated increments counted as independent) for several.
+reports its own increment and the fusion adds them: exact for one sensor (where the fusion takes x̌ itself,
+`Decoded.estimate`, not its rounding of it), an approximation (correlated increments counted as independent)
+for several.
 
 Which states are coded, by `level`: at L3 (`sdp-dpcm`) those of the controlled objects the sensor
 sees (weighted by Θ), or if it sees none, those of the objects it sees (weighted by I), the others only
@@ -280,7 +281,7 @@ class SDPDPCM(BitRowWire, PredictiveCodec):
         x_p, _, _, x_des = shared
         x_c = x_p + (p.Kz @ (p.s * c_hat).unsqueeze(-1)).squeeze(-1)
         b = mv(p.info_post, x_c) - mv(p.info_prior, x_p)
-        out = Decoded(mv(self.C, x_c), p.w_hat, state_info=(p.M, b))
+        out = Decoded(mv(self.C, x_c), p.w_hat, state_info=(p.M, b), estimate=x_c)
         u = lqr_control(x_c, x_des, self.m)
         m = self.m
         x_next = mv(m["F"], x_c) + mv(m["G"], u) + mv(m["H"], x_des)

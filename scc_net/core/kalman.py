@@ -33,6 +33,9 @@ class Decoded(NamedTuple):
     # (B,) bool: a coefficient fell in an outer cell of its quantizer, so the value may lie far beyond what was
     # reconstructed (the scenario's `zoom` acts on it); None: the codec does not say.
     overload: torch.Tensor | None = None
+    # (B, n_x): the decoder's own estimate of x after this codeword, for decoders that track the fusion's estimate
+    # (sdp-dpcm). With one sensor the fusion takes it as its own (`kf_update_mean`).
+    estimate: torch.Tensor | None = None
 
 
 def kf_predict_cov(P: torch.Tensor, m: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -132,7 +135,14 @@ def kf_update_mean(
             continue
         innov = d.y_hat - mv(C_s, x_pred)
         grad = grad + w[:, None] * (g @ innov.unsqueeze(-1)).squeeze(-1)
-    return x_pred + (P @ grad.unsqueeze(-1)).squeeze(-1)
+    x = x_pred + (P @ grad.unsqueeze(-1)).squeeze(-1)
+    if len(meas) == 1 and meas[0].estimate is not None:
+        # One sensor whose decoder tracks this estimate: the update above equals its estimate in exact arithmetic
+        # only. Both ends of the codec predict with the control of their own estimate, the plant gets the
+        # control of this one, and on an unstable plant their rounding difference grows with every slot (the
+        # cart-pole: 1e-16 at slot 5, 0.4 at slot 350, then the loop is lost): so this estimate is the decoder's.
+        x = torch.where(sent[0][:, None], meas[0].estimate, x)
+    return x
 
 
 def kf_update(
