@@ -194,7 +194,7 @@ def test_a_lockstep_stall_names_the_service_waited_on(capsys, monkeypatch, tmp_p
     monkeypatch.setattr(emulator, "STALL_TIMEOUT", 3.0, raising=False)
     rc = main(["run", *SINGLE, "--slots", "5", "--fault", "0=slow:30", "--out", str(tmp_path), "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2 and "run stalled at slot 0 of 5" in err and "waiting for sensor-0" in err, err
+    assert rc == 2 and "run stalled at slot 0 of 5" in err and "waiting for sensor-0 (slot 0)" in err, err
 
 
 def _collected_slot(skip: str) -> emulator.Collected:
@@ -216,6 +216,12 @@ def _collected_slot(skip: str) -> emulator.Collected:
                                       ("sensor/1", "sensor-1"), ("link/rx/0", "link"), ("nothing", "fusion")])
 def test_a_stall_is_put_on_the_first_missing_message_of_the_slot(skip, who):
     assert _collected_slot(skip).waiting_on() == who
+
+
+def test_a_stall_on_the_link_names_the_sensors_whose_codewords_it_holds():
+    assert _collected_slot("link/rx/0").missing() == ("link", "slot 0, the codeword of sensor 0")
+    assert _collected_slot("link").missing() == ("link", "slot 0, the codewords of sensors 0, 1")
+    assert emulator._span(list(range(3, 15))) == "3, 4, 5, 6, ... (12 of them)"
 
 
 # ---------------------------------------------------------------- item 3: a grant that comes after its codewords

@@ -81,6 +81,12 @@ class _Slot:
     u: bool = False
 
 
+def _span(ks: list[int]) -> str:
+    """Sensor indices for a message: "3", "3, 17" or, for more than four, "3, 17, ... (12 of them)"."""
+    shown = ", ".join(map(str, ks[:4]))
+    return shown if len(ks) <= 4 else f"{shown}, ... ({len(ks)} of them)"
+
+
 @dataclass
 class Collected:
     """What the launcher hears, reduced as it arrives to the running sums the metrics need.
@@ -151,6 +157,12 @@ class Collected:
 
     def waiting_on(self) -> str:
         """The service a stalled run waits on: the first piece missing, in the order a slot's messages are made."""
+        return self.missing()[0]
+
+    def missing(self) -> tuple[str, str]:
+        """(the service a stalled run waits on, what of its output is missing): for the link, which sensors'
+        codewords of the slot it has not passed on (though the sensors' were seen), to tell a link stuck on one
+        sensor's message from a link stuck as a whole."""
         for t in range(self.folded, self.slots):
             p = self.pending.get(t, _Slot())
             order = [("plant", len(p.obs) == self.S), ("rate_agent", p.grant),
@@ -158,8 +170,12 @@ class Collected:
                      ("fusion", p.x_hat is not None), ("controller", p.u), ("plant", p.truth is not None)]
             for who, there in order:
                 if not there:
-                    return who
-        return ", ".join(sorted(self.reporters - set(self.stats)))
+                    if who != "link":
+                        return who, f"slot {t}"
+                    held = [s for s in range(self.S) if s not in p.rx]
+                    many = "s" * (len(held) > 1)
+                    return who, f"slot {t}, the codeword{many} of sensor{many} {_span(held)}"
+        return ", ".join(sorted(self.reporters - set(self.stats))), "its report"
 
     def _fold(self) -> None:
         """Add the oldest pending slot to the sums, as the simulator does; missing pieces count as nothing."""
@@ -415,8 +431,9 @@ async def _collect(spec: RunSpec, col: Collected, inbox, live, end: float, progr
             if col.realtime and time.time() > end:
                 return  # what is missing is from a late or absent service: silent, as the shim counts it
             if not col.realtime and time.time() - last > STALL_TIMEOUT:
+                who, what = col.missing()
                 raise TimeoutError(f"run stalled at slot {col.folded} of {spec.slots}: no new message for "
-                                   f"{STALL_TIMEOUT:.0f} s, waiting for {col.waiting_on()}")
+                                   f"{STALL_TIMEOUT:.0f} s, waiting for {who} ({what})")
             try:
                 key, data, _, _ = await asyncio.wait_for(inbox.get(), 1.0)
             except asyncio.TimeoutError:
