@@ -177,3 +177,36 @@ def test_a_link_message_sent_again_is_counted_once_in_the_run_and_in_verify():
         emulator._ingest(c, "scc/run/link/rx/0", rx[t])
     assert c.rx_counted.below == [4]
     assert emulator.summarize(c, 0)["bits_per_slot"] == pytest.approx(3.0)
+
+
+def test_a_service_back_from_a_stop_puts_again_only_if_its_session_lapsed(monkeypatch):
+    """Back from a stop, a service whose session was renewed meanwhile publishes again what it put since just
+    before it; one whose session held lost nothing and publishes nothing again (at 128 sensors on two cores
+    every service was starved past LAPSE_S often, and their copies kept a lockstep run from progressing)."""
+    from scc_net.emulator import service
+
+    monkeypatch.setattr(service, "LAUNCHER_GRACE", 0.2)
+    monkeypatch.setattr(service, "PUT_AGAIN_AFTER", (0.0, 0.01))
+
+    class Node:
+        def __init__(self, opened_at: float):
+            self.opened_at, self.calls = opened_at, []
+
+        def put_again(self, since: float) -> int:
+            self.calls.append(since)
+            return 3
+
+    t = time.time()
+    held, renewed = Node(t - 60), Node(t - 60)
+    health = service.Health(held), service.Health(renewed)
+
+    async def stop_ends() -> None:
+        async def reconnect() -> None:
+            await asyncio.sleep(0.05)
+            renewed.opened_at = time.time()
+
+        await asyncio.gather(health[0]._publish_again(t - 1), health[1]._publish_again(t - 1), reconnect())
+
+    asyncio.run(stop_ends())
+    assert held.calls == [] and health[0].put_again == 0
+    assert renewed.calls == [t - 1, t - 1] and health[1].put_again == 6

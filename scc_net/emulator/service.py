@@ -312,11 +312,15 @@ class Health:
 
     async def _publish_again(self, since: float) -> None:
         """What this service published since `since` (just before its stop), again, once its session is new (a
-        transport opened after it came back; a session that did not lapse gets none, and it goes after
-        LAUNCHER_GRACE), and again after Zenoh's reconnect backoffs: readers drop copies."""
+        transport opened since then), and again after Zenoh's reconnect backoffs: readers drop copies. A
+        session that did not lapse lost nothing and gets none: 128 sensors starved of two cores for half a
+        second at a time, each putting its last seconds again, kept a lockstep run busy with copies until it
+        stalled."""
         back = time.time()
-        while self.node.opened_at < back and time.time() - back < LAUNCHER_GRACE:
+        while self.node.opened_at < since and time.time() - back < LAUNCHER_GRACE:
             await asyncio.sleep(0.01)
+        if self.node.opened_at < since:
+            return
         new = time.time()
         for after in PUT_AGAIN_AFTER:
             await asyncio.sleep(max(0.0, new + after - time.time()))
