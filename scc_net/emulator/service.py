@@ -317,10 +317,10 @@ class Health:
         second at a time, each putting its last seconds again, kept a lockstep run busy with copies until it
         stalled."""
         back = time.time()
-        while self.node.opened_at < since and time.time() - back < LAUNCHER_GRACE:
+        while self.node.opened_at < since:
+            if time.time() - back >= LAUNCHER_GRACE:
+                return
             await asyncio.sleep(0.01)
-        if self.node.opened_at < since:
-            return
         new = time.time()
         for after in PUT_AGAIN_AFTER:
             await asyncio.sleep(max(0.0, new + after - time.time()))
