@@ -233,3 +233,15 @@ def test_the_null_space_is_whole_for_tall_wide_and_square_matrices(shape):
     assert V.shape == (n, n - 3)
     np.testing.assert_allclose(M @ V, 0.0, atol=1e-9)
     np.testing.assert_allclose(V.T @ V, np.eye(n - 3), atol=1e-9)
+
+
+def test_a_codec_sees_the_controlled_object_wherever_it_sits_in_the_scene():
+    """L3 training skips a sensor that sees no controlled state: found from the plant's controlled states, not from
+    the paper's first four columns (an autonomous walker first, the cart after it)."""
+    from scc_net.study.losses import sees_controlled, training_scenario
+
+    walker = {"name": "walker", "controlled": False, "dynamics": "integrator", "policy": "none"}
+    sensors = [{"C": [[1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], "n_z": 1},  # the walker
+               {"C": [[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]], "n_z": 1}]  # cart, pole
+    scn = scenario.parse(_doc([walker, OBJ], sensors))
+    assert [sees_controlled(training_scenario(scn, s)) for s in (0, 1)] == [False, True]

@@ -314,7 +314,7 @@ def test_a_training_chain_is_a_task_of_the_executor_and_is_not_run_again(tmp_pat
     from scc_net.study import shipped
 
     cmd = ["train", "codec", "--scenario", "paper-single", "--sensor", "0", "--arch", "gru", "--level", "L1",
-           "--steps", "2", "--batch", "8", "--slots", "30", "--seed", "1"]
+           "--steps", "2", "--batch", "8", "--slots", "30", "--heldout", "6", "--seed", "1"]
     monkeypatch.setattr(shipped, "chains", lambda which="all": [[cmd]])
     ex = LocalPool(1)
     shipped.run_chains(tmp_path, "all", ex, progress=False)

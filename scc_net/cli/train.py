@@ -96,6 +96,9 @@ def add_codec_parser(tr_sub) -> None:
                     help="kgru/kae: paired episodes per rate of the gate that switches the corrections on where "
                          "they beat the skip path by 2 standard errors, of a seed of its own (default: %(default)s)")
     tc.add_argument("--eval-every", type=int, default=d["eval_every"], metavar="N", help="held-out evaluation + checkpoint period")
+    tc.add_argument("--heldout", type=int, default=d["heldout"], metavar="E",
+                    help="held-out full-length episodes, r = 1..6 in turn, that pick the shipped weights and fill the "
+                         "card's heldout_eval (default: %(default)s)")
     tc.add_argument("--init", default=d["init"], metavar="auto|none|kae|PATH",
                     help="initial weights: auto = for gru/ae the level below's checkpoint of the same arch in --out "
                          "if there is one (L2 from L1, L3 from L2), for kgru/kae the skip path alone; none = random "
@@ -180,7 +183,7 @@ def cmd_train_codec(args: argparse.Namespace, argv: list[str]) -> int:
         torch.set_num_threads(1)  # small nets: threads cost more than they give
     cfg = TrainConfig(scenario=args.scenario, sensor=args.sensor, arch=args.arch, level=args.level, size=args.size,
                       steps=args.steps, seed=args.seed, batch=args.batch, slots=args.slots, lr=args.lr,
-                      eval_every=args.eval_every, init=args.init, data=args.data,
+                      eval_every=args.eval_every, heldout=args.heldout, init=args.init, data=args.data,
                       burn_in=args.burn_in, base=args.base, share=args.share, gate_episodes=args.gate_episodes,
                       memory=args.memory,
                       rates=None if args.rates is None else float_list(args.rates, "--rates"))

@@ -227,7 +227,8 @@ def level_loss(level: str, codec: Codec, scn: Scenario, data: Trajectories | Non
 
 
 def sees_controlled(scn: Scenario) -> bool:
-    return bool(np.any(scn.sensors[0].C[:, :4] != 0))
+    """Whether the one sensor of `scn` sees a controlled state (else its codec cannot move the LQR cost)."""
+    return bool(np.any(scn.sensors[0].C[:, scn.plant().ctl] != 0))
 
 
 def by_rate(codec: Codec, scn: Scenario, episodes: int, seed: int = CODEC_HELDOUT_SEED) -> dict[str, dict[str, float]]:
