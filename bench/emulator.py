@@ -1,7 +1,7 @@
 """Emulator speed: lockstep slots per second against the Zenoh hop floor, and realtime jitter.
 
     python bench/emulator.py [--slots 300] [--rt-slots 100] [--json]
-    python bench/emulator.py --sensors 4,16,64,256 [--sensor-slots 40] [--json]
+    python bench/emulator.py --sensors 4,16,64,256 [--sensor-slots 40] [--per-process K] [--realtime] [--json]
 
 1. Lockstep: `scc-net run` on paper-multi with dpcm (equal budget 4); slots per
    second of the plant's slot loop (process start-up excluded); the same with the
@@ -22,7 +22,9 @@
    (/proc/<pid>/smaps_rollup: pages the forked services share are split among them, not counted S times),
    sampled every second. Then the time per slot each sensor adds (least squares over the S given) and the
    ratio of the largest S's slot time to the smallest's. A scene the machine cannot hold is refused by
-   `scc-net run` before start-up; its line is printed.
+   `scc-net run` before start-up; its line is printed. `--per-process K` hosts K sensors to a process (default:
+   `scc-net run`'s, from S and the cores); `--realtime` runs each S at dt = 0.1 s instead and prints the
+   sensor deadlines missed (the shim's count over S x slots) and the plant's slot-start lateness.
 Numbers, not assertions: nothing here fails on a slow machine.
 """
 from __future__ import annotations
@@ -158,14 +160,17 @@ def _tree_pss_mib(root: int) -> float:
     return total
 
 
-def sensor_scale(counts: list[int], slots: int) -> list[dict]:
-    """One lockstep run per S (`many_sensors`), with its slot rate, start-up and peak PSS; or its refusal."""
+def sensor_scale(counts: list[int], slots: int, per_process: int | None = None, realtime: bool = False) -> list[dict]:
+    """One run per S (`many_sensors`), with its slot rate, start-up and peak PSS (realtime: its deadline misses
+    and lateness instead of the rate); or its refusal."""
     rows = []
     for S in counts:
         with tempfile.TemporaryDirectory() as tmp:
             scn = many_sensors(S, Path(tmp) / f"sensors-{S}.toml")
             cmd = [sys.executable, "-m", "scc_net", "run", "--scenario", str(scn), "--scheme", "dpcm", "--budget",
-                   str(S), "--slots", str(slots), "--no-record", "--json", "--no-progress", "--out", tmp]
+                   str(S), "--slots", str(slots), "--no-record", "--json", "--no-progress", "--out", tmp,
+                   "--mode", "realtime" if realtime else "lockstep"]
+            cmd += ["--sensors-per-process", str(per_process)] if per_process else []
             t0 = time.time()
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             peak = 0.0
@@ -183,6 +188,14 @@ def sensor_scale(counts: list[int], slots: int) -> list[dict]:
         rows.append({"sensors": S, "slots_per_s": m["slots_per_s"], "ms_per_slot": 1e3 / m["slots_per_s"],
                      "startup_s": m["started_at"] - t0, "peak_pss_mib": peak})
         r = rows[-1]
+        if realtime:
+            r["deadline_misses"] = sum(c["deadline_misses"] for c in m["shim"])
+            r["deadlines"] = S * slots
+            r["lateness_ms"] = m["slot_start_jitter_ms"]
+            print(f"S = {S:4d}: {r['deadline_misses']} of {r['deadlines']} sensor deadlines missed "
+                  f"({100 * r['deadline_misses'] / r['deadlines']:.2f} %), slot-start lateness {r['lateness_ms']}, "
+                  f"start-up {r['startup_s']:5.1f} s, peak PSS {r['peak_pss_mib']:7.0f} MiB", flush=True)
+            continue
         print(f"S = {S:4d}: {r['slots_per_s']:7.2f} slots/s, {r['ms_per_slot']:8.1f} ms per slot, start-up "
               f"{r['startup_s']:5.1f} s, peak PSS {r['peak_pss_mib']:7.0f} MiB", flush=True)
     return rows
@@ -205,7 +218,10 @@ def main() -> None:
     ap.add_argument("--slots", type=int, default=300, help="lockstep slots for the emulator and the floor")
     ap.add_argument("--rt-slots", type=int, default=100, help="realtime slots at dt = 0.1 s")
     ap.add_argument("--sensors", metavar="S,S,...", help="only the scale in sensors (4 below), for these S")
-    ap.add_argument("--sensor-slots", type=int, default=40, help="lockstep slots of each --sensors run")
+    ap.add_argument("--sensor-slots", type=int, default=40, help="slots of each --sensors run")
+    ap.add_argument("--per-process", type=int, default=None, metavar="K",
+                    help="--sensors: sensors to a process (default: scc-net run's)")
+    ap.add_argument("--realtime", action="store_true", help="--sensors: realtime at dt = 0.1 s, deadline misses")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--role", nargs=6, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -214,8 +230,8 @@ def main() -> None:
         asyncio.run(_role(role, run_id, endpoint, int(slots), int(S), keys))
         return
     if a.sensors:
-        rows = sensor_scale([int(x) for x in a.sensors.split(",")], a.sensor_slots)
-        fit = _slope(rows)
+        rows = sensor_scale([int(x) for x in a.sensors.split(",")], a.sensor_slots, a.per_process, a.realtime)
+        fit = {} if a.realtime else _slope(rows)
         if a.json:
             print(json.dumps({"rows": rows, **fit, "loadavg_1min": round(os.getloadavg()[0], 2)}))
         elif fit:

@@ -31,10 +31,10 @@ def test_the_process_and_descriptor_limits_are_named(monkeypatch):
     _limits(monkeypatch, nproc=(1000, 1000))
     with pytest.raises(ValueError, match=r"^many \(64 sensors\): 69 services run about 1680 threads; the process "
                        r"limit \(ulimit -u\) is 1000$"):
-        capacity.check(69, "many (64 sensors)")
+        capacity.check(69, 69, "many (64 sensors)")
     _limits(monkeypatch, nproc=(resource.RLIM_INFINITY, resource.RLIM_INFINITY), nofile=(256, 300))
     with pytest.raises(ValueError, match=r"needs about 478 file descriptors for 69 services; the limit \(ulimit -Hn\) is 300$"):
-        capacity.check(69, "many (64 sensors)")
+        capacity.check(69, 69, "many (64 sensors)")
 
 
 def test_a_short_soft_descriptor_limit_is_raised_to_the_hard_one(monkeypatch):
@@ -42,8 +42,8 @@ def test_a_short_soft_descriptor_limit_is_raised_to_the_hard_one(monkeypatch):
     _limits(monkeypatch, nproc=(resource.RLIM_INFINITY, resource.RLIM_INFINITY), nofile=(256, 4096))
     got = []
     monkeypatch.setattr(resource, "setrlimit", lambda which, v: got.append((which, v)))
-    capacity.check(69, "many")
+    capacity.check(69, 69, "many")
     assert got == [(resource.RLIMIT_NOFILE, (4096, 4096))]
     got.clear()
-    capacity.check(9, "paper-multi")  # 118 descriptors: the soft limit is enough
+    capacity.check(9, 9, "paper-multi")  # 118 descriptors: the soft limit is enough
     assert got == []

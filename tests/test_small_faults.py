@@ -58,6 +58,7 @@ def test_run_and_sim_refuse_a_bad_flag_before_anything_starts(capsys, nothing_st
     (["--time-scale", "nan"], "--time-scale", "nan", "--deadline"),
     (["--deadline", "1.5"], "--deadline", "1.5", "--time-scale"),
     (["--deadline", "0"], "--deadline", "0.0", "--time-scale"),
+    (["--sensors-per-process", "0"], "--sensors-per-process", "0", "--deadline"),
 ])
 def test_time_scale_and_deadline_each_name_their_own_flag(capsys, nothing_starts, flags, flag, value, other):
     line = cli_error(capsys, ["run", *flags, "--out", str(nothing_starts), "--no-progress"], flag, f"got {value}")

@@ -5,6 +5,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -104,18 +105,48 @@ def test_sdp_tables_are_solved_once_then_read_back_bit_for_bit_and_a_damaged_ent
     sdp_dpcm._tables_of.cache_clear()
 
 
-def test_sixty_four_sensors_run_on_one_machine_and_equal_the_simulator(capsys, tmp_path):
-    """69 processes of about 345 MB each never came up in 120 s; forked from the zygote they share their
-    pages (about 20 MB each of their own) and start in seconds."""
+def _many_sensors(tmp_path, S: int):
     sensors = "\n".join(f'    {{ c_seed = {s + 1}, n_y = 20, sees = "{("ctl", "unctl")[s % 2]}", n_z = 1 }},'
-                        for s in range(64))
-    scn = tmp_path / "many.toml"
-    scn.write_text(f'name = "many"\ndescription = "64 sensors"\nslots = 500\ndt = 0.1\nprocess_noise = 1.0\n'
+                        for s in range(S))
+    scn = tmp_path / f"sensors-{S}.toml"
+    scn.write_text(f'name = "many"\ndescription = "{S} sensors"\nslots = 500\ndt = 0.1\nprocess_noise = 1.0\n'
                    f'sigma0 = 0.0001\nq_goal = 1.0\nr_goal = 1.0\nsensors = [\n{sensors}\n]\n\n[initial]\n'
                    f'velocity = "fixed"\nv_ctl = [1.0, 0.0]\nv_unctl = [0.0, 1.0]\n\n[noise]\nmodel = "markov"\n'
                    f'good = 1.0\nbad = 30.0\nstay = 0.9\n')
-    args = ["--scenario", str(scn), "--budget", "64", "--slots", "3"]
+    return scn
+
+
+def test_sixty_four_sensors_run_on_one_machine_and_equal_the_simulator(capsys, tmp_path):
+    """64 sensors, forked from the zygote (sharing their pages) and hosted several to a process by default,
+    start in seconds and code as the simulator does."""
+    args = ["--scenario", str(_many_sensors(tmp_path, 64)), "--budget", "64", "--slots", "3"]
     emu = cli_json(capsys, "run", *args, "--no-record", "--out", str(tmp_path))
     ref = cli_json(capsys, "sim", *args, "--episodes", "1")
     assert emu["codewords_sha256"] == ref["codewords_sha256"] and emu["lqr_cost"] == ref["lqr_cost"]
     assert len(emu["shim"]) == 64 and all(c["admitted_bits"] == 3 for c in emu["shim"])
+
+
+def test_sensors_hosted_four_to_a_process_code_as_one_each_and_as_the_simulator(capsys, tmp_path):
+    """Each hosted sensor is a service of its own (session, credentials, key space): the same codewords and
+    trajectory as a process each and as `sim`, and the run's logs say which process hosted which sensors."""
+    args = ["--scenario", str(_many_sensors(tmp_path, 16)), "--budget", "32", "--slots", "20"]
+    ref = cli_json(capsys, "sim", *args, "--episodes", "1", "--no-paired")
+    for k, logs in ((4, ["sensors-0-3", "sensors-12-15", "sensors-4-7", "sensors-8-11"]),
+                    (1, [f"sensor-{s}" for s in range(16)])):
+        emu = cli_json(capsys, "run", *args, "--sensors-per-process", str(k), "--no-record", "--out", str(tmp_path / str(k)))
+        assert emu["codewords_sha256"] == ref["codewords_sha256"] and emu["lqr_cost"] == ref["lqr_cost"], k
+        assert emu["est_mse"] == ref["est_mse"]
+        got = sorted(p.stem for p in Path(emu["run_dir"], "logs").glob("sensor*.log"))
+        assert got == sorted(logs), k
+
+
+def test_hosted_sensors_are_grouped_in_index_order_around_external_ones():
+    from scc_net.emulator import dataflow
+    from scc_net.emulator.launcher import default_per_process, processes
+
+    names = dataflow.node_names(6)
+    got = processes(names, 4, ["sensor-1"])
+    assert {k: v for k, v in got.items() if k.startswith("sensor")} == {
+        "sensors-0-4": ["sensor-0", "sensor-2", "sensor-3", "sensor-4"], "sensor-5": ["sensor-5"]}
+    assert set(got) - {"sensors-0-4", "sensor-5"} == {n for n in names if not n.startswith("sensor")}
+    assert [default_per_process(S, cores=2) for S in (4, 8, 9, 64, 256)] == [1, 1, 2, 8, 32]

@@ -57,8 +57,8 @@ def add_run_parser(sub) -> None:
 
     d = defaults(RunSpec)
     run = sub.add_parser("run", help="multi-process emulation over Zenoh", description=(
-        "Spawn the plant, one process per sensor, the link shim, fusion, controller and rate agent as separate "
-        "processes talking over Zenoh, run one episode and print the same metrics as `scc-net sim --episodes 1` "
+        "Spawn the plant, the sensors (one process each, or several to a process with many), the link shim, "
+        "fusion, controller and rate agent as separate services talking over Zenoh, run one episode and print the same metrics as `scc-net sim --episodes 1` "
         "plus the link shim's per-sensor counters under `shim`. The transport is a star: the launcher is the "
         "run's Zenoh router (with --zenohd, your zenohd is) and each service an authenticated client of it on "
         "explicit endpoints, loopback by default (--listen, --connect), with multicast scouting off."))
@@ -83,6 +83,10 @@ def add_run_parser(sub) -> None:
                      help="do not start this service (e.g. sensor-0), wait for it: its command line, with its "
                           "credentials file, is printed on stderr for you to start it, e.g. on another host "
                           "(repeatable)")
+    run.add_argument("--sensors-per-process", type=int, default=None, metavar="K",
+                     help="sensors one process hosts, each still a service of its own (its own Zenoh session, "
+                          "credentials and key space): many sensors then cost fewer interpreters (default: one each "
+                          "up to 4 processes a core, then as many as keep it at that)")
     run.add_argument("--fault", action="append", default=[], metavar="S=KIND",
                      help="inject a sensor fault: garbage, over-budget, slow:SECONDS (every codeword that late) or "
                           "late:P (realtime: each codeword past its deadline with probability P) (repeatable)")
@@ -140,6 +144,8 @@ def check_realtime_args(args: argparse.Namespace) -> None:
     _check_flag(math.isfinite(args.time_scale) and args.time_scale > 0, "--time-scale", "a finite number > 0",
                 args.time_scale)
     _check_flag(0 < args.deadline <= 1, "--deadline", "a fraction of the period in (0, 1]", args.deadline)
+    if args.sensors_per_process is not None:
+        _check_flag(args.sensors_per_process >= 1, "--sensors-per-process", ">= 1", args.sensors_per_process)
 
 
 def parse_faults(specs: list[str], n_sensors: int) -> dict[str, str]:
@@ -222,6 +228,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
         policy=args.policy, rate=args.rate, budget=args.budget, slots=slots, seed=args.seed, mode=args.mode,
         time_scale=args.time_scale, deadline=args.deadline, connect=args.connect or [], faults=faults,
         over_budget=args.over_budget, models=str(args.models.resolve()) if args.models else None,
+        sensors_per_process=args.sensors_per_process,
     )
     from scc_net.core.interrupt import signals_interrupt
 

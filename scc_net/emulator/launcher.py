@@ -42,6 +42,7 @@ READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a wh
 # Lockstep: seconds without any message before the run is declared stalled; below the services' own
 # LOCKSTEP_TIMEOUT, so the launcher names the service waited on before a waiting one gives up.
 STALL_TIMEOUT = 30.0
+SENSOR_PROCESSES_PER_CORE = 4
 REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 ROUTER_WAIT_S = 300  # --zenohd: how long the launcher waits for the user to start the run's router
@@ -51,15 +52,37 @@ def new_run_id(scheme: str, seed: int) -> str:
     return f"{time.strftime('%Y%m%d-%H%M%S')}-{scheme}-s{seed}-{secrets.token_hex(2)}"
 
 
-def commands(spec_path: Path, n_sensors: int, record: bool, keys: Path) -> dict[str, list[str]]:
-    """Each service's command line; `keys`: the folder of the run's credentials (`security.issue`)."""
-    cmds = {}
-    for name in dataflow.node_names(n_sensors, record):
-        svc = dataflow.service(name)
-        own = ["--sensor", name.rsplit("-", 1)[1]] if svc.per_sensor else []
-        cmds[name] = [sys.executable, "-m", svc.module, *own, "--spec", str(spec_path),
-                      "--credentials", str(keys / f"{name}.json")]
-    return cmds
+def processes(names: list[str], per_process: int, external: list[str]) -> dict[str, list[str]]:
+    """The processes the launcher starts, each with the services it hosts: one each, but a per-sensor service's
+    nodes `per_process` to a process, in index order (`sensors-4-7` hosts sensor-4 .. sensor-7)."""
+    out: dict[str, list[str]] = {}
+    for svc in dataflow.SERVICES:
+        mine = [n for n in names if n not in external and dataflow.service(n) is svc]
+        if not svc.per_sensor or per_process == 1:
+            out.update({n: [n] for n in mine})
+            continue
+        for i in range(0, len(mine), per_process):
+            group = mine[i:i + per_process]
+            first, last = (n.rsplit("-", 1)[1] for n in (group[0], group[-1]))
+            out[group[0] if len(group) == 1 else f"{svc.name}s-{first}-{last}"] = group
+    return out
+
+
+def command(spec_path: Path, hosted: list[str], keys: Path) -> list[str]:
+    """The command line of a process hosting the services `hosted` (one service's nodes); `keys`: the folder
+    of the run's credentials (`security.issue`)."""
+    svc = dataflow.service(hosted[0])
+    own = ["--sensor", ",".join(n.rsplit("-", 1)[1] for n in hosted)] if svc.per_sensor else []
+    creds = [a for n in hosted for a in ("--credentials", str(keys / f"{n}.json"))]
+    return [sys.executable, "-m", svc.module, *own, "--spec", str(spec_path), *creds]
+
+
+def default_per_process(n_sensors: int, cores: int | None = None) -> int:
+    """Sensors to a process by default: one each up to 4 processes a core, then as many as keep it at that. A
+    process each costs its interpreter, its Zenoh runtime and their switching; more processes than that buy no
+    parallelism on `cores` cores (`bench/emulator.py --per-process`)."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, -(-n_sensors // (SENSOR_PROCESSES_PER_CORE * cores)))
 
 
 REPORTERS = {"link", "plant", "fusion"}  # services that send their counters after their last slot
@@ -338,13 +361,13 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     """One run: the services checked, the router opened, the services started and in, the start command, the
     slots collected, every service stopped, the metrics."""
     scn = spec.scn()
-    names = _services(scn, spec.record is not None, external)
+    names, hosts = _services(spec, scn, external)
     node = _open(spec, security.issue(spec.run_id, names, keys), listen, zenohd)
     col = collector(scn, spec.slots, spec.mode == "realtime", spec.record is not None)
     inbox = node.inbox("**")
     procs: dict[str, Service] = {}
     try:
-        logs = _start_services(spec, run_dir, scn.S, keys, external, procs)
+        logs = _start_services(spec, run_dir, hosts, keys, external, procs)
         watcher = asyncio.create_task(_watch(procs, logs))
         await _first(_ready(node, names), watcher)
         shutil.rmtree(keys)  # every session is open: the credentials need not outlive start-up on disk
@@ -362,13 +385,17 @@ async def _launch(spec: RunSpec, run_dir: Path, listen: list[str], progress: boo
     return _report(spec, col, t0)
 
 
-def _services(scn: Scenario, record: bool, external: list[str]) -> list[str]:
-    """The run's services, once the machine is known to hold them: before anything starts."""
-    names = dataflow.node_names(scn.S, record)
+def _services(spec: RunSpec, scn: Scenario, external: list[str]) -> tuple[list[str], dict[str, list[str]]]:
+    """The run's services and the processes that host them, once the machine is known to hold them: before
+    anything starts."""
+    names = dataflow.node_names(scn.S, spec.record is not None)
     if unknown := sorted(set(external) - set(names)):
         raise ValueError(f"--external {', '.join(unknown)}: not a service of this run ({', '.join(names)})")
-    capacity.check(len(set(names) - set(external)), f"{scn.name} ({scn.S} sensors)")
-    return names
+    if spec.sensors_per_process is None:
+        spec.sensors_per_process = default_per_process(scn.S)
+    procs = processes(names, spec.sensors_per_process, external)
+    capacity.check(len(procs), len(set(names) - set(external)), f"{scn.name} ({scn.S} sensors)")
+    return names, procs
 
 
 def _open(spec: RunSpec, creds: security.Credentials, listen: list[str], zenohd: Path | None) -> Node:
@@ -385,20 +412,19 @@ def _open(spec: RunSpec, creds: security.Credentials, listen: list[str], zenohd:
                 lease_ms=lease)
 
 
-def _start_services(spec: RunSpec, run_dir: Path, n_sensors: int, keys: Path, external: list[str],
+def _start_services(spec: RunSpec, run_dir: Path, hosts: dict[str, list[str]], keys: Path, external: list[str],
                     procs: dict[str, Service]) -> Path:
-    """The run folder and spec, and every service the launcher starts, into `procs` as each starts (so that a
-    failure part-way stops those already running); the external ones' command lines printed. Returns the
+    """The run folder and spec, and every process the launcher starts, into `procs` as each starts (so that a
+    failure part-way stops those already running); the external services' command lines printed. Returns the
     services' log folder."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "spec.json"
     spec.save(spec_path)
-    for name, cmd in commands(spec_path, n_sensors, spec.record is not None, keys).items():
-        if name in external:  # started by the user, e.g. on another host (docs: several hosts)
-            print(f"scc-net: start {name}: {shlex.join(cmd)}", file=sys.stderr, flush=True)
-        else:
-            procs[name] = Service(cmd, logs / f"{name}.log", {"PYTHONUNBUFFERED": "1"})
+    for name in external:  # started by the user, e.g. on another host (docs: several hosts)
+        print(f"scc-net: start {name}: {shlex.join(command(spec_path, [name], keys))}", file=sys.stderr, flush=True)
+    for name, hosted in hosts.items():
+        procs[name] = Service(command(spec_path, hosted, keys), logs / f"{name}.log", {"PYTHONUNBUFFERED": "1"})
     return logs
 
 

@@ -7,7 +7,9 @@ line (--spec FILE --credentials FILE [--sensor s] [--connect EP]), opens the Zen
 node, calls setup, announces, waits for the launcher's start, runs, and exits on
 the launcher's stop, SIGTERM or SIGINT, undeclaring everything. It also exits on
 its own once the launcher's liveliness token has gone (`kill -9` of `scc-net run`),
-so no service outlives its run and the recorder still closes its file.
+so no service outlives its run and the recorder still closes its file. One process may host several
+sensors (`--sensor 4,5,6,7`, a credentials file each): each is a service of its own, with its own session,
+credentials and key space, on the process's one event loop.
 """
 from __future__ import annotations
 
@@ -70,6 +72,7 @@ class RunSpec:
     over_budget: str = "drop"  # drop | truncate (prefix-decodable codecs only)
     record: str | None = None  # MCAP path: the recorder service runs when set
     models: str | None = None  # checkpoint folder of the learned schemes (None: the shipped models/)
+    sensors_per_process: int | None = None  # sensors one process hosts (None: `launcher.default_per_process`)
 
     def scn(self) -> Scenario:
         return parse(self.scenario)
@@ -342,9 +345,12 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
     ap = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"scc-net {name} service")
     ap.add_argument("--spec", required=True, type=Path, help="run spec JSON written by `scc-net run`")
     if per_sensor:
-        ap.add_argument("--sensor", required=True, type=int, help="sensor index s")
-    ap.add_argument("--credentials", required=True, type=Path, metavar="FILE",
-                    help="this service's credentials for the run (mode 0600), from the launcher or `replay`")
+        ap.add_argument("--sensor", required=True, metavar="s[,s...]",
+                        help="sensor index s, or several (one process hosting each as a service of its own: its "
+                             "own session, credentials and key space)")
+    ap.add_argument("--credentials", required=True, type=Path, metavar="FILE", action="append",
+                    help="this service's credentials for the run (mode 0600), from the launcher or `replay`; one "
+                         "per sensor, in --sensor's order")
     ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (default: the launcher's, from the spec)")
     ap.add_argument("--standalone", action="store_true",
@@ -352,39 +358,72 @@ def serve(name: str, setup: Setup, per_sensor: bool = False) -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)  # batch-1 work; leave the other core to Zenoh and the other services
     spec = RunSpec.load(args.spec)
-    sensor = args.sensor if per_sensor else None
-    node_name = f"{name}-{sensor}" if per_sensor else name
+    sensors = _sensor_list(ap, args.sensor) if per_sensor else [None]
+    if len(args.credentials) != len(sensors):
+        ap.error(f"--credentials: expected {len(sensors)} (one per sensor), got {len(args.credentials)}")
+    names = [f"{name}-{s}" if per_sensor else name for s in sensors]
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format=f"%(asctime)s {spec.run_id} {node_name} %(levelname)s %(message)s")
-    log = logging.getLogger(node_name)
+                        format=f"%(asctime)s {spec.run_id} %(name)s %(levelname)s %(message)s")
+    hosted = []
+    for node_name, s, path in zip(names, sensors, args.credentials):
+        try:
+            hosted.append((node_name, s, load(path, spec.run_id, node_name)))
+        except CredentialsError as e:
+            sys.exit(f"{node_name}: {e}")
     try:
-        credentials = load(args.credentials, spec.run_id, node_name)
-    except CredentialsError as e:
-        sys.exit(f"{node_name}: {e}")
-    try:
-        asyncio.run(_main(node_name, setup, spec, sensor, credentials, args.connect or spec.connect, log,
-                          args.standalone))
+        asyncio.run(_host(setup, spec, hosted, args.connect or spec.connect, args.standalone))
     except KeyboardInterrupt:
         pass
     except ServiceError as e:
-        sys.exit(f"{node_name}: {e}")
-    except Exception:
-        log.exception("failed")
+        sys.exit(str(e))
+    except _Failed:
         sys.exit(1)
 
 
+def _sensor_list(ap: argparse.ArgumentParser, text: str) -> list[int]:
+    try:
+        sensors = [int(v) for v in text.split(",")]
+    except ValueError:
+        ap.error(f"--sensor: expected sensor indices s[,s...], got {text!r}")
+    if len(set(sensors)) != len(sensors) or min(sensors) < 0:
+        ap.error(f"--sensor: expected distinct indices of 0 or more, got {text!r}")
+    return sensors
+
+
+async def _host(setup: Setup, spec: RunSpec, hosted: list, connect, standalone: bool) -> None:
+    """Every service this process hosts, side by side on one event loop; a signal, or the launcher's stop, stops
+    them all, and one that fails fails the process (the launcher then fails the run, naming it)."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    await asyncio.gather(*(_named(n, setup, spec, s, c, connect, logging.getLogger(n), stop, standalone)
+                           for n, s, c in hosted))
+
+
+class _Failed(Exception):
+    """A hosted service failed; its traceback is in the log, under its name."""
+
+
+async def _named(name: str, *args) -> None:
+    try:
+        await _main(name, *args)
+    except ServiceError as e:
+        raise ServiceError(f"{name}: {e}") from e
+    except Exception as e:
+        logging.getLogger(name).exception("failed")
+        raise _Failed(name) from e
+
+
 async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, credentials: Credentials, connect,
-                log, standalone: bool = False) -> None:
+                log, stop: asyncio.Event, standalone: bool = False) -> None:
     """announce -> wait for start -> body -> wait for stop; a stop (ctl or signal) ends any phase at once."""
     scn = spec.scn()
     node = Node(spec.run_id, name, credentials, connect=connect, lease_ms=LEASE_MS[spec.mode])
     ctx = Context(spec, scn, node, log, sensor)
     ctl = node.inbox("ctl")
     body = setup(ctx)
-    loop = asyncio.get_running_loop()
-    started, stop = asyncio.Event(), asyncio.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+    started = asyncio.Event()
 
     async def read_ctl() -> None:
         while True:
