@@ -16,8 +16,8 @@ torch.set_num_threads(1)
 
 KEYS = ("lqr_cost", "lqr_cost_sem", "est_mse", "rec_mse", "bits_per_slot", "bits_per_sensor",
         "codewords_sha256", "episodes", "slots", "seed")
-RATE = {"paper-single": ["--rate", "2"], "paper-multi": ["--budget", "4"], "cartpole": ["--rate", "2"], "crossing": ["--budget", "12"]}
-BITS = {"paper-single": 6.0, "paper-multi": 4.0, "cartpole": 4.0, "crossing": 12.0}  # what RATE spends a slot
+RATE = {"paper-single": ["--rate", "2"], "paper-multi": ["--budget", "4"], "cartpole": ["--rate", "2"], "cartpole-one-sensor": ["--rate", "4"], "crossing": ["--budget", "12"]}
+BITS = {"paper-single": 6.0, "paper-multi": 4.0, "cartpole": 4.0, "cartpole-one-sensor": 4.0, "crossing": 12.0}  # what RATE spends a slot
 
 
 def _sim(capsys, *extra, preset="paper-single", scheme="dpcm", slots="20", episodes="2"):

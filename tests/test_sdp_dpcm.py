@@ -3,7 +3,6 @@ estimate, batch invariance; sdp-dpcm at 6 bits per slot comes within 1 % of unco
 paper-single, sdp-dpcm-l2 codes directions over the whole state."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -68,7 +67,7 @@ def test_fusion_estimate_is_the_decoders_copy(single):
 def test_one_sensor_on_the_whole_cart_pole_holds_it_at_4_bits():
     """With the fusion's own rounding of x̌, the two drifted apart on the unstable plant (1e-16 at slot 5, 0.4
     at slot 350) and every one of these episodes was lost; uc's cost is 0.097."""
-    scn = load(Path(__file__).parents[1] / "docs" / "scenes" / "cartpole-one-sensor.toml")
+    scn = load("cartpole-one-sensor")
     sys_ = System(scn, [make_codec("sdp-dpcm", scn, 0)], budget=4.0)
     ro = rollout(sys_, Fixed(4, 1), draw_tapes(scn, 0, 8, scn.slots), scn.slots, hash_codewords=False)
     assert float(ro.cost.max()) < 0.2, ro.cost

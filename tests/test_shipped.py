@@ -43,3 +43,20 @@ def test_every_agent_reproduce_rate_evaluates_is_shipped(level):
         kind, _, rest = policy.partition("-")
         weights = "clone.pt" if kind == "bc" else "agent.pt"
         assert (DEFAULT_MODELS / "paper-multi" / ("ppo-" + rest) / weights).is_file(), policy
+
+
+def test_the_shipped_cart_pole_kgru_is_its_skip_path_where_its_gate_is_off():
+    """kgru-l3 on the one-sensor cart-pole found no gain beyond two standard errors at any rate (its card's gate):
+    shipped, it codes as sdp-dpcm does, bit for bit, and a user's plant gets what its skip path gives."""
+    from scc_net.core.rng import draw_tapes
+    from scc_net.core.scenario import load
+    from scc_net.core.sim import metrics, rollout
+    from scc_net.rate.assemble import build
+
+    card = json.loads((DEFAULT_MODELS / "cartpole-one-sensor" / "kgru-l3" / "s0.json").read_text())
+    assert card["base"] == "sdp-dpcm" and not any(g["on"] for g in card["gate"].values())
+    scn = load("cartpole-one-sensor")
+    tapes = draw_tapes(scn, 3, 2, 60)
+    sha = [metrics(rollout(*build(scn, scheme, rate=4), tapes, 60), 3, 60)["codewords_sha256"]
+           for scheme in ("kgru-l3", "sdp-dpcm")]
+    assert sha[0] == sha[1]

@@ -19,7 +19,7 @@ from scc_net.core import scene
 from scc_net.core.plant import Object, Plant
 from scc_net.core.schema import ScenarioError, at_most, finite, no_extra, positive, prob, take
 
-PRESETS = ("paper-single", "paper-multi", "cartpole", "crossing")
+PRESETS = ("paper-single", "paper-multi", "cartpole", "cartpole-one-sensor", "crossing")
 MAX_BITS = 6  # bits per latent element, r in 0..6 (paper)
 # Largest |C| entry: y = C x and the filter's C P Cᵀ stay far from float64 overflow (the paper's are 0.2).
 C_MAX = 1e6

@@ -43,6 +43,11 @@ KA_BATCH = 128
 
 def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]:
     cmd = ["train", "codec", "--scenario", scenario, "--sensor", str(sensor), "--arch", arch, "--level", level]
+    if scenario == "cartpole-one-sensor":
+        # The pole is lost below 4 bits a slot by the skip path (sdp-dpcm), so lost episodes, not gradients, are
+        # all there is at 1..3: train where it holds, and let the gate judge every rate.
+        return cmd + ["--steps", "200", "--batch", str(KA_BATCH), "--lr", "3e-4", "--rates", "4,5",
+                      "--eval-every", "25", "--seed", "1"]
     if scenario == "paper-single" and level == "L3":
         # sdp-dpcm is within 0.5 % of uncompressed from 6 bits per slot on: the room is at r = 1..2, so
         # train there, gently, and let the per-rate gate keep the skip path elsewhere.
@@ -64,15 +69,16 @@ def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]
 
 def chains(which: str = "all") -> list[list[list[str]]]:
     """Independent chains of `scc-net` argument lists: paper-single (GRU, AE; kae then kgru at L1 and L2, and
-    either at L3), paper-multi (GRU, kgru; 4 sensors). `which`: all, paper-single, paper-multi, or kalman-aided
-    (only the kgru/kae ones)."""
+    either at L3), paper-multi (GRU, kgru; 4 sensors), the scenes beyond the paper (kgru-l3 on the one-sensor
+    cart-pole). `which`: all, paper-single, paper-multi, scenes, or kalman-aided (only the kgru/kae ones)."""
     single = [chain("paper-single", 0, a, SINGLE_STEPS) for a in ("gru", "ae")]
     multi = [chain("paper-multi", s, "gru", MULTI_STEPS) for s in range(4)]
     ka_single = [[kalman_aided("paper-single", 0, a, lv) for a in ("kae", "kgru")] for lv in ("L1", "L2")]
     ka_single += [[kalman_aided("paper-single", 0, a, "L3")] for a in ("kgru", "kae")]
     ka_multi = [[kalman_aided("paper-multi", s, "kgru", lv)] for s in range(4) for lv in ("L1", "L2", "L3")]
-    return {"all": single + multi + ka_single + ka_multi, "paper-single": single + ka_single,
-            "paper-multi": multi + ka_multi, "kalman-aided": ka_multi + ka_single}[which]
+    scenes = [[kalman_aided("cartpole-one-sensor", 0, "kgru", "L3")]]
+    return {"all": single + multi + ka_single + ka_multi + scenes, "paper-single": single + ka_single,
+            "paper-multi": multi + ka_multi, "scenes": scenes, "kalman-aided": ka_multi + ka_single + scenes}[which]
 
 
 # A training task: one thread (torch and BLAS), a CPU, and the memory of a training process beside its worker.
