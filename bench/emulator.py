@@ -185,6 +185,10 @@ def sensor_scale(counts: list[int], slots: int, per_process: int | None = None, 
             print(f"S = {S:4d}: {rows[-1]['refused']}", flush=True)
             continue
         m = json.loads(out)
+        if m.get("silent"):  # realtime: services still at work at the run's end, their counters missing
+            rows.append({"sensors": S, "silent": m["silent"]})
+            print(f"S = {S:4d}: silent at the end of the run: {', '.join(m['silent'])}", flush=True)
+            continue
         rows.append({"sensors": S, "slots_per_s": m["slots_per_s"], "ms_per_slot": 1e3 / m["slots_per_s"],
                      "startup_s": m["started_at"] - t0, "peak_pss_mib": peak})
         r = rows[-1]
