@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from scc_net.cli import bound as cli_bound
 from scc_net.core import bound
 from scc_net.core import plant as plant_mod
 from scc_net.core import scenario
@@ -113,8 +114,8 @@ def test_stacked_sensors_match_matrices():
 
 def _cli(capsys, *argv):
     ap = argparse.ArgumentParser(prog="scc-net")
-    bound.add_bound_parser(ap.add_subparsers(dest="cmd"))
-    rc = bound.cmd_bound(ap.parse_args(["bound", *argv]))
+    cli_bound.add_bound_parser(ap.add_subparsers(dest="cmd"))
+    rc = cli_bound.cmd_bound(ap.parse_args(["bound", *argv]))
     out, err = capsys.readouterr()
     return rc, out, err
 

@@ -13,6 +13,7 @@ import pytest
 
 import scc_net.core
 from scc_net.core import layout
+from scc_net.cli import plot as cli_plot
 from scc_net.record import plots
 from scc_net.record import recording
 
@@ -68,7 +69,7 @@ def _check_pngs(paths: list[Path], where: Path) -> None:
 
 def _parse(*argv: str) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="scc-net")
-    plots.add_plot_parser(ap.add_subparsers(dest="cmd"))
+    cli_plot.add_plot_parser(ap.add_subparsers(dest="cmd"))
     return ap.parse_args(["plot", *argv])
 
 
@@ -98,21 +99,21 @@ def test_truncated_recording_still_plots(run_mcap, tmp_path):
 def test_cmd_plot_default_out_is_the_recordings_folder(run_mcap, tmp_path, capsys):
     run_dir = tmp_path / "run"
     shutil.copytree(run_mcap.parent, run_dir)
-    assert plots.cmd_plot(_parse(str(run_dir / "run.mcap"))) == 0
+    assert cli_plot.cmd_plot(_parse(str(run_dir / "run.mcap"))) == 0
     printed = capsys.readouterr().out.split()
     assert printed == [str(run_dir / f) for f in plots.FILES]
     # a run folder works too, and --out goes elsewhere
-    assert plots.cmd_plot(_parse(str(run_dir), "--out", str(tmp_path / "o"))) == 0
+    assert cli_plot.cmd_plot(_parse(str(run_dir), "--out", str(tmp_path / "o"))) == 0
     assert capsys.readouterr().out.split() == [str(tmp_path / "o" / f) for f in plots.FILES]
 
 
 def test_cmd_plot_errors_cleanly(tmp_path, capsys):
-    assert plots.cmd_plot(_parse(str(tmp_path / "nope.mcap"))) == 2
+    assert cli_plot.cmd_plot(_parse(str(tmp_path / "nope.mcap"))) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "scc-net: error:" in err and "no such file" in err
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(np.random.default_rng(0).bytes(5000))
-    assert plots.cmd_plot(_parse(str(junk))) == 2
+    assert cli_plot.cmd_plot(_parse(str(junk))) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not an scc-net recording" in err
     assert not list(tmp_path.glob("*.png"))

@@ -1,5 +1,5 @@
 """Rerun views: MCAP -> .rrd (`rerun_convert`, read back with Rerun's own reader), the live stream
-(`rerun_live`), the served viewer (`rerun_server`) and `scc-net view` (`viewer`)."""
+(`rerun_live`), the served viewer (`rerun_server`) and `scc-net view` (`scc_net.cli.view`)."""
 from __future__ import annotations
 
 import os
@@ -21,7 +21,8 @@ from rerun.chunk import RrdReader
 from scc_net.cli import main as cli
 from scc_net.record import recording
 from scc_net.record import rerun_server
-from scc_net.record import viewer
+from scc_net.cli import view as viewer
+from scc_net.cli.main import main as cli_main
 from scc_net.record import rerun_convert as conv
 from scc_net.record.rerun_live import LiveView
 
@@ -131,7 +132,7 @@ def test_truncated_recording_converts_what_was_readable(run_mcap, tmp_path, caps
     cut = tmp_path / "cut.mcap"
     data = run_mcap.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    rc = viewer.main([str(cut), "--no-open"])
+    rc = cli_main(["view", str(cut), "--no-open"])
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "truncated" in err
@@ -143,11 +144,11 @@ def test_truncated_recording_converts_what_was_readable(run_mcap, tmp_path, caps
 
 
 def test_missing_or_corrupt_file_is_a_clear_error(tmp_path, capsys):
-    assert viewer.main([str(tmp_path / "nope.mcap"), "--no-open"]) == 2
+    assert cli_main(["view", str(tmp_path / "nope.mcap"), "--no-open"]) == 2
     assert "no such file" in capsys.readouterr().err
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file" * 10)
-    assert viewer.main([str(junk), "--no-open"]) == 2
+    assert cli_main(["view", str(junk), "--no-open"]) == 2
     assert "not an scc-net recording" in capsys.readouterr().err
     assert not junk.with_suffix(".rrd").exists()
 
@@ -293,7 +294,7 @@ def test_taken_port_fails_before_the_conversion(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        assert viewer.main([str(mcap), "--web", "--grpc-port", str(port)]) == 2
+        assert cli_main(["view", str(mcap), "--web", "--grpc-port", str(port)]) == 2
     err = capsys.readouterr().err
     assert f"--grpc-port {port}: 127.0.0.1:{port} is in use" in err and err.count("\n") == 1
     assert not mcap.with_suffix(".rrd").exists()  # nothing converted
@@ -309,7 +310,7 @@ def test_run_view_flags_need_rerun_web(capsys):
 def test_shipped_sample_outputs_go_to_the_cache(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     before = sorted(recording.SAMPLES.iterdir())
-    assert viewer.main([str(SAMPLE), "--no-open"]) == 0
+    assert cli_main(["view", str(SAMPLE), "--no-open"]) == 0
     assert cli.main(["plot", str(SAMPLE)]) == 0
     assert sorted(recording.SAMPLES.iterdir()) == before
     out = tmp_path / "scc-net" / "samples" / SAMPLE.stem

@@ -16,7 +16,7 @@ import sys
 from typing import Sequence
 
 from scc_net import __version__
-from scc_net.cli import compare, recordings, scenario, simulate, train
+from scc_net.cli import bound, compare, plot, recordings, reproduce, scenario, simulate, train, view
 from scc_net.core.scenario import ScenarioError
 
 
@@ -30,37 +30,19 @@ def _parser() -> argparse.ArgumentParser:
     recordings.add_info_parser(sub)
     scenario.add_scenario_parser(sub)
     train.add_train_parser(sub)
-
-    from scc_net.core.bound import add_bound_parser
-    from scc_net.record.plots import add_plot_parser
-    from scc_net.record.viewer import add_view_parser
-    from scc_net.study.reproduce import add_reproduce_parser
-    add_reproduce_parser(sub)
-    add_plot_parser(sub)
-    add_view_parser(sub)
-    add_bound_parser(sub)
+    reproduce.add_reproduce_parser(sub)
+    plot.add_plot_parser(sub)
+    view.add_view_parser(sub)
+    bound.add_bound_parser(sub)
     compare.add_compare_parser(sub)
     return ap
 
 
 def _command(ap: argparse.ArgumentParser, args: argparse.Namespace, argv: list[str]) -> int:
-    if args.cmd == "plot":
-        from scc_net.record.plots import cmd_plot
-        return cmd_plot(args)
-    if args.cmd == "view":
-        from scc_net.record.viewer import cmd_view
-        return cmd_view(args)
-    if args.cmd == "bound":
-        from scc_net.core.bound import cmd_bound
-        return cmd_bound(args)
-    if args.cmd == "reproduce":
-        from scc_net.study.reproduce import cmd_reproduce
-        return cmd_reproduce(args)
-    if args.cmd == "compare":
-        return compare.cmd_compare(args)
     commands = {"train": lambda a: train.cmd_train(a, argv), "sim": simulate.cmd_sim, "run": simulate.cmd_run,
                 "replay": recordings.run_recording_cmd, "info": recordings.run_recording_cmd,
-                "scenario": scenario.cmd_scenario}
+                "scenario": scenario.cmd_scenario, "plot": plot.cmd_plot, "view": view.cmd_view,
+                "bound": bound.cmd_bound, "reproduce": reproduce.cmd_reproduce, "compare": compare.cmd_compare}
     if args.cmd not in commands:
         ap.print_help()
         return 0

@@ -98,7 +98,7 @@ def add_run_parser(sub) -> None:
     run.add_argument("--rerun", nargs="?", const="spawn", choices=("spawn", "web"), default=None,
                      help="stream the run to Rerun: a native viewer (default) or the web viewer on 127.0.0.1, "
                           "served after the run until Ctrl-C or SIGTERM (--port, --grpc-port, --open)")
-    from scc_net.record.viewer import add_port_args
+    from scc_net.cli.view import add_port_args
     add_port_args(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -210,7 +210,7 @@ def run_emulation(args: argparse.Namespace) -> dict:
     check_run_args(args)
     check_realtime_args(args)
     if args.rerun == "web":
-        from scc_net.record.viewer import check_port_args
+        from scc_net.cli.view import check_port_args
         check_port_args(args)  # before the slow part
     else:
         for flag, given in (("--port", args.port), ("--grpc-port", args.grpc_port), ("--open", args.open)):
@@ -257,7 +257,7 @@ def _run_with_view(args: argparse.Namespace, spec, scn, system, run) -> dict | N
         m["budget_met"] = bool(m["bits_per_slot"] <= system.budget * 1.01 + 1e-9) if system.budget > 0 else None
         if live is not None and live.server is not None:  # show the result, then keep serving the view
             emit(m, args.json)
-            from scc_net.record.viewer import announce
+            from scc_net.cli.view import announce
             live.close(keep_serving=True)
             announce(live.server, "rerun", args.open)
             live.wait()

@@ -70,14 +70,16 @@ def kalman_aided(scenario: str, sensor: int, arch: str, level: str) -> list[str]
 def chains(which: str = "all") -> list[list[list[str]]]:
     """Independent chains of `scc-net` argument lists: paper-single (GRU, AE; kae then kgru at L1 and L2, and
     either at L3), paper-multi (GRU, kgru; 4 sensors), the scenes beyond the paper (kgru-l3 on the one-sensor
-    cart-pole). `which`: all, paper-single, paper-multi, scenes, or kalman-aided (only the kgru/kae ones)."""
+    cart-pole). `which`: all, paper (the paper's two scenes), paper-single, paper-multi, scenes, or kalman-aided (only
+    the kgru/kae ones)."""
     single = [chain("paper-single", 0, a, SINGLE_STEPS) for a in ("gru", "ae")]
     multi = [chain("paper-multi", s, "gru", MULTI_STEPS) for s in range(4)]
     ka_single = [[kalman_aided("paper-single", 0, a, lv) for a in ("kae", "kgru")] for lv in ("L1", "L2")]
     ka_single += [[kalman_aided("paper-single", 0, a, "L3")] for a in ("kgru", "kae")]
     ka_multi = [[kalman_aided("paper-multi", s, "kgru", lv)] for s in range(4) for lv in ("L1", "L2", "L3")]
     scenes = [[kalman_aided("cartpole-one-sensor", 0, "kgru", "L3")]]
-    return {"all": single + multi + ka_single + ka_multi + scenes, "paper-single": single + ka_single,
+    paper = single + multi + ka_single + ka_multi
+    return {"all": paper + scenes, "paper": paper, "paper-single": single + ka_single,
             "paper-multi": multi + ka_multi, "scenes": scenes, "kalman-aided": ka_multi + ka_single + scenes}[which]
 
 

@@ -1,6 +1,6 @@
 """`scc-net view`: a recording in the Rerun viewer, native or served to a browser on 127.0.0.1.
 
-The work is done below: `rerun_convert` (MCAP -> .rrd, entities, layout), `rerun_server` (the
+The work is done in `scc_net.record`: `rerun_convert` (MCAP -> .rrd, entities, layout), `rerun_server` (the
 served viewer's lifecycle), `rerun_live` (`scc-net run --rerun`); this module is their command line.
 """
 from __future__ import annotations
@@ -9,7 +9,6 @@ import argparse
 import sys
 import webbrowser
 from pathlib import Path
-from typing import Sequence
 
 from scc_net.record.rerun_convert import convert, layout_of
 from scc_net.core.interrupt import signals_interrupt
@@ -84,14 +83,3 @@ def cmd_view(args: argparse.Namespace) -> int:
     except (ValueError, RuntimeError, TimeoutError, OSError) as e:
         print(f"scc-net view: error: {e}", file=sys.stderr)
         return 2
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m scc_net.record.viewer FILE ...`, the same as `scc-net view FILE ...`."""
-    ap = argparse.ArgumentParser(prog="scc-net")
-    add_view_parser(ap.add_subparsers(dest="cmd", required=True))
-    return cmd_view(ap.parse_args(["view", *(sys.argv[1:] if argv is None else argv)]))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
