@@ -1,4 +1,4 @@
-"""Sensor service (one process per sensor): encodes y_t^s under the granted bits, publishes the codeword.
+"""Sensor service (one per sensor, one or several to a process): encodes y_t^s under the granted bits, publishes it.
 
 Fault injection for tests and what-if runs (`faults` in the run spec):
 `garbage` sends random bytes, `over-budget` declares and sends 8 bits more than
