@@ -190,6 +190,23 @@ def test_a_service_that_exits_early_with_code_0_fails_the_run_naming_it(tmp_path
     assert rc == 2 and "service sensor-0 exited with code 0 before the end of the run" in err, err
 
 
+def test_a_process_hosting_several_sensors_that_dies_fails_the_run_naming_it(tmp_path):
+    """Sensors hosted two to a process stand or fall together: the run fails naming the process."""
+    with launcher(tmp_path, "--scenario", "paper-multi", "--budget", "4", "--sensors-per-process", "2",
+                  "--slots", "100000") as la:
+        deadline, hosts = time.time() + 120, {}
+        while len(hosts) < 2 or not all(len(set(p)) == 1 and len(p) == 2 for p in hosts.values()):
+            assert time.time() < deadline and la.proc.poll() is None, "the sensors never became ready"
+            time.sleep(0.1)
+            hosts = {f.stem: re.findall(r"sensor-\d INFO ready \(pid (\d+)\)", f.read_text())
+                     for f in tmp_path.glob("*/logs/sensors-*.log")}
+        assert sorted(hosts) == ["sensors-0-1", "sensors-2-3"]
+        la.pids = {name: int(p[0]) for name, p in hosts.items()}
+        os.kill(la.pids["sensors-2-3"], signal.SIGKILL)
+        rc, _, err = la.result(timeout=30)
+    assert rc == 2 and "service sensors-2-3 exited with code -9 before the end of the run" in err, err
+
+
 def test_a_lockstep_stall_names_the_service_waited_on(capsys, monkeypatch, tmp_path):
     monkeypatch.setattr(emulator, "STALL_TIMEOUT", 3.0, raising=False)
     rc = main(["run", *SINGLE, "--slots", "5", "--fault", "0=slow:30", "--out", str(tmp_path), "--no-progress"])
