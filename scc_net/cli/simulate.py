@@ -3,6 +3,7 @@ metrics."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -17,6 +18,15 @@ from scc_net.core.scenario import MAX_SLOTS, PRESETS, dumps, load
 from scc_net.core.sim import Rollout, metrics, rollout
 from scc_net.rate import registry as rate_registry
 from scc_net.rate.assemble import build
+
+
+@dataclasses.dataclass
+class SimConfig:
+    """`scc-net sim`'s evaluation: what its flags default to (the scene, scheme and policy are `add_run_args`')."""
+
+    episodes: int = 20
+    batch: int = 256  # episodes stepped together
+    seed: int = 0
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
@@ -35,7 +45,8 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=float, default=None, metavar="R",
                    help="long-term budget in bits per slot over all sensors (policy equal)")
     p.add_argument("--slots", type=int, default=None, metavar="N", help="slots per episode (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=0, help="run seed; every random stream derives from it (default: 0)")
+    p.add_argument("--seed", type=int, default=SimConfig.seed,
+                   help="run seed; every random stream derives from it (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
 
@@ -45,8 +56,10 @@ def add_sim_parser(sub) -> None:
         "lqr_cost (true tracking cost of the controlled vehicle per slot), est_mse, rec_mse, bits and "
         "the SHA-256 of every codeword. Same seed, same codewords, same trajectory."))
     add_run_args(sim)
-    sim.add_argument("--episodes", type=int, default=20, metavar="E", help="episodes (default: %(default)s)")
-    sim.add_argument("--batch", type=int, default=256, metavar="B", help="episodes stepped together (default: %(default)s)")
+    d = defaults(SimConfig)
+    sim.add_argument("--episodes", type=int, default=d["episodes"], metavar="E", help="episodes (default: %(default)s)")
+    sim.add_argument("--batch", type=int, default=d["batch"], metavar="B",
+                     help="episodes stepped together (default: %(default)s)")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     sim.add_argument("--no-paired", action="store_true",
                      help="skip the uncompressed run on the same noise behind lqr_cost_excess (cost minus uc's)")
