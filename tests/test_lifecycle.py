@@ -232,7 +232,7 @@ def _collected_slot(skip: str) -> emulator.Collected:
 @pytest.mark.parametrize("skip,who", [("plant/obs/1", "plant"), ("rate/grant", "rate_agent"),
                                       ("sensor/1", "sensor-1"), ("link/rx/0", "link"), ("nothing", "fusion")])
 def test_a_stall_is_put_on_the_first_missing_message_of_the_slot(skip, who):
-    assert _collected_slot(skip).waiting_on() == who
+    assert _collected_slot(skip).missing()[0] == who
 
 
 def test_a_stall_on_the_link_names_the_sensors_whose_codewords_it_holds():

@@ -265,6 +265,6 @@ def test_the_launcher_of_a_recorded_run_waits_for_the_recorder(run):
     col = collector(RunSpec(**rec.spec).scn(), SLOTS, recorded=True)
     for r in rec:
         _ingest(col, f"scc/x/{r.topic}", r.raw)
-    assert col.folded == SLOTS and not col.complete() and col.waiting_on() == "recorder"
+    assert col.folded == SLOTS and not col.complete() and col.missing()[0] == "recorder"
     _ingest(col, "scc/x/recorder/stats", wire.encode_json(SLOTS, {"messages": len(rec.records)}))
     assert col.complete()

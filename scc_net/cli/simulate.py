@@ -71,8 +71,8 @@ def add_run_parser(sub) -> None:
     d = defaults(RunSpec)
     run = sub.add_parser("run", help="multi-process emulation over Zenoh", description=(
         "Spawn the plant, the sensors (one process each, or several to a process with many), the link shim, "
-        "fusion, controller and rate agent as separate services talking over Zenoh, run one episode and print the same metrics as `scc-net sim --episodes 1` "
-        "plus the link shim's per-sensor counters under `shim`. The transport is a star: the launcher is the "
+        "fusion, controller and rate agent as separate services talking over Zenoh, run one episode and print "
+        "the same metrics as `scc-net sim --episodes 1` plus the link shim's per-sensor counters under `shim`. The transport is a star: the launcher is the "
         "run's Zenoh router (with --zenohd, your zenohd is) and each service an authenticated client of it on "
         "explicit endpoints, loopback by default (--listen, --connect), with multicast scouting off."))
     add_run_args(run)

@@ -5,7 +5,8 @@ processes forked from the zygote: one a service, or several sensors to one (`--s
 here (lockstep, /proc/<pid>/smaps_rollup and /proc/<pid>/task): a process of one service holds 15 to 18 MiB of
 private memory and 14 to 20 threads, one of 16 sensors 31 MiB and 120 threads (each sensor past the first about
 1 MiB and 7 threads); the launcher (the run's Zenoh router) about 230 MiB, 17 threads, and 43 descriptors plus 4
-a service. The figures below carry a margin over those. Without the check a scene too large fails minutes later, as a service that never comes up.
+a service. The figures below carry a margin over those. Without the check a scene too large fails minutes later,
+as a service that never comes up.
 """
 from __future__ import annotations
 

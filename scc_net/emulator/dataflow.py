@@ -83,6 +83,11 @@ def service(name: str) -> Service:
     raise KeyError(f"no service {name!r}")
 
 
+def sensor_index(name: str) -> int:
+    """The sensor of a per-sensor node name (`sensor-3` -> 3)."""
+    return int(name.rsplit("-", 1)[1])
+
+
 def node_names(n_sensors: int, record: bool = False) -> list[str]:
     """Every node of a run, in start order: one per service, one per sensor for the per-sensor ones."""
     names = []
@@ -98,7 +103,7 @@ def own_tree(name: str) -> str:
     if name == LAUNCHER:
         return "ctl"
     svc = service(name)
-    return svc.tree(int(name.rsplit("-", 1)[1]) if svc.per_sensor else None)
+    return svc.tree(sensor_index(name) if svc.per_sensor else None)
 
 
 def node_of(tree: str) -> str:

@@ -42,7 +42,7 @@ READY_TIMEOUT = 120.0  # 9 Python processes importing torch on 2 cores take a wh
 # Lockstep: seconds without any message before the run is declared stalled; below the services' own
 # LOCKSTEP_TIMEOUT, so the launcher names the service waited on before a waiting one gives up.
 STALL_TIMEOUT = 30.0
-SENSOR_PROCESSES_PER_CORE = 4
+SENSOR_PROCESSES_PER_CORE = 4  # by default; past it sensors share processes (`default_per_process`)
 REALTIME_GRACE = 5.0  # realtime: seconds after the last slot's end that late services still have to report
 START_MARGIN = 0.5  # seconds between start and slot 0, so realtime slot 0 is not a cold start
 ROUTER_WAIT_S = 300  # --zenohd: how long the launcher waits for the user to start the run's router
@@ -63,7 +63,7 @@ def processes(names: list[str], per_process: int, external: list[str]) -> dict[s
             continue
         for i in range(0, len(mine), per_process):
             group = mine[i:i + per_process]
-            first, last = (n.rsplit("-", 1)[1] for n in (group[0], group[-1]))
+            first, last = (dataflow.sensor_index(n) for n in (group[0], group[-1]))
             out[group[0] if len(group) == 1 else f"{svc.name}s-{first}-{last}"] = group
     return out
 
@@ -72,7 +72,7 @@ def command(spec_path: Path, hosted: list[str], keys: Path) -> list[str]:
     """The command line of a process hosting the services `hosted` (one service's nodes); `keys`: the folder
     of the run's credentials (`security.issue`)."""
     svc = dataflow.service(hosted[0])
-    own = ["--sensor", ",".join(n.rsplit("-", 1)[1] for n in hosted)] if svc.per_sensor else []
+    own = ["--sensor", ",".join(str(dataflow.sensor_index(n)) for n in hosted)] if svc.per_sensor else []
     creds = [a for n in hosted for a in ("--credentials", str(keys / f"{n}.json"))]
     return [sys.executable, "-m", svc.module, *own, "--spec", str(spec_path), *creds]
 
@@ -178,13 +178,9 @@ class Collected:
         p = self.pending.get(t)
         return self.realtime and p is not None and p.truth is not None and self.last_truth > t + max(self.delays) + 2
 
-    def waiting_on(self) -> str:
-        """The service a stalled run waits on: the first piece missing, in the order a slot's messages are made."""
-        return self.missing()[0]
-
     def missing(self) -> tuple[str, str]:
-        """(the service a stalled run waits on, what of its output is missing): for the link, which sensors'
-        codewords of the slot it has not passed on (though the sensors' were seen), to tell a link stuck on one
+        """(the service a stalled run waits on: the first piece missing, in the order a slot's messages are made;
+        what of its output is missing): for the link, which sensors' codewords of the slot it has not passed on (though the sensors' were seen), to tell a link stuck on one
         sensor's message from a link stuck as a whole."""
         for t in range(self.folded, self.slots):
             p = self.pending.get(t, _Slot())

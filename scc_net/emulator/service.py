@@ -397,7 +397,8 @@ async def _host(setup: Setup, spec: RunSpec, hosted: list, connect, standalone: 
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    await asyncio.gather(*(_named(n, setup, spec, s, c, connect, logging.getLogger(n), stop, standalone)
+    scn = spec.scn()  # once for all it hosts: parsing checks the scene, which is not free at many sensors
+    await asyncio.gather(*(_named(n, setup, spec, scn, s, c, connect, logging.getLogger(n), stop, standalone)
                            for n, s, c in hosted))
 
 
@@ -415,10 +416,9 @@ async def _named(name: str, *args) -> None:
         raise _Failed(name) from e
 
 
-async def _main(name: str, setup: Setup, spec: RunSpec, sensor: int | None, credentials: Credentials, connect,
-                log, stop: asyncio.Event, standalone: bool = False) -> None:
+async def _main(name: str, setup: Setup, spec: RunSpec, scn: Scenario, sensor: int | None, credentials: Credentials,
+                connect, log, stop: asyncio.Event, standalone: bool = False) -> None:
     """announce -> wait for start -> body -> wait for stop; a stop (ctl or signal) ends any phase at once."""
-    scn = spec.scn()
     node = Node(spec.run_id, name, credentials, connect=connect, lease_ms=LEASE_MS[spec.mode])
     ctx = Context(spec, scn, node, log, sensor)
     ctl = node.inbox("ctl")
